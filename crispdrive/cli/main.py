@@ -1,0 +1,173 @@
+"""`crispdrive` command-line tool: one subcommand per stage (more arrive with each stage)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
+    "merging": ("HighwayMerge", 3, 110),
+    "overtaking": ("ConstructionZoneTwoWays", 1, 170),
+    "emergency_brake": ("PedestrianCrossing", 1, 90),
+    "give_way": ("YieldToEmergencyVehicle", 1, 40),
+    "traffic_sign": ("SignalizedJunction", 0, 150),
+}
+
+
+def _sim_config(args):
+    from ..sim.config import SimConfig
+
+    return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size)
+
+
+def _add_sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cameras", type=int, default=6, help="number of cameras (6 = Bench2Drive rig; 1..8)")
+    p.add_argument("--image-size", type=int, default=64, help="square camera resolution in pixels (even)")
+
+
+def cmd_scenarios(args) -> int:
+    from ..sim.scenarios import SCENARIO_TYPES
+
+    for name, st in SCENARIO_TYPES.items():
+        print(f"{name:26s} {','.join(st.abilities):28s} {st.description}")
+    return 0
+
+
+def cmd_collect(args) -> int:
+    from ..data.collect import CollectConfig, collect
+    from ..sim.expert import ExpertConfig
+    from ..sim.scenarios import parse_scenarios
+
+    cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
+                        seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
+                        max_steps=args.max_steps, sim=_sim_config(args),
+                        expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb))
+    t0 = time.time()
+    results = collect(args.out, cfg, progress=not args.quiet)
+    steps = sum(r["steps"] for r in results)
+    print(f"collected {len(results)} new episodes ({steps} steps) into {args.out} in {time.time() - t0:.1f} s")
+    for r in results:
+        if r["end_reason"] != "route_completed":
+            print(f"  note: {r['scenario']} seed={r['seed']} ended by {r['end_reason']} "
+                  f"(route completion {r['completion']:.0f} %)")
+    return 0
+
+
+def write_snapshot(scenario: str, seed: int, step: int, out: Path, image_size: int = 64, cameras: int = 6) -> Path:
+    import imageio.v3 as iio
+
+    from ..sim import make_env
+    from ..sim.expert import Expert
+    from ..sim.visualize import composite
+
+    env = make_env(scenario, render_semantic=True, image_width=image_size, image_height=image_size,
+                   num_cameras=cameras)
+    try:
+        obs, info = env.reset(seed=seed)
+        world = env.unwrapped.world
+        expert = Expert()
+        expert.reset(world, seed)
+        for _ in range(step):
+            obs, _, term, trunc, info = env.step(expert.act(world))
+            if term or trunc:
+                break
+        img = composite(env, obs, info)
+    finally:
+        env.close()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(out, img)
+    return out
+
+
+def cmd_snapshot(args) -> int:
+    from ..sim.scenarios import get_scenario
+
+    get_scenario(args.scenario)
+    path = write_snapshot(args.scenario, args.seed, args.step, Path(args.out), args.image_size, args.cameras)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Demo scale of everything built so far: collect a small dataset, picture the cameras per ability."""
+    from ..data.collect import CollectConfig, collect
+    from ..data.format import scan_episodes
+    from ..sim.scenarios import SCENARIO_NAMES
+
+    out = Path(args.out)
+    data = out / "data"
+    cfg = CollectConfig(episodes=args.episodes or len(SCENARIO_NAMES), workers=args.workers)
+    t0 = time.time()
+    collect(data, cfg, progress=True)
+    images = []
+    for ability, (scenario, seed, step) in ABILITY_EXAMPLES.items():
+        images.append(write_snapshot(scenario, seed, step, out / "images" / f"{ability}.png", 128))
+    recs = scan_episodes(data)
+    total = sum(r.length for r in recs)
+    size = sum(r.n_bytes for r in recs)
+    summary = {"episodes": len(recs), "steps": total, "bytes_per_step": size / max(total, 1),
+               "seconds": time.time() - t0, "dataset": str(data), "images": [str(p) for p in images]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\ndemo done in {summary['seconds']:.0f} s: {len(recs)} episodes, {total} steps, "
+          f"{summary['bytes_per_step']:.0f} bytes/step")
+    print(f"  dataset:  {data}")
+    print(f"  pictures: {out / 'images'}  ({', '.join(p.name for p in images)})")
+    print(f"  summary:  {out / 'summary.json'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("scenarios", help="list the scenario types and their abilities")
+    s.set_defaults(fn=cmd_scenarios)
+
+    c = sub.add_parser("collect", help="drive scenario routes with the privileged expert and record episodes")
+    c.add_argument("--scenarios", default=None, help="comma-separated scenario names (default: all)")
+    c.add_argument("--episodes", type=int, required=True, help="number of episodes (round-robin over scenarios)")
+    c.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    c.add_argument("--out", required=True, help="dataset directory (created; a rerun resumes)")
+    c.add_argument("--seed-start", type=int, default=0, help="first training route seed")
+    c.add_argument("--semantic", action="store_true", help="also record the cameras' semantic masks")
+    c.add_argument("--max-steps", type=int, default=None, help="cut each episode after this many steps")
+    c.add_argument("--noise", type=float, default=0.05, help="expert action noise (std)")
+    c.add_argument("--perturb", type=float, default=0.02, help="chance per step of a recovery perturbation")
+    c.add_argument("--quiet", action="store_true")
+    _add_sim_args(c)
+    c.set_defaults(fn=cmd_collect)
+
+    n = sub.add_parser("snapshot", help="write a PNG of the camera views, masks and BEV of a scenario")
+    n.add_argument("--scenario", required=True)
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--step", type=int, default=60, help="expert steps to drive before the picture")
+    n.add_argument("--out", required=True, help="output PNG path")
+    _add_sim_args(n)
+    n.set_defaults(fn=cmd_snapshot, image_size=128)
+
+    d = sub.add_parser("demo", help="run the main job at demo scale")
+    d.add_argument("--out", default="demo_out")
+    d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: one per scenario)")
+    d.add_argument("--workers", type=int, default=2)
+    d.set_defaults(fn=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"crispdrive {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"crispdrive {args.command}: interrupted; finished episodes are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""Typed configuration of the simulator (one dataclass per concern), with validation at the boundary."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the paper's reward R_t = r_wpt + r_dest + r_time + r_smooth + r_col + r_dev (Sec. III-B-2).
+
+    v_tgt, alpha_smooth and alpha_time are shared by all styles; [alpha_col, alpha_dev, alpha_dest, alpha_wpt] is the
+    style configuration. These defaults are a moderate style; episodes log raw quantities so any weights can be
+    applied later (`crispdrive.sim.reward.compute_reward`).
+    """
+
+    alpha_wpt: float = 0.5  # per checkpoint passed (checkpoints every 5 m)
+    alpha_dest: float = 10.0
+    alpha_time: float = 0.05
+    alpha_smooth: float = 0.02
+    v_tgt: float = 8.0  # m/s
+    alpha_col: float = 1.0  # per m/s of ego speed at the collision
+    alpha_dev: float = 0.5  # per metre beyond 0.5 m off the lane centre
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"RewardWeights.{f.name}={v!r} must be a finite number >= 0")
+
+
+@dataclass(frozen=True)
+class RelevanceConfig:
+    """Relevance pseudo-labels (the paper's y_{t,j}) and their BEV rasterisation."""
+
+    distance_threshold: float = 20.0  # m, centre to centre
+    ttc_threshold: float = 4.0  # s, constant-velocity time to collision
+    ttc_radius: float = 2.5  # m, combined collision radius for the TTC test
+    grid_size: int = 8  # N_reg = grid_size**2 regions
+    grid_extent: float = 32.0  # m from the ego to the grid edge (the grid spans 2*extent on each side)
+    max_agents: int = 32  # rows of the per-step `agents` array
+
+    def __post_init__(self) -> None:
+        if self.grid_size < 1:
+            raise ValueError(f"RelevanceConfig.grid_size={self.grid_size} must be >= 1")
+        if self.max_agents < 1:
+            raise ValueError(f"RelevanceConfig.max_agents={self.max_agents} must be >= 1")
+        for name in ("distance_threshold", "ttc_threshold", "ttc_radius", "grid_extent"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"RelevanceConfig.{name}={v!r} must be a finite number > 0")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    sim_hz: float = 20.0
+    control_hz: float = 10.0
+    num_cameras: int = 6  # 6 = Bench2Drive's rig; other counts use an evenly spaced ring
+    image_width: int = 64
+    image_height: int = 64
+    render_semantic: bool = False  # also put per-camera semantic masks in obs["semantic"]
+    render_cameras: bool = True  # False: no GL at all (images are zeros); for privileged-only uses
+    max_steer: float = 0.5  # rad at |steer| = 1
+    max_accel: float = 4.0  # m/s² at throttle 1
+    max_brake: float = 8.0  # m/s² at brake 1
+    collision_ends_episode: bool = True
+    max_ticks: int = 4000  # Bench2Drive's hard cap, in simulation ticks
+    route_deviation_m: float = 30.0
+    blocked_seconds: float = 60.0
+    target_point_distance: float = 15.0
+    rewards: RewardWeights = field(default_factory=RewardWeights)
+    relevance: RelevanceConfig = field(default_factory=RelevanceConfig)
+
+    def __post_init__(self) -> None:
+        if not (self.sim_hz > 0 and self.control_hz > 0):
+            raise ValueError(f"sim_hz={self.sim_hz} and control_hz={self.control_hz} must be > 0")
+        ratio = self.sim_hz / self.control_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"sim_hz={self.sim_hz} must be a whole multiple of control_hz={self.control_hz}")
+        if not 1 <= self.num_cameras <= 8:
+            raise ValueError(f"num_cameras={self.num_cameras}: Bench2Drive allows 1 to 8 cameras")
+        for name in ("image_width", "image_height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v <= 0 or v % 2:
+                raise ValueError(f"{name}={v!r} must be a positive even integer")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.sim_hz / self.control_hz))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "SimConfig":
+        d = dict(d)
+        known = {f.name for f in fields(SimConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown SimConfig fields {sorted(unknown)}; allowed: {sorted(known)}")
+        if "rewards" in d and isinstance(d["rewards"], dict):
+            d["rewards"] = RewardWeights(**d["rewards"])
+        if "relevance" in d and isinstance(d["relevance"], dict):
+            d["relevance"] = RelevanceConfig(**d["relevance"])
+        return SimConfig(**d)
+
+    def with_overrides(self, **kw: Any) -> "SimConfig":
+        return replace(self, **kw)

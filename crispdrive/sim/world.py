@@ -1,0 +1,266 @@
+"""The simulated world: highway-env's `Road` with a clock, traffic rules, a fast neighbour search and our own
+collision detection.
+
+Why override highway-env here: its `neighbour_vehicles` projects every vehicle onto the queried lane in Python
+for every query (O(N²) lane projections per step) and `get_closest_lane_index` scans every lane of the network for
+every vehicle. Both dominated the step time. `CrispRoad` caches, once per simulation step, every actor's
+position and, per lane, the vectorised lane coordinates of all actors (straight and circular lanes in closed form),
+so a neighbour query costs a few NumPy operations. Results are identical to highway-env's for the lanes we build.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
+
+from .actors import ActorClass, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
+from .rules import TrafficRules
+
+
+@dataclass
+class Contact:
+    """A new ego contact with another actor in this simulation step."""
+
+    actor_id: int
+    actor_class: ActorClass
+    ego_speed: float
+    position: np.ndarray
+
+
+def _lane_coords(lane: AbstractLane, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised `lane.local_coordinates` for many points (K, 2) -> (s, lat)."""
+    if isinstance(lane, StraightLane) and not isinstance(lane, SineLane):
+        d = pts - lane.start
+        return d @ lane.direction, d @ lane.direction_lateral
+    if isinstance(lane, CircularLane):
+        delta = pts - lane.center
+        phi = np.arctan2(delta[:, 1], delta[:, 0])
+        phi = lane.start_phase + _wrap(phi - lane.start_phase)
+        r = np.linalg.norm(delta, axis=1)
+        return lane.direction * (phi - lane.start_phase) * lane.radius, lane.direction * (lane.radius - r)
+    out = np.array([lane.local_coordinates(p) for p in pts]) if len(pts) else np.zeros((0, 2))
+    return out[:, 0], out[:, 1]
+
+
+def _wrap(x: float) -> float:
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def _obb_overlap(c1, h1, s1, c2, h2, s2) -> bool:
+    """Separating-axis test for two oriented rectangles (centre, heading, (length, width))."""
+    axes = []
+    for h in (h1, h2):
+        axes.append(np.array([np.cos(h), np.sin(h)]))
+        axes.append(np.array([-np.sin(h), np.cos(h)]))
+    d = c2 - c1
+    for ax in axes:
+        r1 = 0.5 * (s1[0] * abs(np.cos(h1) * ax[0] + np.sin(h1) * ax[1])
+                    + s1[1] * abs(-np.sin(h1) * ax[0] + np.cos(h1) * ax[1]))
+        r2 = 0.5 * (s2[0] * abs(np.cos(h2) * ax[0] + np.sin(h2) * ax[1])
+                    + s2[1] * abs(-np.sin(h2) * ax[0] + np.cos(h2) * ax[1]))
+        if abs(float(d @ ax)) > r1 + r2:
+            return False
+    return True
+
+
+class CrispRoad(Road):
+    """highway-env `Road` + simulation clock, traffic rules, cached neighbour search, ego contact detection."""
+
+    def __init__(self, network: RoadNetwork, rules: TrafficRules, sim_hz: float, np_random=None):
+        super().__init__(network=network, vehicles=[], road_objects=[], np_random=np_random, record_history=False)
+        self.rules = rules
+        self.sim_hz = float(sim_hz)
+        self.time = 0.0
+        self.ego: EgoVehicle | None = None
+        self._cache_tick = -1
+        self._tick = 0
+        self._entities: list = []
+        self._pos = np.zeros((0, 2))
+        self._lane_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._next_lanes: dict[LaneIndex, list[tuple[AbstractLane, float]]] = {}
+        self._prev_lanes: dict[LaneIndex, list[tuple[AbstractLane, float]]] = {}
+        self._all_lanes: list[tuple[LaneIndex, AbstractLane]] = [
+            ((f, t, i), lane) for f, d in network.graph.items() for t, lanes in d.items() for i, lane in enumerate(lanes)
+        ]
+        self._in_contact: set[int] = set()
+        self.new_contacts: list[Contact] = []
+
+    # ------------------------------------------------------------------------------------------ lane queries
+    def closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        """Same answer as `RoadNetwork.get_closest_lane_index`, vectorised over straight lanes."""
+        best, best_d = None, np.inf
+        p = np.asarray(position)[None, :]
+        for idx, lane in self._all_lanes:
+            s, lat = _lane_coords(lane, p)
+            s, lat = float(s[0]), float(lat[0])
+            d = abs(lat) + max(s - lane.length, 0) + max(0 - s, 0)
+            if heading is not None:
+                d += 1.0 * abs(_wrap(lane.heading_at(np.clip(s, 0, lane.length)) - heading))
+            if d < best_d:
+                best, best_d = idx, d
+        return best
+
+    def _refresh(self) -> None:
+        if self._cache_tick == self._tick:
+            return
+        self._entities = [v for v in self.vehicles] + [o for o in self.objects]
+        self._pos = np.array([e.position for e in self._entities]) if self._entities else np.zeros((0, 2))
+        self._half_widths = np.array([e.WIDTH / 2 for e in self._entities]) if self._entities else np.zeros(0)
+        self._lane_cache = {}
+        self._cache_tick = self._tick
+
+    def _coords_on(self, lane: AbstractLane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = id(lane)
+        hit = self._lane_cache.get(key)
+        if hit is None:
+            s, lat = _lane_coords(lane, self._pos)
+            # An actor is on the lane when its footprint reaches within 0.3 m of the lane's edge.
+            half = lane.width_at(0) / 2 + 0.3 + self._half_widths
+            on = (np.abs(lat) <= half) & (s >= -5.0) & (s < lane.length + 5.0)
+            hit = (s, lat, on)
+            self._lane_cache[key] = hit
+        return hit
+
+    def _connected(self, lane_index: LaneIndex) -> list[tuple[AbstractLane, float]]:
+        """The lane, the lanes that continue it and the lanes that lead into it, with longitudinal offsets into
+        its frame. Connections that reverse direction (a U-turn through a shared node) are not continuations."""
+        if lane_index not in self._next_lanes:
+            _from, _to, _id = lane_index
+            lane = self.network.get_lane(lane_index)
+            h_end, h_start = lane.heading_at(lane.length), lane.heading_at(0.0)
+
+            def aligned(h1: float, h2: float) -> bool:
+                return abs(_wrap(h1 - h2)) < np.pi / 2
+
+            nxt = []
+            for lanes in self.network.graph.get(_to, {}).values():
+                nl = lanes[_id] if _id < len(lanes) else lanes[0]
+                if aligned(nl.heading_at(0.0), h_end):
+                    nxt.append((nl, lane.length))
+            prv = []
+            for to_dict in self.network.graph.values():
+                if _from in to_dict and to_dict[_from]:
+                    lanes = to_dict[_from]
+                    pl = lanes[_id] if _id < len(lanes) else lanes[0]
+                    if aligned(pl.heading_at(pl.length), h_start):
+                        prv.append((pl, -pl.length))
+            self._next_lanes[lane_index] = nxt
+            self._prev_lanes[lane_index] = prv
+        return [(self.network.get_lane(lane_index), 0.0)] + self._next_lanes[lane_index] + self._prev_lanes[lane_index]
+
+    def neighbour_vehicles(self, vehicle, lane_index: LaneIndex = None):
+        """Preceding and following actor of `vehicle` on `lane_index` (default: its lane), searching the lane and
+        the lanes connected to it, as highway-env does with `neighbour_vehicles_connected_lanes`."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        self._refresh()
+        lane = self.network.get_lane(lane_index)
+        s_ego = float(_lane_coords(lane, np.asarray(vehicle.position)[None, :])[0][0])
+        n = len(self._entities)
+        s_best = np.full(n, np.nan)
+        for search_lane, offset in self._connected(lane_index):
+            s, _, on = self._coords_on(search_lane)
+            if search_lane is not lane:
+                on = on & (s >= 0) & (s <= search_lane.length)
+            take = on & np.isnan(s_best)
+            s_best[take] = s[take] + offset
+        v_front = v_rear = None
+        valid = ~np.isnan(s_best)
+        for k in np.flatnonzero(valid):
+            if self._entities[k] is vehicle:
+                valid[k] = False
+        if valid.any():
+            ahead = valid & (s_best >= s_ego)
+            behind = valid & (s_best < s_ego)
+            if ahead.any():
+                v_front = self._entities[int(np.flatnonzero(ahead)[np.argmin(s_best[ahead])])]
+            if behind.any():
+                v_rear = self._entities[int(np.flatnonzero(behind)[np.argmax(s_best[behind])])]
+        return v_front, v_rear
+
+    # ------------------------------------------------------------------------------------------ stepping
+    def act(self) -> None:
+        for v in self.vehicles:
+            if not isinstance(v, EgoVehicle):
+                v.act()
+
+    def step(self, dt: float) -> None:
+        for v in self.vehicles:
+            v.step(dt)
+        for o in self.objects:
+            if isinstance(o, Pedestrian):
+                o.step(dt)
+        self.time += dt
+        self._tick += 1
+        self._detect_collisions()
+
+    def _detect_collisions(self) -> None:
+        ents = [e for e in self.vehicles + self.objects]
+        if len(ents) < 2:
+            return
+        pos = np.array([e.position for e in ents])
+        diag = np.array([e.diagonal for e in ents])
+        dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+        close = dist < (diag[:, None] + diag[None, :]) / 2
+        ii, jj = np.nonzero(np.triu(close, 1))
+        contacts_now: set[int] = set()
+        self.new_contacts = []
+        for i, j in zip(ii, jj):
+            a, b = ents[i], ents[j]
+            if isinstance(a, StaticObstacle) and isinstance(b, StaticObstacle):
+                continue
+            if not _obb_overlap(a.position, a.heading, (a.LENGTH, a.WIDTH), b.position, b.heading, (b.LENGTH, b.WIDTH)):
+                continue
+            if a is self.ego or b is self.ego:
+                other = b if a is self.ego else a
+                contacts_now.add(other.actor_id)
+                if other.actor_id not in self._in_contact:
+                    cls = getattr(other, "actor_class", ActorClass.STATIC)
+                    self.new_contacts.append(Contact(other.actor_id, cls, float(self.ego.speed), self.ego.position.copy()))
+                if isinstance(other, TrafficVehicle):
+                    other.crashed = True
+            else:
+                for e in (a, b):
+                    if isinstance(e, TrafficVehicle):
+                        e.crashed = True
+        self._in_contact = contacts_now
+
+
+class IdAllocator:
+    """Hands out actor ids (the ego is 0)."""
+
+    def __init__(self, start: int = 1):
+        self.next = start
+
+    def __call__(self) -> int:
+        k = self.next
+        self.next += 1
+        return k
+
+
+class World:
+    """Everything the simulator knows about one episode: the road, the ego, the scenario, hooks and the clock.
+
+    This is privileged state: only the expert and the environment's bookkeeping may read it.
+    """
+
+    def __init__(self, road: CrispRoad, scenario, ego: EgoVehicle, route, tracker):
+        self.road = road
+        self.scenario = scenario
+        self.ego = ego
+        self.route = route
+        self.tracker = tracker
+        self.ids = IdAllocator(1)
+        self.hooks: list = []
+
+    @property
+    def time(self) -> float:
+        return self.road.time
+
+    def actors(self) -> list:
+        """Every actor but the ego: vehicles first, then objects (pedestrians, obstacles)."""
+        return [v for v in self.road.vehicles if v is not self.ego] + list(self.road.objects)
