@@ -18,7 +18,6 @@ class EpisodeRecorder:
 
     def __init__(self, env: CrispDriveEnv, record_semantic: bool = False):
         self.env = env
-        self.max_agents = env.config.relevance.max_agents
         self.record_semantic = record_semantic
         self.rows: list[dict[str, Any]] = []
         self.events: list[dict] = []
@@ -33,23 +32,8 @@ class EpisodeRecorder:
         self._add(obs, info, prev_action=np.asarray(action, np.float32), reward=float(reward))
 
     def _add(self, obs: dict, info: dict, prev_action: np.ndarray, reward: float) -> None:
-        a_max = self.max_agents
-        agents = info["agents"]
-        n = len(agents)
-        feats = len(AGENT_FEATURES)
-        arr = np.zeros((a_max, feats), np.float32)
-        mask = np.zeros(a_max, bool)
-        rel_d = np.zeros(a_max, bool)
-        rel_t = np.zeros(a_max, bool)
-        if n:
-            ego = info["ego"]
-            d = np.hypot(agents[:, 2] - ego["x"], agents[:, 3] - ego["y"])
-            keep = np.argsort(d, kind="stable")[:a_max]  # nearest agents first
-            k = len(keep)
-            arr[:k] = agents[keep]
-            mask[:k] = True
-            rel_d[:k] = info["relevance"]["distance"][keep]
-            rel_t[:k] = info["relevance"]["ttc"][keep]
+        agents, mask = info["agents"], info["agents_mask"]
+        rel_d, rel_t = info["relevance"]["distance"], info["relevance"]["ttc"]
         row = {
             "images": obs["images"],
             "speed": np.float32(obs["speed"][0]),
@@ -59,7 +43,7 @@ class EpisodeRecorder:
             "prev_action": prev_action,
             "reward": np.float32(reward),
             "ego": self.env.ego_vector(info),
-            "agents": arr,
+            "agents": agents,
             "agents_mask": mask,
             "rel_dist": rel_d,
             "rel_ttc": rel_t,

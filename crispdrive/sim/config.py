@@ -13,7 +13,7 @@ class RewardWeights:
 
     v_tgt, alpha_smooth and alpha_time are shared by all styles; [alpha_col, alpha_dev, alpha_dest, alpha_wpt] is the
     style configuration. These defaults are a moderate style; episodes log raw quantities so any weights can be
-    applied later (`crispdrive.sim.reward.compute_reward`).
+    applied later (`crispdrive.sim.reward.reward_terms`).
     """
 
     alpha_wpt: float = 0.5  # per checkpoint passed (checkpoints every 5 m)

@@ -346,7 +346,7 @@ class CrispDriveEnv(gym.Env):
             ev = next((v for v in w.road.vehicles if getattr(v, "actor_id", None) == ev_id), None)
             if ev is not None:
                 rel = to_ego_frame(ev.position[None], ego.position, ego.heading)[0]
-                if -30.0 < rel[0] < 0.0 and abs(rel[1]) < 2.0:
+                if -40.0 < rel[0] < 0.0 and abs(rel[1]) < 2.0:  # within a following distance, same lane
                     self._ev_blocked_time += 1.0 / self.config.control_hz
                 if self._ev_blocked_time > 6.0 and not self._ev_event_sent:
                     self._ev_event_sent = True
@@ -373,23 +373,35 @@ class CrispDriveEnv(gym.Env):
                          a.LENGTH, a.WIDTH))
         return np.asarray(rows, np.float32), actors
 
+    def _nearest_agents(self) -> tuple[np.ndarray, np.ndarray]:
+        """The `max_agents` actors nearest the ego, (max_agents, len(AGENT_FEATURES)) zero-padded, and their mask.
+        Fixed shapes keep `info` stackable by gymnasium's vector environments and datasets."""
+        a_max = self.config.relevance.max_agents
+        agents, _ = self.agents_state()
+        out = np.zeros((a_max, len(AGENT_FEATURES)), np.float32)
+        mask = np.zeros(a_max, bool)
+        if len(agents):
+            ego = self.world.ego
+            d = np.hypot(agents[:, 2] - ego.position[0], agents[:, 3] - ego.position[1])
+            keep = np.argsort(d, kind="stable")[:a_max]
+            out[:len(keep)] = agents[keep]
+            mask[:len(keep)] = True
+        return out, mask
+
     def _info(self, raw: dict, events: list, terms: dict | None = None, init: bool = False) -> dict:
         w, cfg = self.world, self.config
         ego = w.ego
         terms = terms if terms is not None else reward_terms(raw, cfg.rewards)
-        agents, _ = self.agents_state()
+        agents, mask = self._nearest_agents()
         h = float(ego.heading)
         fwd = np.array([np.cos(h), np.sin(h), 0.0])
         right = np.array([-np.sin(h), np.cos(h), 0.0])
         acc = np.array([self._last_accel[0], self._last_accel[1], 0.0])
-        if len(agents):
-            dist_lbl, ttc_lbl = relevance_labels(ego.position, ego.velocity, agents[:, 2:4], agents[:, 6:8],
-                                                 cfg.relevance)
-        else:
-            dist_lbl = ttc_lbl = np.zeros(0, bool)
-        rc = cfg.relevance
-        grid_args = (agents[:, 2:4] if len(agents) else np.zeros((0, 2)), agents[:, 4] if len(agents) else np.zeros(0),
-                     agents[:, 8:10] if len(agents) else np.zeros((0, 2)), ego.position, h, rc)
+        dist_lbl, ttc_lbl = relevance_labels(ego.position, ego.velocity, agents[:, 2:4], agents[:, 6:8],
+                                             cfg.relevance)
+        dist_lbl &= mask
+        ttc_lbl &= mask
+        grid_args = (agents[:, 2:4], agents[:, 4], agents[:, 8:10], ego.position, h, cfg.relevance)
         lane_s, lane_lat = ego.lane.local_coordinates(ego.position)
         on_road = ego.lane.on_lane(ego.position, margin=0.5) or any(
             j.contains(ego.position) for j in w.scenario.layout.junctions)
@@ -411,6 +423,7 @@ class CrispDriveEnv(gym.Env):
                 "lane_index": list(ego.lane_index), "lane_offset": float(lane_lat),
             },
             "agents": agents,
+            "agents_mask": mask,
             "relevance": {"distance": dist_lbl, "ttc": ttc_lbl,
                           "grid_distance": rasterize(dist_lbl, *grid_args),
                           "grid_ttc": rasterize(ttc_lbl, *grid_args)},

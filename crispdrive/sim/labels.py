@@ -67,7 +67,7 @@ def rasterize(labels: np.ndarray, agent_xy: np.ndarray, agent_yaw: np.ndarray, a
         pts.append(world)
     e = to_ego_frame(np.concatenate(pts), ego_xy, ego_yaw)
     cell = 2 * cfg.grid_extent / g
-    rows = np.floor((cfg.grid_extent - e[:, 0]) / cell).astype(int)
+    rows = (np.ceil((cfg.grid_extent - e[:, 0]) / cell) - 1).astype(int)
     cols = np.floor((e[:, 1] + cfg.grid_extent) / cell).astype(int)
     ok = (rows >= 0) & (rows < g) & (cols >= 0) & (cols < g)
     grid[rows[ok], cols[ok]] = 1.0

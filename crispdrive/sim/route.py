@@ -68,48 +68,63 @@ class Route:
 
 def build_route(network: RoadNetwork, segments: list[RouteSegment], spacing: float = 1.0, blend: float = 24.0,
                 checkpoint_spacing: float = 5.0) -> Route:
+    """Dense route through `segments`. Where a segment does not start where the previous one ended, the route
+    changes lane: over `blend` metres centred on the joint, it moves from the old lane's centre line to the new
+    one's with a smoothstep weight applied at equal distance along both lanes (an S-curve)."""
     if not segments:
         raise ValueError("a route needs at least one segment")
+    lanes = [network.get_lane(seg.lane_index) for seg in segments]
+    half = blend / 2
+    # A joint is a lane change when the next segment does not start where this one ends.
+    change = [False] + [
+        float(np.linalg.norm(lanes[k].position(segments[k].s_start, 0) - lanes[k - 1].position(segments[k - 1].s_end, 0)))
+        > 1.5 * spacing for k in range(1, len(segments))
+    ]
     pts: list[np.ndarray] = []
-    cmds: list[int] = []
-    jumps: list[tuple[int, int]] = []  # (index of the first point after the jump, command)
-    for k, seg in enumerate(segments):
-        lane = network.get_lane(seg.lane_index)
-        n = max(2, int(np.ceil((seg.s_end - seg.s_start) / spacing)) + 1)
-        ss = np.linspace(seg.s_start, seg.s_end, n)
-        p = np.array([lane.position(s, 0.0) for s in ss])
-        if pts:
-            gap = float(np.linalg.norm(p[0] - pts[-1][-1]))
-            if gap > 1.5 * spacing:
-                prev = pts[-1]
-                d = prev[-1] - prev[-2]
-                cross = d[0] * (p[0] - prev[-1])[1] - d[1] * (p[0] - prev[-1])[0]
-                jumps.append((sum(len(q) for q in pts), Command.CHANGELANERIGHT if cross > 0 else Command.CHANGELANELEFT))
-            else:
-                p = p[1:]
+    cmds: list[np.ndarray] = []
+
+    def add(p: np.ndarray, cmd: int) -> None:
+        if pts and len(p) and np.linalg.norm(p[0] - pts[-1][-1]) < 1e-6:
+            p = p[1:]
         pts.append(p)
-        cmds.extend([int(seg.command)] * len(p))
-    points = np.concatenate(pts)
-    commands = np.array(cmds, np.int64)
-    half = int(round(blend / 2 / spacing))
-    for idx, cmd in jumps:
-        a, b = max(idx - half, 0), min(idx + half, len(points) - 1)
-        w = np.linspace(0.0, 1.0, b - a + 1)
-        w = w * w * (3 - 2 * w)  # smoothstep
-        points[a:b + 1] = (1 - w)[:, None] * points[a] + w[:, None] * points[b]
-        commands[max(a - int(10 / spacing), 0):b + 1] = int(cmd)
-    raw = points
+        cmds.append(np.full(len(p), int(cmd), np.int64))
+
+    for k, seg in enumerate(segments):
+        lane = lanes[k]
+        s0 = seg.s_start + (half if change[k] else 0.0)
+        s1 = seg.s_end - (half if k + 1 < len(segments) and change[k + 1] else 0.0)
+        if s1 > s0:
+            n = max(2, int(np.ceil((s1 - s0) / spacing)) + 1)
+            add(np.array([lane.position(s, 0.0) for s in np.linspace(s0, s1, n)]), seg.command)
+        if k + 1 < len(segments) and change[k + 1]:
+            nxt, nseg = lanes[k + 1], segments[k + 1]
+            u = np.linspace(0.0, blend, max(3, int(np.ceil(blend / spacing)) + 1))
+            w = (u / blend) ** 2 * (3 - 2 * (u / blend))  # smoothstep
+            a = np.array([lane.position(seg.s_end - half + x, 0.0) for x in u])
+            b = np.array([nxt.position(nseg.s_start - half + x, 0.0) for x in u])
+            p = (1 - w)[:, None] * a + w[:, None] * b
+            d = a[-1] - a[0]
+            off = b[len(b) // 2] - a[len(a) // 2]
+            cmd = Command.CHANGELANERIGHT if d[0] * off[1] - d[1] * off[0] > 0 else Command.CHANGELANELEFT
+            add(p, cmd)
+            # The change-lane command is announced 10 m before the manoeuvre starts.
+            lead = int(round(10.0 / spacing))
+            prev = cmds[-2] if len(cmds) >= 2 else None
+            if prev is not None and len(prev):
+                prev[-lead:] = int(cmd)
+    raw = np.concatenate(pts)
+    commands = np.concatenate(cmds)
     points = _resample(raw, spacing)
     commands = _resample_labels(raw, commands, points)  # labels follow the resampled points
     d = np.diff(points, axis=0)
     headings = np.arctan2(d[:, 1], d[:, 0])
     headings = np.concatenate([headings, headings[-1:]])
     cumdist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(d, axis=1))])
-    lanes = []
+    route_lanes = []
     for seg in segments:
-        if seg.lane_index not in lanes:
-            lanes.append(seg.lane_index)
-    return Route(points, headings, cumdist, commands, lanes, checkpoint_spacing)
+        if seg.lane_index not in route_lanes:
+            route_lanes.append(seg.lane_index)
+    return Route(points, headings, cumdist, commands, route_lanes, checkpoint_spacing)
 
 
 def _resample(points: np.ndarray, spacing: float) -> np.ndarray:

@@ -29,7 +29,7 @@ def composite(env, obs: dict, info: dict, scale: int | None = None, bev_pixels: 
     world = env.unwrapped.world
     boxes = env.unwrapped._boxes(include_ego=False)
     owners = env.unwrapped.box_owners
-    agent_ids = info["agents"][:, 0].astype(int) if len(info["agents"]) else np.zeros(0, int)
+    agent_ids = np.where(info["agents_mask"], info["agents"][:, 0], -2).astype(int)
     rel = info["relevance"]
     by_id = {}
     for k, aid in enumerate(agent_ids):

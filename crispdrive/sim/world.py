@@ -5,7 +5,9 @@ Why override highway-env here: its `neighbour_vehicles` projects every vehicle o
 for every query (O(N²) lane projections per step) and `get_closest_lane_index` scans every lane of the network for
 every vehicle. Both dominated the step time. `CrispRoad` caches, once per simulation step, every actor's
 position and, per lane, the vectorised lane coordinates of all actors (straight and circular lanes in closed form),
-so a neighbour query costs a few NumPy operations. Results are identical to highway-env's for the lanes we build.
+so a neighbour query costs a few NumPy operations. Two deliberate differences from highway-env (tested in
+tests/sim/test_world.py): lane continuations are found by geometry, not by lane id (see `_connected`), and an actor
+is on a lane when its footprint reaches within 0.3 m of the lane edge (highway-env: its centre within 1 m).
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ class CrispRoad(Road):
         self.sim_hz = float(sim_hz)
         self.time = 0.0
         self.ego: EgoVehicle | None = None
-        self._cache_tick = -1
+        self._cache_tick: tuple = ()
         self._tick = 0
         self._entities: list = []
         self._pos = np.zeros((0, 2))
@@ -104,13 +106,14 @@ class CrispRoad(Road):
         return best
 
     def _refresh(self) -> None:
-        if self._cache_tick == self._tick:
+        key = (self._tick, len(self.vehicles), len(self.objects))  # hooks may add actors within a tick
+        if self._cache_tick == key:
             return
         self._entities = [v for v in self.vehicles] + [o for o in self.objects]
         self._pos = np.array([e.position for e in self._entities]) if self._entities else np.zeros((0, 2))
         self._half_widths = np.array([e.WIDTH / 2 for e in self._entities]) if self._entities else np.zeros(0)
         self._lane_cache = {}
-        self._cache_tick = self._tick
+        self._cache_tick = key
 
     def _coords_on(self, lane: AbstractLane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         key = id(lane)
@@ -126,27 +129,27 @@ class CrispRoad(Road):
 
     def _connected(self, lane_index: LaneIndex) -> list[tuple[AbstractLane, float]]:
         """The lane, the lanes that continue it and the lanes that lead into it, with longitudinal offsets into
-        its frame. Connections that reverse direction (a U-turn through a shared node) are not continuations."""
+        its frame. A continuation is chosen by geometry — on each next (previous) road, the lane that starts (ends)
+        where this one ends (starts), within 1 m — not by lane id as highway-env does, which links an on-ramp to
+        the highway's leftmost lane and, through a shared node, a lane to the opposite lane (a U-turn)."""
         if lane_index not in self._next_lanes:
             _from, _to, _id = lane_index
             lane = self.network.get_lane(lane_index)
-            h_end, h_start = lane.heading_at(lane.length), lane.heading_at(0.0)
-
-            def aligned(h1: float, h2: float) -> bool:
-                return abs(_wrap(h1 - h2)) < np.pi / 2
-
-            nxt = []
+            end, start = lane.position(lane.length, 0.0), lane.position(0.0, 0.0)
+            nxt, prv = [], []
             for lanes in self.network.graph.get(_to, {}).values():
-                nl = lanes[_id] if _id < len(lanes) else lanes[0]
-                if aligned(nl.heading_at(0.0), h_end):
-                    nxt.append((nl, lane.length))
-            prv = []
+                d = [np.linalg.norm(nl.position(0.0, 0.0) - end) for nl in lanes]
+                k = int(np.argmin(d))
+                if d[k] < 1.0:
+                    nxt.append((lanes[k], lane.length))
             for to_dict in self.network.graph.values():
-                if _from in to_dict and to_dict[_from]:
-                    lanes = to_dict[_from]
-                    pl = lanes[_id] if _id < len(lanes) else lanes[0]
-                    if aligned(pl.heading_at(pl.length), h_start):
-                        prv.append((pl, -pl.length))
+                lanes = to_dict.get(_from)
+                if not lanes:
+                    continue
+                d = [np.linalg.norm(pl.position(pl.length, 0.0) - start) for pl in lanes]
+                k = int(np.argmin(d))
+                if d[k] < 1.0:
+                    prv.append((lanes[k], -lanes[k].length))
             self._next_lanes[lane_index] = nxt
             self._prev_lanes[lane_index] = prv
         return [(self.network.get_lane(lane_index), 0.0)] + self._next_lanes[lane_index] + self._prev_lanes[lane_index]
@@ -164,8 +167,6 @@ class CrispRoad(Road):
         s_best = np.full(n, np.nan)
         for search_lane, offset in self._connected(lane_index):
             s, _, on = self._coords_on(search_lane)
-            if search_lane is not lane:
-                on = on & (s >= 0) & (s <= search_lane.length)
             take = on & np.isnan(s_best)
             s_best[take] = s[take] + offset
         v_front = v_rear = None

@@ -48,11 +48,11 @@ class HighwayExit(ScenarioType):
         layout = exit_road(speed_limit=18.0)
         arc_len = layout.lane(("c", "x", 0)).length
         route = [
-            RouteSegment(("a", "b", 0), 10.0, 45.0),
-            RouteSegment(("a", "b", 1), 45.0, 100.0),
-            RouteSegment(("b", "c", 1), 0.0, 10.0),
-            RouteSegment(("b", "c", 2), 10.0, 30.0),
-            RouteSegment(("b", "c", 3), 50.0, 80.0),
+            RouteSegment(("a", "b", 0), 10.0, 35.0),
+            RouteSegment(("a", "b", 1), 35.0, 75.0),
+            RouteSegment(("a", "b", 2), 75.0, 100.0),
+            RouteSegment(("b", "c", 2), 0.0, 30.0),
+            RouteSegment(("b", "c", 3), 30.0, 80.0),
             RouteSegment(("c", "x", 0), 0.0, arc_len, Command.RIGHT),
             RouteSegment(("x", "y", 0), 0.0, 50.0),
         ]
