@@ -7,6 +7,7 @@ and a cheaper lane-membership update. Everything is deterministic given the scen
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Callable
@@ -19,6 +20,10 @@ from highway_env.vehicle.objects import RoadObject
 
 if TYPE_CHECKING:  # pragma: no cover
     from .world import CrispRoad
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else float(x)
 
 
 class ActorClass(IntEnum):
@@ -133,11 +138,11 @@ class TrafficVehicle(IDMVehicle):
         lat = lat - self.lateral_offset
         future_heading = lane.heading_at(s + self.speed * self.TAU_PURSUIT)
         lat_speed_cmd = -self.KP_LATERAL * lat
-        heading_cmd = np.arcsin(np.clip(lat_speed_cmd / utils.not_zero(self.speed), -1, 1))
-        heading_ref = future_heading + np.clip(heading_cmd, -np.pi / 4, np.pi / 4)
+        heading_cmd = math.asin(_clamp(lat_speed_cmd / utils.not_zero(self.speed), -1.0, 1.0))
+        heading_ref = future_heading + _clamp(heading_cmd, -math.pi / 4, math.pi / 4)
         rate_cmd = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
-        slip = np.arcsin(np.clip(self.LENGTH / 2 / utils.not_zero(self.speed) * rate_cmd, -1, 1))
-        return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+        slip = math.asin(_clamp(self.LENGTH / 2 / utils.not_zero(self.speed) * rate_cmd, -1.0, 1.0))
+        return _clamp(math.atan(2 * math.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
 
     def step(self, dt: float) -> None:
         super().step(dt)
@@ -177,7 +182,7 @@ class EgoVehicle(Vehicle):
 
     def on_state_update(self) -> None:
         if self.road:
-            self.lane_index = self.road.closest_lane_index(self.position, self.heading)
+            self.lane_index = self.road.closest_lane_index(self.position, self.heading, near=self.lane_index)
             self.lane = self.road.network.get_lane(self.lane_index)
 
     def step(self, dt: float) -> None:

@@ -57,6 +57,7 @@ class RelevanceConfig:
 class SimConfig:
     sim_hz: float = 20.0
     control_hz: float = 10.0
+    traffic_decision_hz: float = 10.0  # background vehicles re-decide (IDM/MOBIL/rules) at this rate
     num_cameras: int = 6  # 6 = Bench2Drive's rig; other counts use an evenly spaced ring
     image_width: int = 64
     image_height: int = 64
@@ -79,12 +80,19 @@ class SimConfig:
         ratio = self.sim_hz / self.control_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"sim_hz={self.sim_hz} must be a whole multiple of control_hz={self.control_hz}")
+        dec = self.sim_hz / self.traffic_decision_hz if self.traffic_decision_hz > 0 else 0.0
+        if self.traffic_decision_hz <= 0 or abs(dec - round(dec)) > 1e-9 or round(dec) < 1:
+            raise ValueError(f"traffic_decision_hz={self.traffic_decision_hz} must divide sim_hz={self.sim_hz}")
         if not 1 <= self.num_cameras <= 8:
             raise ValueError(f"num_cameras={self.num_cameras}: Bench2Drive allows 1 to 8 cameras")
         for name in ("image_width", "image_height"):
             v = getattr(self, name)
             if not isinstance(v, int) or v <= 0 or v % 2:
                 raise ValueError(f"{name}={v!r} must be a positive even integer")
+
+    @property
+    def decision_every(self) -> int:
+        return int(round(self.sim_hz / self.traffic_decision_hz))
 
     @property
     def substeps(self) -> int:

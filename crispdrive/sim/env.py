@@ -81,7 +81,8 @@ class CrispDriveEnv(gym.Env):
         rng = np.random.default_rng(self.route_seed)
         inst = self.scenario_type.build(rng, self.route_seed)
         cfg = self.config
-        road = CrispRoad(inst.layout.network, inst.rules, cfg.sim_hz, np_random=np.random.RandomState(self.route_seed))
+        road = CrispRoad(inst.layout.network, inst.rules, cfg.sim_hz, np_random=np.random.RandomState(self.route_seed),
+                         decision_every=cfg.decision_every)
         lane = road.network.get_lane(inst.ego_lane)
         ego = EgoVehicle(road, lane.position(inst.ego_s, 0.0), lane.heading_at(inst.ego_s), inst.ego_speed,
                          max_steer=cfg.max_steer, max_accel=cfg.max_accel, max_brake=cfg.max_brake)

@@ -71,10 +71,12 @@ def _obb_overlap(c1, h1, s1, c2, h2, s2) -> bool:
 class CrispRoad(Road):
     """highway-env `Road` + simulation clock, traffic rules, cached neighbour search, ego contact detection."""
 
-    def __init__(self, network: RoadNetwork, rules: TrafficRules, sim_hz: float, np_random=None):
+    def __init__(self, network: RoadNetwork, rules: TrafficRules, sim_hz: float, np_random=None,
+                 decision_every: int = 1):
         super().__init__(network=network, vehicles=[], road_objects=[], np_random=np_random, record_history=False)
         self.rules = rules
         self.sim_hz = float(sim_hz)
+        self.decision_every = int(decision_every)  # background vehicles decide every k-th simulation step
         self.time = 0.0
         self.ego: EgoVehicle | None = None
         self._cache_tick: tuple = ()
@@ -87,20 +89,39 @@ class CrispRoad(Road):
         self._all_lanes: list[tuple[LaneIndex, AbstractLane]] = [
             ((f, t, i), lane) for f, d in network.graph.items() for t, lanes in d.items() for i, lane in enumerate(lanes)
         ]
+        self._lane_index_of = {id(lane): idx for idx, lane in self._all_lanes}
         self._in_contact: set[int] = set()
         self.new_contacts: list[Contact] = []
 
     # ------------------------------------------------------------------------------------------ lane queries
-    def closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
-        """Same answer as `RoadNetwork.get_closest_lane_index`, vectorised over straight lanes."""
-        best, best_d = None, np.inf
+    def closest_lane_index(self, position: np.ndarray, heading: float | None = None,
+                           near: LaneIndex | None = None) -> LaneIndex:
+        """Same answer as `RoadNetwork.get_closest_lane_index` (vectorised over straight lanes). With `near`, the
+        lane, its continuations and side lanes are tried first; the full search runs only when none is close."""
         p = np.asarray(position)[None, :]
-        for idx, lane in self._all_lanes:
+
+        def score(idx, lane):
             s, lat = _lane_coords(lane, p)
             s, lat = float(s[0]), float(lat[0])
             d = abs(lat) + max(s - lane.length, 0) + max(0 - s, 0)
             if heading is not None:
-                d += 1.0 * abs(_wrap(lane.heading_at(np.clip(s, 0, lane.length)) - heading))
+                d += 1.0 * abs(_wrap(lane.heading_at(min(max(s, 0.0), lane.length)) - heading))
+            return d
+
+        if near is not None:
+            cands = {near: self.network.get_lane(near)}
+            for lane, _ in self._connected(near)[1:]:
+                cands[self._lane_index_of[id(lane)]] = lane
+            for idx in self.network.side_lanes(near):
+                cands[idx] = self.network.get_lane(idx)
+            best = min(cands, key=lambda i: score(i, cands[i]))
+            lane = cands[best]
+            if score(best, lane) < 0.5 * lane.width_at(0):
+                # Accept only if no other lane could be closer: inside the lane and aligned with it.
+                return best
+        best, best_d = None, np.inf
+        for idx, lane in self._all_lanes:
+            d = score(idx, lane)
             if d < best_d:
                 best, best_d = idx, d
         return best
@@ -112,6 +133,7 @@ class CrispRoad(Road):
         self._entities = [v for v in self.vehicles] + [o for o in self.objects]
         self._pos = np.array([e.position for e in self._entities]) if self._entities else np.zeros((0, 2))
         self._half_widths = np.array([e.WIDTH / 2 for e in self._entities]) if self._entities else np.zeros(0)
+        self._index_of = {id(e): k for k, e in enumerate(self._entities)}
         self._lane_cache = {}
         self._cache_tick = key
 
@@ -171,9 +193,9 @@ class CrispRoad(Road):
             s_best[take] = s[take] + offset
         v_front = v_rear = None
         valid = ~np.isnan(s_best)
-        for k in np.flatnonzero(valid):
-            if self._entities[k] is vehicle:
-                valid[k] = False
+        k_self = self._index_of.get(id(vehicle))
+        if k_self is not None:
+            valid[k_self] = False
         if valid.any():
             ahead = valid & (s_best >= s_ego)
             behind = valid & (s_best < s_ego)
@@ -185,6 +207,9 @@ class CrispRoad(Road):
 
     # ------------------------------------------------------------------------------------------ stepping
     def act(self) -> None:
+        """Background decisions (IDM/MOBIL, rules, scripts); the last decision is held between decision steps."""
+        if self._tick % self.decision_every:
+            return
         for v in self.vehicles:
             if not isinstance(v, EgoVehicle):
                 v.act()
