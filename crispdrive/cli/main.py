@@ -12,7 +12,7 @@ ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
     "merging": ("HighwayMerge", 3, 110),
     "overtaking": ("ConstructionZoneTwoWays", 1, 170),
     "emergency_brake": ("PedestrianCrossing", 1, 90),
-    "give_way": ("YieldToEmergencyVehicle", 1, 40),
+    "give_way": ("YieldToEmergencyVehicle", 1, 85),
     "traffic_sign": ("SignalizedJunction", 0, 150),
 }
 
@@ -20,12 +20,22 @@ ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
 def _sim_config(args):
     from ..sim.config import SimConfig
 
-    return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size)
+    rig = None
+    if getattr(args, "rig", None):
+        path = Path(args.rig)
+        if not path.is_file():
+            raise FileNotFoundError(f"--rig {path}: no such file (expected a JSON camera rig, CameraRig.to_dict())")
+        try:
+            rig = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--rig {path}: not valid JSON ({e})") from None
+    return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size, rig=rig)
 
 
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", type=int, default=6, help="number of cameras (6 = Bench2Drive rig; 1..8)")
     p.add_argument("--image-size", type=int, default=64, help="square camera resolution in pixels (even)")
+    p.add_argument("--rig", default=None, help="JSON file of a custom camera rig (overrides --cameras/--image-size)")
 
 
 def cmd_scenarios(args) -> int:

@@ -61,6 +61,7 @@ class SimConfig:
     num_cameras: int = 6  # 6 = Bench2Drive's rig; other counts use an evenly spaced ring
     image_width: int = 64
     image_height: int = 64
+    rig: dict | None = None  # a custom camera rig (CameraRig.to_dict() form); overrides num_cameras / image size
     render_semantic: bool = False  # also put per-camera semantic masks in obs["semantic"]
     render_cameras: bool = True  # False: no GL at all (images are zeros); for privileged-only uses
     max_steer: float = 0.5  # rad at |steer| = 1

@@ -54,8 +54,15 @@ class CrispDriveEnv(gym.Env):
         self.render_mode = render_mode
         from .cameras import CameraRig  # local: keeps `import crispdrive.sim` light
 
-        self.rig = (CameraRig.bench2drive(cfg.image_width, cfg.image_height) if cfg.num_cameras == 6
-                    else CameraRig.from_count(cfg.num_cameras, cfg.image_width, cfg.image_height))
+        if cfg.rig is not None:
+            self.rig = CameraRig.from_dict(cfg.rig)  # validated: <= 8 cameras, mount radius <= 3 m, even sizes
+            h, w = self.rig.resolution
+            cfg = SimConfig.from_dict({**cfg.to_dict(), "num_cameras": self.rig.num_cameras, "image_width": w,
+                                       "image_height": h})
+            self.config = cfg
+        else:
+            self.rig = (CameraRig.bench2drive(cfg.image_width, cfg.image_height) if cfg.num_cameras == 6
+                        else CameraRig.from_count(cfg.num_cameras, cfg.image_width, cfg.image_height))
         n, h, w = cfg.num_cameras, cfg.image_height, cfg.image_width
         obs = {
             "images": spaces.Box(0, 255, (n, h, w, 3), np.uint8),

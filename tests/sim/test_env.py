@@ -255,3 +255,20 @@ def test_scenario_extra_actor_helpers():
     n = len(world.road.vehicles)
     v = spawn_vehicle(world, world.ego.lane_index, 5.0, 3.0, rng=np.random.default_rng(0))
     assert len(world.road.vehicles) == n + 1 and v.actor_id > 0
+
+
+def test_custom_rig_is_validated_and_used():
+    from crispdrive.sim.cameras import CameraRig, CameraSpec
+
+    rig = CameraRig((CameraSpec("FRONT", 0.8, 0.0, 1.6, 0.0, 90.0, 48, 32),
+                     CameraSpec("BACK", -2.0, 0.0, 1.6, 180.0, 90.0, 48, 32)))
+    env = make_env("HardBrake", rig=rig.to_dict())
+    obs, _ = env.reset(seed=0)
+    assert obs["images"].shape == (2, 32, 48, 3)
+    bad = rig.to_dict()
+    bad["cameras"][0]["x"] = 3.5  # mount radius over 3 m
+    with pytest.raises(ValueError, match="3"):
+        make_env("HardBrake", rig=bad)
+    many = {"cameras": [dict(rig.to_dict()["cameras"][0], name=f"C{k}") for k in range(9)]}
+    with pytest.raises(ValueError, match="8"):
+        make_env("HardBrake", rig=many)
