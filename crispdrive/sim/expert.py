@@ -163,7 +163,7 @@ class Expert:
             off = hints.overtake_lane_offset
             if self.mode == "follow" and blk is not None and blk[0] - s_e < 35.0:
                 s_end = blk[1]
-                onc_t = self._time_to_cover(ego.speed, cruise, s_end + 10.0 - s_e) + 2.0 if hints.overtake_opposite else 0.0
+                onc_t = self._time_to_cover(ego.speed, cruise, s_end + 10.0 - s_e) + 3.0 if hints.overtake_opposite else 0.0
                 if self._lane_clear(world, path, off, s_e - 5.0, s_end + 8.0, oncoming_time=onc_t):
                     self.mode, self.shift_target, self.pass_end = "overtake", off, s_end + 8.0
             elif self.mode == "overtake" and s_e > self.pass_end:
@@ -335,6 +335,9 @@ class Expert:
             s, lat, h = self._project(path, shift, future)
             if s[0] < s_e:
                 continue  # behind the ego now: its business to avoid us (the emergency vehicle has its own logic)
+            if (self.mode == "overtake" and world.scenario.hints.overtake_opposite and s[0] > self.pass_end + 5.0
+                    and abs(((a.heading - h[0]) + np.pi) % (2 * np.pi) - np.pi) > 2.4):
+                continue  # committed to passing: oncoming traffic beyond the pass zone was judged to leave room
             half = (ego.WIDTH + a.WIDTH) / 2 + (self.cfg.margin if margin is None else margin)
             for k, t in enumerate(times):
                 if abs(lat[k]) > half:

@@ -249,10 +249,8 @@ class CrispRoad(Road):
                     self.new_contacts.append(Contact(other.actor_id, cls, float(self.ego.speed), self.ego.position.copy()))
                 if isinstance(other, TrafficVehicle):
                     other.crashed = True
-            else:
-                for e in (a, b):
-                    if isinstance(e, TrafficVehicle):
-                        e.crashed = True
+            # Contacts between background actors are ignored: they are scripted traffic, and a conflict between
+            # two of them is an artefact of the traffic model that would otherwise block the road for good.
         self._in_contact = contacts_now
 
 

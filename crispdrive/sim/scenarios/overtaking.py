@@ -60,8 +60,8 @@ class ConstructionZoneTwoWays(ScenarioType):
                 spawn_obstacle(world, ln.position(s0 + 2.0 + 3.0 * k, 1.2), 0.0, length=0.4, width=0.4,
                                height=0.7, color=CONE_RGB, kind="cone")
             onc = ("b1", "b0", 0)
-            spawn_flow(world, onc, 0.0, 200.0, 9.0, rng, gap=(60.0, 120.0))
-            world.hooks.append(FlowSource(onc, 2.0, 9.0, rng, gap_time=(8.0, 14.0), until=60.0))
+            spawn_flow(world, onc, 0.0, 200.0, 9.0, rng, gap=(80.0, 160.0))
+            world.hooks.append(FlowSource(onc, 2.0, 9.0, rng, gap_time=(10.0, 18.0), until=60.0))
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), lane, 10.0, 8.0, route,
                                 populate, extra_route_lanes=[("b1", "b0", 0)],

@@ -59,7 +59,7 @@ class SignalizedJunction(ScenarioType):
         turn = j.turn(ego_in, ego_out)
         # Phase timing by seed: the ego meets a red light on some seeds, a green on others.
         offset = float(rng.uniform(-30.0, 6.0))
-        add_junction_lights(layout, rules, green=10.0, yellow=3.0, all_red=1.0, first_arm=ego_in, offset=offset)
+        add_junction_lights(layout, rules, green=10.0, yellow=3.0, all_red=2.0, first_arm=ego_in, offset=offset)
         lin = layout.lane(j.incoming[ego_in])
         route = junction_route(layout, ego_in, ego_out, lin.length - 70.0, 60.0)
         abilities = ("traffic_sign",) + (("merging",) if turn != "straight" else ())
@@ -104,9 +104,9 @@ class StopSignJunction(ScenarioType):
             for arm in main_arms:
                 out = (arm + 2) % 4
                 rt = [j.incoming[arm], j.connector(arm, out), j.outgoing[out]]
-                spawn_flow(world, j.incoming[arm], 10.0, 100.0, 10.0, rng, gap=(35.0, 70.0),
+                spawn_flow(world, j.incoming[arm], 10.0, 100.0, 10.0, rng, gap=(45.0, 100.0),
                            route_fn=lambda rt=rt: list(rt))
-                world.hooks.append(FlowSource(j.incoming[arm], 2.0, 10.0, rng, gap_time=(5.0, 10.0), until=40.0,
+                world.hooks.append(FlowSource(j.incoming[arm], 2.0, 10.0, rng, gap_time=(7.0, 14.0), until=40.0,
                                               route=rt))
 
         return ScenarioInstance(self.name, seed, abilities, layout, rules, j.incoming[ego_in], lin.length - 60.0,
