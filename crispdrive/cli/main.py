@@ -129,6 +129,27 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from ..eval.bench import get_bench, parse_seeds
+    from ..eval.runner import evaluate
+
+    bench = get_bench(args.bench)
+    seeds = parse_seeds(args.seeds)
+    if seeds is not None:
+        bench = bench.with_seeds(seeds)
+    styles = [s for s in args.style.split(",")] if args.style else None
+    summary = evaluate(args.agent, bench, args.out, styles=styles, workers=args.workers, sim=_sim_config(args),
+                       mode=args.mode, video=args.video, max_steps=args.max_steps, progress=not args.quiet)
+    ab = summary["abilities"]
+    print(f"{args.agent} on {bench.name} ({summary['num_routes']} routes, {summary['mode']} mode): "
+          f"DS {summary['driving_score']:.1f}  SR {summary['success_rate']:.1f} %  "
+          f"efficiency {summary['efficiency']:.1f}  comfort {summary['comfort']:.3f}")
+    print("  abilities: " + "  ".join(f"{k} {v:.1f}" if v is not None else f"{k} -" for k, v in ab.items()))
+    print(f"  results: {Path(args.out) / 'results.json'}  summary: {Path(args.out) / 'summary.json'}  "
+          f"routes: {Path(args.out) / 'routes.csv'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -157,6 +178,22 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--out", required=True, help="output PNG path")
     _add_sim_args(n)
     n.set_defaults(fn=cmd_snapshot, image_size=128)
+
+    e = sub.add_parser("evaluate", help="closed-loop evaluation on a bench with Bench2Drive's metrics")
+    e.add_argument("--agent", required=True, help="expert | random | constant | lane-keep | PATH to a run")
+    e.add_argument("--bench", default="crisp-bench")
+    e.add_argument("--out", required=True, help="output directory (a rerun resumes)")
+    e.add_argument("--style", default=None,
+                   help="conservative | moderate | aggressive | a number in [0, 1]; comma-separate several")
+    e.add_argument("--workers", type=int, default=1)
+    e.add_argument("--seeds", default=None, help="replace the bench's seeds: every scenario type x each seed")
+    e.add_argument("--mode", default="bench2drive", choices=["bench2drive", "corrected"],
+                   help="comfort computed as Bench2Drive's script does (default) or corrected")
+    e.add_argument("--video", action="store_true", help="write a GIF of cameras and BEV per route")
+    e.add_argument("--max-steps", type=int, default=None, help="cut routes after this many steps (debug)")
+    e.add_argument("--quiet", action="store_true")
+    _add_sim_args(e)
+    e.set_defaults(fn=cmd_evaluate)
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
     d.add_argument("--out", default="demo_out")

@@ -411,10 +411,13 @@ class CrispDriveEnv(gym.Env):
         ttc_lbl &= mask
         grid_args = (agents[:, 2:4], agents[:, 4], agents[:, 8:10], ego.position, h, cfg.relevance)
         lane_s, lane_lat = ego.lane.local_coordinates(ego.position)
-        on_road = ego.lane.on_lane(ego.position, margin=0.5) or any(
-            j.contains(ego.position) for j in w.scenario.layout.junctions)
+        # Lane membership by position alone (a car pulling into the oncoming lane is in that lane whatever its
+        # heading); outside the route lanes = off every lane, or on a lane of a road the route does not use.
         in_junction = any(j.contains(ego.position) for j in w.scenario.layout.junctions)
-        outside = (not on_road) or ((ego.lane_index[0], ego.lane_index[1]) not in self._route_edges and not in_junction)
+        pos_lane_index = w.road.closest_lane_index(ego.position, None)
+        pos_lane = w.road.network.get_lane(pos_lane_index)
+        on_road = in_junction or pos_lane.on_lane(ego.position, margin=0.5)
+        outside = (not on_road) or ((pos_lane_index[0], pos_lane_index[1]) not in self._route_edges and not in_junction)
         return {
             "scenario": w.scenario.name,
             "route_seed": self.route_seed,
