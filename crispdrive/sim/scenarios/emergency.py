@@ -64,13 +64,15 @@ class PedestrianCrossing(ScenarioType):
         s_cross = float(rng.uniform(100.0, 130.0))
         ln = layout.lane(lane)
         layout.crosswalks.append((ln.position(s_cross, 3.5), ln.position(s_cross, -7.5), 3.0))
-        trigger = float(rng.uniform(22.0, 32.0))
+        # Triggered on the ego's time to the crossing (so speeding does not outrun the pedestrians), and never
+        # later than 30 m before it.
+        trigger_time = float(rng.uniform(2.6, 3.4))
         n_peds = int(rng.integers(1, 3))
 
         def populate(world, rng):
             peds = []
             for k in range(n_peds):
-                start = ln.position(s_cross + 0.8 * k, 4.5 + 1.0 * k)
+                start = ln.position(s_cross + 0.8 * k, 3.6 + 1.0 * k)
                 peds.append(spawn_pedestrian(world, start, -np.pi / 2, float(rng.uniform(1.2, 1.7)),
                                              stop_after=14.0 + k))
             spawn_flow(world, ("b1", "b0", 0), 0.0, 120.0, 9.0, rng, gap=(50.0, 90.0))
@@ -78,7 +80,8 @@ class PedestrianCrossing(ScenarioType):
             def hook(w, t):
                 if peds[0].start_time is None:
                     ego_s = ln.local_coordinates(w.ego.position)[0]
-                    if s_cross - ego_s < trigger:
+                    gap = s_cross - ego_s - 2.3
+                    if gap < 30.0 or gap / max(w.ego.speed, 0.5) < trigger_time:
                         for k, p in enumerate(peds):
                             p.start_time = t + 0.6 * k
 
@@ -99,24 +102,32 @@ class CutIn(ScenarioType):
         layout = straight_road(2, 300.0, 14.0)
         lane, side = ("s0", "s1", 1), ("s0", "s1", 0)
         route = [RouteSegment(lane, 10.0, 280.0)]
-        cut_gap = float(rng.uniform(7.0, 11.0))
+        cut_gap = float(rng.uniform(4.0, 8.0))  # bumper gap in front of the ego when the cut starts
+        brake = float(rng.uniform(3.0, 4.5))
 
         def populate(world, rng):
-            state = {"done": False, "t": None}
+            state = {"phase": "catch_up", "t": None}
 
             def update(v, t):
                 ego = world.ego
-                if not state["done"]:
-                    ahead = float(np.dot(v.position - ego.position, [np.cos(ego.heading), np.sin(ego.heading)]))
-                    if 0.0 < ahead - 4.6 < cut_gap and t > 2.0:
-                        state["done"], state["t"] = True, t
+                fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+                ahead = float(np.dot(v.position - ego.position, fwd)) - (v.LENGTH + ego.LENGTH) / 2
+                if state["phase"] == "catch_up":
+                    # Match the ego's speed plus a margin so the cut happens whatever the ego's speed.
+                    v.target_speed = max(ego.speed + 3.0, 6.0)
+                    if ahead > cut_gap and t > 1.0:
+                        state["phase"], state["t"] = "cut", t
                         v.target_lane_index = lane
-                if state["t"] is not None:
-                    v.forced_accel = -3.5 if t - state["t"] < 1.8 else None
+                        v.target_speed = ego.speed
+                if state["phase"] == "cut":
+                    v.forced_accel = -brake if t - state["t"] < 1.8 else None
+                    if t - state["t"] >= 1.8:
+                        state["phase"] = "done"
+                        v.target_speed = 10.0
 
-            spawn_vehicle(world, side, 40.0, 9.0, rng=rng, target_speed=11.0, script=Script(update),
+            spawn_vehicle(world, side, 2.0, 12.0, rng=rng, script=Script(update),  # just behind the ego
                           color=(0.9, 0.6, 0.1))
-            spawn_flow(world, side, 70.0, 250.0, 10.0, rng, gap=(25.0, 45.0))
+            spawn_flow(world, side, 60.0, 250.0, 10.0, rng, gap=(25.0, 45.0))
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), lane, 10.0, 12.0, route,
                                 populate, hints=ExpertHints(cruise_speed=13.0), scenario_distance=150.0,
@@ -151,9 +162,20 @@ class OppositeRedLightRunner(ScenarioType):
         def populate(world, rng):
             lr = layout.lane(j.incoming[run_arm])
             s0 = max(lr.length - run_speed * t_arrive, 0.0)
+            conflict = j.center.copy()
+
+            def sync(v, t):
+                # Arrive at the conflict point when the ego would, whatever the ego's speed (as Bench2Drive syncs
+                # scenario actors to the ego), until the runner is committed (within 12 m of the junction).
+                d_run = float(np.linalg.norm(conflict - v.position))
+                d_ego = float(np.linalg.norm(conflict - world.ego.position))
+                if d_run > j.half_size + 12.0 and d_ego > 1.0:
+                    t_ego = d_ego / max(world.ego.speed, 2.0)
+                    v.target_speed = float(np.clip(d_run / max(t_ego, 0.5), 4.0, 16.0))
+
             spawn_vehicle(world, j.incoming[run_arm], s0, run_speed, rng=rng, ignore_lights=True,
                           route=[j.incoming[run_arm], j.connector(run_arm, run_out), j.outgoing[run_out]],
-                          color=(0.85, 0.1, 0.1))
+                          color=(0.85, 0.1, 0.1), script=Script(sync))
             spawn_flow(world, j.incoming[0], 40.0, 100.0, 9.0, rng, gap=(25.0, 40.0),
                        route_fn=lambda: [j.incoming[0], j.connector(0, 2), j.outgoing[2]])
 

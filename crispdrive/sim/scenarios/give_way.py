@@ -20,8 +20,8 @@ class YieldToEmergencyVehicle(ScenarioType):
         layout = straight_road(2, 380.0, 12.0)
         lane = ("s0", "s1", 0)
         route = [RouteSegment(lane, 60.0, 360.0)]
-        gap_behind = float(rng.uniform(45.0, 60.0))
-        ev_speed = float(rng.uniform(19.0, 22.0))
+        gap_behind = float(rng.uniform(50.0, 60.0))
+        ev_speed = float(rng.uniform(25.0, 28.0))
         inst = ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), lane, 60.0, 9.0, route,
                                 lambda w, r: None, hints=ExpertHints(cruise_speed=10.0), scenario_distance=250.0,
                                 scenario_timeout=80.0, description=self.description)
@@ -30,6 +30,7 @@ class YieldToEmergencyVehicle(ScenarioType):
             ev = spawn_vehicle(world, lane, 60.0 - gap_behind, ev_speed, rng=rng, ignore_lights=True,
                                color=(0.95, 0.95, 0.95), length=5.6, width=2.1, height=2.3)
             ev.actor_class = ActorClass.EMERGENCY
+            ev.ACC_MAX = 8.0  # an ambulance brakes hard rather than run into a car that does not make way
             inst.emergency_vehicle_id = ev.actor_id
             spawn_flow(world, ("s0", "s1", 1), 90.0, 360.0, 8.0, rng, gap=(45.0, 80.0))
 

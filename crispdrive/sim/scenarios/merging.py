@@ -60,8 +60,8 @@ class HighwayExit(ScenarioType):
 
         def populate(world, rng):
             for lane_id in (0, 1, 2):
-                spawn_flow(world, ("a", "b", lane_id), 0.0, 100.0, speed * (1.05 - 0.08 * lane_id), rng,
-                           gap=(30.0, 55.0), keep_clear=(-5.0, 35.0),
+                spawn_flow(world, ("a", "b", lane_id), 0.0, 160.0, speed * (1.0 - 0.12 * lane_id), rng,
+                           gap=(18.0, 40.0), keep_clear=(0.0, 22.0),
                            route_fn=lambda i=lane_id: [("a", "b", i), ("b", "c", i), ("c", "d", i)])
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), ("a", "b", 0), 10.0, 13.0,
@@ -95,9 +95,9 @@ class UnprotectedLeftTurn(ScenarioType):
                         [j.incoming[onc_in], j.connector(onc_in, onc_out)], conflict)
 
         def populate(world, rng):
-            spawn_flow(world, j.incoming[onc_in], 5.0, 95.0, speed, rng, gap=(22.0, 75.0),
+            spawn_flow(world, j.incoming[onc_in], 5.0, 95.0, speed, rng, gap=(16.0, 70.0),
                        route_fn=lambda: list(onc_route))
-            world.hooks.append(FlowSource(j.incoming[onc_in], 2.0, speed, rng, gap_time=(3.0, 8.0), until=40.0,
+            world.hooks.append(FlowSource(j.incoming[onc_in], 2.0, speed, rng, gap_time=(1.8, 7.0), until=40.0,
                                           route=onc_route))
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), j.incoming[ego_in], 40.0,
