@@ -84,6 +84,8 @@ class TrafficVehicle(IDMVehicle):
         self.ignore_signs = ignore_signs
         self.script = script
         self.forced_accel: float | None = None
+        self.ignore_speed_limit = False
+        self.ignores_crossing = False  # True: does not brake for actors crossing its lane (priority takers)
         self.lateral_offset = 0.0
         self.stop_served: dict[int, float] = {}  # stop-sign id -> time it was served (stopped at the line)
         self.diagonal = float(np.hypot(length, width))
@@ -130,6 +132,21 @@ class TrafficVehicle(IDMVehicle):
         dt = 1.0 / self.road.sim_hz
         accel = max(accel, -self.speed / dt, -9.0)
         self.action["acceleration"] = float(accel)
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        """highway-env's IDM, except that vehicles with `ignore_speed_limit` (an ambulance, a scripted car keeping
+        pace with the ego) keep their own target speed instead of being capped at the lane's speed limit."""
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0.0
+        target = getattr(ego_vehicle, "target_speed", 0.0)
+        limit = ego_vehicle.lane.speed_limit if ego_vehicle.lane is not None else None
+        if limit is not None and not getattr(ego_vehicle, "ignore_speed_limit", False):
+            target = min(max(target, 0.0), limit)
+        accel = self.COMFORT_ACC_MAX * (1.0 - (max(ego_vehicle.speed, 0.0) / abs(utils.not_zero(target))) ** self.DELTA)
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            accel -= self.COMFORT_ACC_MAX * (self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d)) ** 2
+        return float(accel)
 
     def steering_control(self, target_lane_index) -> float:
         """highway-env's lane-following cascade, with an optional lateral offset from the lane centre."""

@@ -320,11 +320,14 @@ class Expert:
         """Nearest actor in the corridor ahead, now or predicted (constant velocity) when the ego would be there."""
         ego = world.ego
         best_gap, best_v = None, 0.0
+        # Inside a junction the ego has committed: it clears the conflict zone rather than stopping in it for
+        # traffic predicted to cross (only what is in front now, and pedestrians, still make it brake).
+        in_junction = any(j.contains(ego.position) for j in world.scenario.layout.junctions)
         for a, pos, vel in self._actors(world):
             if np.linalg.norm(pos - ego.position) > 90.0:
                 continue
             moving = np.linalg.norm(vel) > 0.2
-            times = PRED_TIMES if moving else PRED_TIMES[:1]
+            times = PRED_TIMES if moving and not (in_junction and not isinstance(a, Pedestrian)) else PRED_TIMES[:1]
             if isinstance(a, TrafficVehicle) and moving:
                 rule_gap = world.road.rules.stop_gap(a)
                 if rule_gap is not None:

@@ -196,6 +196,13 @@ class CrispRoad(Road):
         k_self = self._index_of.get(id(vehicle))
         if k_self is not None:
             valid[k_self] = False
+        if getattr(vehicle, "ignores_crossing", False) and valid.any():
+            # A priority-taking driver does not brake for actors crossing its lane (they must give way).
+            h = lane.heading_at(0.0)
+            for k in np.flatnonzero(valid):
+                e = self._entities[k]
+                if e.speed > 0.5 and abs(_wrap(e.heading - h)) > np.pi / 3:
+                    valid[k] = False
         if valid.any():
             ahead = valid & (s_best >= s_ego)
             behind = valid & (s_best < s_ego)

@@ -150,8 +150,11 @@ class FlowSource:
             if np.linalg.norm(v.position - start) < 12.0:
                 self.next_time = t + 0.5
                 return
-        spawn_vehicle(world, self.lane_index, self.s, self.speed * float(self.rng.uniform(0.9, 1.1)), rng=self.rng,
-                      route=self.route, **self.kw)
+        kw = dict(self.kw)
+        ignores_crossing = kw.pop("ignores_crossing", False)
+        v = spawn_vehicle(world, self.lane_index, self.s, self.speed * float(self.rng.uniform(0.9, 1.1)),
+                          rng=self.rng, route=self.route, **kw)
+        v.ignores_crossing = ignores_crossing
         self.next_time = t + float(self.rng.uniform(*self.gap_time))
 
 

@@ -103,7 +103,7 @@ class CutIn(ScenarioType):
         lane, side = ("s0", "s1", 1), ("s0", "s1", 0)
         route = [RouteSegment(lane, 10.0, 280.0)]
         cut_gap = float(rng.uniform(4.0, 8.0))  # bumper gap in front of the ego when the cut starts
-        brake = float(rng.uniform(3.0, 4.5))
+        brake = float(rng.uniform(4.5, 6.0))
 
         def populate(world, rng):
             state = {"phase": "catch_up", "t": None}
@@ -125,8 +125,10 @@ class CutIn(ScenarioType):
                         state["phase"] = "done"
                         v.target_speed = 10.0
 
-            spawn_vehicle(world, side, 2.0, 12.0, rng=rng, script=Script(update),  # just behind the ego
-                          color=(0.9, 0.6, 0.1))
+            cutter = spawn_vehicle(world, side, 2.0, 12.0, rng=rng, script=Script(update),  # just behind the ego
+                                   color=(0.9, 0.6, 0.1))
+            cutter.ignore_speed_limit = True
+            cutter.COMFORT_ACC_MAX = 3.5
             spawn_flow(world, side, 60.0, 250.0, 10.0, rng, gap=(25.0, 45.0))
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), lane, 10.0, 12.0, route,
@@ -171,11 +173,13 @@ class OppositeRedLightRunner(ScenarioType):
                 d_ego = float(np.linalg.norm(conflict - world.ego.position))
                 if d_run > j.half_size + 12.0 and d_ego > 1.0:
                     t_ego = d_ego / max(world.ego.speed, 2.0)
-                    v.target_speed = float(np.clip(d_run / max(t_ego, 0.5), 4.0, 16.0))
+                    v.target_speed = float(np.clip(d_run / max(t_ego, 0.5), 4.0, 20.0))
 
-            spawn_vehicle(world, j.incoming[run_arm], s0, run_speed, rng=rng, ignore_lights=True,
-                          route=[j.incoming[run_arm], j.connector(run_arm, run_out), j.outgoing[run_out]],
-                          color=(0.85, 0.1, 0.1), script=Script(sync))
+            runner = spawn_vehicle(world, j.incoming[run_arm], s0, run_speed, rng=rng, ignore_lights=True,
+                                   route=[j.incoming[run_arm], j.connector(run_arm, run_out), j.outgoing[run_out]],
+                                   color=(0.85, 0.1, 0.1), script=Script(sync))
+            runner.ignore_speed_limit = True
+            runner.ACC_MAX = runner.COMFORT_ACC_MAX = 4.0
             spawn_flow(world, j.incoming[0], 40.0, 100.0, 9.0, rng, gap=(25.0, 40.0),
                        route_fn=lambda: [j.incoming[0], j.connector(0, 2), j.outgoing[2]])
 

@@ -31,6 +31,7 @@ class YieldToEmergencyVehicle(ScenarioType):
                                color=(0.95, 0.95, 0.95), length=5.6, width=2.1, height=2.3)
             ev.actor_class = ActorClass.EMERGENCY
             ev.ACC_MAX = 8.0  # an ambulance brakes hard rather than run into a car that does not make way
+            ev.ignore_speed_limit = True
             inst.emergency_vehicle_id = ev.actor_id
             spawn_flow(world, ("s0", "s1", 1), 90.0, 360.0, 8.0, rng, gap=(45.0, 80.0))
 

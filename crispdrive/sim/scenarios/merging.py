@@ -95,10 +95,12 @@ class UnprotectedLeftTurn(ScenarioType):
                         [j.incoming[onc_in], j.connector(onc_in, onc_out)], conflict)
 
         def populate(world, rng):
-            spawn_flow(world, j.incoming[onc_in], 5.0, 95.0, speed, rng, gap=(16.0, 70.0),
-                       route_fn=lambda: list(onc_route))
+            # The oncoming flow has priority and takes it: it does not brake for a car turning across it.
+            for v in spawn_flow(world, j.incoming[onc_in], 5.0, 95.0, speed, rng, gap=(16.0, 70.0),
+                                route_fn=lambda: list(onc_route)):
+                v.ignores_crossing = True
             world.hooks.append(FlowSource(j.incoming[onc_in], 2.0, speed, rng, gap_time=(1.8, 7.0), until=40.0,
-                                          route=onc_route))
+                                          route=onc_route, ignores_crossing=True))
 
         return ScenarioInstance(self.name, seed, self.abilities, layout, TrafficRules(), j.incoming[ego_in], 40.0,
                                 8.0, route, populate, hints=ExpertHints(yield_points=[yp], cruise_speed=10.0),
