@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from crispdrive.sim.cameras import CameraRig
-from crispdrive.sim.scene import Boxes, EgoPose, Semantic, StaticScene
+from crispdrive.sim.scene import Boxes, EgoPose, StaticScene
 
 NEAR_M = 0.1
 FAR_M = 150.0

@@ -15,7 +15,7 @@ from highway_env.road.road import LaneIndex
 
 from ..actors import Pedestrian, StaticObstacle, TrafficVehicle
 from ..roads import RoadLayout
-from ..route import RouteSegment
+from ..route import Command, RouteSegment
 from ..rules import StopSign, TrafficRules
 from ..scene import Semantic
 
@@ -167,3 +167,16 @@ def stop_sign_at(rules: TrafficRules, sign_id: int, layout: RoadLayout, lane_ind
     rules.signs.append(sign)
     layout.stop_lines.append((lane_index, s_stop))
     return sign
+
+
+TURN_COMMAND = {"straight": Command.STRAIGHT, "left": Command.LEFT, "right": Command.RIGHT}
+
+
+def junction_route(layout: RoadLayout, arm_in: int, arm_out: int, s_in: float, s_out: float) -> list[RouteSegment]:
+    j = layout.junctions[0]
+    conn = j.connector(arm_in, arm_out)
+    return [
+        RouteSegment(j.incoming[arm_in], s_in, layout.lane(j.incoming[arm_in]).length),
+        RouteSegment(conn, 0.0, layout.lane(conn).length, TURN_COMMAND[j.turn(arm_in, arm_out)]),
+        RouteSegment(j.outgoing[arm_out], 0.0, s_out),
+    ]

@@ -7,9 +7,10 @@ import numpy as np
 
 from ..actors import Script
 from ..roads import four_way_junction, straight_road, two_way_road
-from ..route import Command, RouteSegment
+from ..route import RouteSegment
 from ..rules import TrafficRules
-from .base import ExpertHints, ScenarioInstance, ScenarioType, spawn_flow, spawn_pedestrian, spawn_vehicle
+from .base import (ExpertHints, ScenarioInstance, ScenarioType, junction_route, spawn_flow, spawn_pedestrian,
+                   spawn_vehicle)
 from .traffic_sign import add_junction_lights
 
 
@@ -150,12 +151,7 @@ class OppositeRedLightRunner(ScenarioType):
         lin = layout.lane(j.incoming[ego_in])
         # Ego starts 60 m before the junction at ~9 m/s: it arrives at ~7 s. Its arm is green from t = 0 to 16 s.
         add_junction_lights(layout, rules, green=16.0, yellow=3.0, all_red=1.0, first_arm=ego_in, offset=0.0)
-        route = [
-            RouteSegment(j.incoming[ego_in], lin.length - 60.0, lin.length),
-            RouteSegment(j.connector(ego_in, ego_out), 0.0, layout.lane(j.connector(ego_in, ego_out)).length,
-                         Command.STRAIGHT),
-            RouteSegment(j.outgoing[ego_out], 0.0, 70.0),
-        ]
+        route = junction_route(layout, ego_in, ego_out, lin.length - 60.0, 70.0)
         run_arm = int(rng.choice([1, 3]))
         run_out = (run_arm + 2) % 4
         run_speed = float(rng.uniform(10.0, 12.0))

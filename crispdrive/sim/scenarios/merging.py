@@ -8,7 +8,7 @@ import numpy as np
 from ..roads import exit_road, four_way_junction, merge_road, straight_road
 from ..route import Command, RouteSegment
 from ..rules import TrafficRules
-from .base import ExpertHints, FlowSource, ScenarioInstance, ScenarioType, YieldPoint, spawn_flow
+from .base import ExpertHints, FlowSource, ScenarioInstance, ScenarioType, YieldPoint, junction_route, spawn_flow
 
 
 class HighwayMerge(ScenarioType):
@@ -81,12 +81,7 @@ class UnprotectedLeftTurn(ScenarioType):
         ego_in, ego_out = 2, 3  # from -x heading +x, turn left towards -y
         assert j.turn(ego_in, ego_out) == "left"
         lin = layout.lane(j.incoming[ego_in])
-        route = [
-            RouteSegment(j.incoming[ego_in], 40.0, lin.length),
-            RouteSegment(j.connector(ego_in, ego_out), 0.0, layout.lane(j.connector(ego_in, ego_out)).length,
-                         Command.LEFT),
-            RouteSegment(j.outgoing[ego_out], 0.0, 60.0),
-        ]
+        route = junction_route(layout, ego_in, ego_out, 40.0, 60.0)
         onc_in, onc_out = 0, 2
         onc_route = [j.incoming[onc_in], j.connector(onc_in, onc_out), j.outgoing[onc_out]]
         speed = float(rng.uniform(9.0, 11.0))

@@ -3,7 +3,6 @@ accident (Bench2Drive: ParkedObstacle / ConstructionObstacleTwoWays / Accident).
 
 from __future__ import annotations
 
-import numpy as np
 
 from ..roads import LANE_WIDTH, two_way_road, straight_road
 from ..route import RouteSegment

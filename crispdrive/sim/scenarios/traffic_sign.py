@@ -3,15 +3,11 @@
 
 from __future__ import annotations
 
-import numpy as np
 
 from ..roads import RoadLayout, four_way_junction
-from ..route import Command, RouteSegment
 from ..rules import TrafficLight, TrafficRules
-from .base import ExpertHints, FlowSource, ScenarioInstance, ScenarioType, spawn_flow, stop_sign_at, YieldPoint
-
-TURN_COMMAND = {"straight": Command.STRAIGHT, "left": Command.LEFT, "right": Command.RIGHT}
-
+from .base import (ExpertHints, FlowSource, ScenarioInstance, ScenarioType, YieldPoint, junction_route,
+                   spawn_flow, stop_sign_at)
 
 def add_junction_lights(layout: RoadLayout, rules: TrafficRules, green: float, yellow: float, all_red: float,
                         first_arm: int, offset: float) -> list[TrafficLight]:
@@ -32,16 +28,6 @@ def add_junction_lights(layout: RoadLayout, rules: TrafficRules, green: float, y
         layout.stop_lines.append((lane_index, s_stop))
         lights.append(light)
     return lights
-
-
-def junction_route(layout: RoadLayout, arm_in: int, arm_out: int, s_in: float, s_out: float) -> list[RouteSegment]:
-    j = layout.junctions[0]
-    conn = j.connector(arm_in, arm_out)
-    return [
-        RouteSegment(j.incoming[arm_in], s_in, layout.lane(j.incoming[arm_in]).length),
-        RouteSegment(conn, 0.0, layout.lane(conn).length, TURN_COMMAND[j.turn(arm_in, arm_out)]),
-        RouteSegment(j.outgoing[arm_out], 0.0, s_out),
-    ]
 
 
 class SignalizedJunction(ScenarioType):
