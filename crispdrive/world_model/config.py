@@ -1,0 +1,112 @@
+"""Typed configuration of the world model (stage 1), with named presets and command-line overrides."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
+RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
+RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    # observation
+    num_cameras: int = 6
+    image_size: int = 64
+    # image VAE (shared by all cameras) and the trainable feature head on its latent map
+    vae_base_ch: int = 32
+    vae_latent_ch: int = 8
+    feat_ch: int = 64  # E_img output channels before global average pooling
+    d_ext: int = 32  # extrinsics embedding e_ext
+    d_f: int = 128  # per-camera feature f^(n)
+    d_v: int = 256  # global observation feature v_t
+    # two-branch RSSM
+    d_h_ego: int = 128
+    d_h_env: int = 256
+    d_ego: int = 32
+    n_reg: int = 64  # regions of the interactive latent map (8 x 8, aligned with the BEV label grid)
+    d_reg: int = 8  # features per region; d_env = n_reg * d_reg
+    d_action: int = 2
+    min_std: float = 0.1
+    # temporal consistency (Table 5)
+    temporal: str = "gated_xattn"
+    history: int = 5  # m
+    d_temporal: int = 64
+    # relevance decomposition (Table 4)
+    relevance: str = "decomposed"
+    relevance_labels: str = "dist_ttc"  # supervises rho only when relevance == "decomposed" (Table 4 (d)-(g))
+    d_rel: int = 64
+    kappa: float = 0.5
+    tau_s: float = 0.1
+    # heads
+    d_style: int = 16
+    head_hidden: int = 256
+    # loss weights (L_w)
+    alpha_r: float = 1.0
+    alpha_o: float = 1.0
+    beta_1: float = 1.0
+    beta_2: float = 1.0
+    beta_rel: float = 0.5
+    free_nats: float = 1.0  # per-branch KL floor (DreamerV3 style); 0 = the paper's plain KL
+    recon_target: str = "latent"  # "latent" (cached VAE latents; CPU) or "pixels" (end-to-end; GPU presets)
+    # Heads (decoder, reward, continuation) are trained on the posterior path and/or the refined-prior path; the
+    # paper's loss reads refined priors (z~); posterior-path heads give sharper reconstructions. Both by default.
+    posterior_head_weight: float = 1.0
+    prior_head_weight: float = 1.0
+    # training
+    seq_len: int = 32
+    batch_size: int = 16
+    lr: float = 3e-4
+    steps: int = 2000
+    grad_clip: float = 100.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("temporal", TEMPORAL_KINDS), ("relevance", RELEVANCE_KINDS),
+                              ("relevance_labels", RELEVANCE_LABELS), ("recon_target", ("latent", "pixels")),
+                              ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        for name in ("num_cameras", "image_size", "d_v", "d_h_ego", "d_h_env", "d_ego", "n_reg", "d_reg", "history",
+                     "seq_len", "batch_size", "steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not 1 <= self.num_cameras <= 8:
+            raise ValueError(f"WorldModelConfig.num_cameras={self.num_cameras}: 1 to 8 cameras")
+
+    @property
+    def d_env(self) -> int:
+        return self.n_reg * self.d_reg
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def override(self, **kw: Any) -> "WorldModelConfig":
+        known = {f.name for f in fields(self)}
+        bad = set(kw) - known
+        if bad:
+            raise ValueError(f"unknown world-model options {sorted(bad)}; known: {sorted(known)}")
+        return replace(self, **kw)
+
+
+PRESETS: dict[str, WorldModelConfig] = {
+    # Seconds on a laptop CPU: the smoke tests and CI.
+    "debug": WorldModelConfig(image_size=32, vae_base_ch=8, vae_latent_ch=4, feat_ch=16, d_ext=8, d_f=32, d_v=64,
+                              d_h_ego=32, d_h_env=64, d_ego=8, n_reg=16, d_reg=4, d_temporal=16, d_rel=16,
+                              d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20),
+    # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
+    "demo": WorldModelConfig(image_size=64, seq_len=32, batch_size=16, steps=1500),
+    # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training).
+    "paper": WorldModelConfig(image_size=128, vae_base_ch=64, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
+                              d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,
+                              recon_target="pixels", seq_len=64, batch_size=16, steps=200_000),
+}
+
+
+def get_preset(name: str) -> WorldModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None

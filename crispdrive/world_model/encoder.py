@@ -1,0 +1,63 @@
+"""Multi-camera encoder (paper, Encoder): a shared image feature extractor per camera, global average pooling,
+an extrinsics MLP, the per-camera projection W_f and the fused observation feature v_t = W_v[f^(1); ...; f^(N)].
+
+    g^(n) = GAP(E_img(I^(n)))      e_ext^(n) = E_ext(vec(T_n))      f^(n) = W_f [g^(n); e_ext^(n)]
+
+On the CPU path E_img reads the cached latent map of the pretrained image VAE (its encoder already applied) through
+a small trainable conv head; on the pixel path the VAE encoder runs first (see `crispdrive.world_model.vae`).
+Cameras are always in the rig's fixed order.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .config import WorldModelConfig
+
+
+def check_shape(name: str, t: Tensor, shape: tuple) -> None:
+    """Raise ValueError naming `name` unless `t` matches `shape` (None = any size)."""
+    if t.dim() != len(shape) or any(s is not None and d != s for d, s in zip(t.shape, shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} has shape {tuple(t.shape)}, expected {want}")
+    if t.is_floating_point() and not torch.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or infinity")
+
+
+class ExtrinsicsEncoder(nn.Module):
+    """E_ext: MLP over the flattened camera-to-ego transform [R|t] (12 numbers)."""
+
+    def __init__(self, d_ext: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(12, 64), nn.SiLU(), nn.Linear(64, d_ext))
+
+    def forward(self, extrinsics: Tensor) -> Tensor:
+        return self.net(extrinsics.flatten(-2))
+
+
+class MultiCameraEncoder(nn.Module):
+    def __init__(self, cfg: WorldModelConfig, latent_hw: int):
+        super().__init__()
+        self.cfg = cfg
+        self.latent_hw = latent_hw
+        c = cfg.vae_latent_ch
+        self.feature = nn.Sequential(
+            nn.Conv2d(c, cfg.feat_ch, 3, padding=1), nn.GroupNorm(8 if cfg.feat_ch % 8 == 0 else 1, cfg.feat_ch),
+            nn.SiLU(), nn.Conv2d(cfg.feat_ch, cfg.feat_ch, 3, padding=1), nn.SiLU(),
+        )
+        self.ext = ExtrinsicsEncoder(cfg.d_ext)
+        self.w_f = nn.Linear(cfg.feat_ch + cfg.d_ext, cfg.d_f)
+        self.w_v = nn.Linear(cfg.num_cameras * cfg.d_f, cfg.d_v)
+
+    def forward(self, latents: Tensor, extrinsics: Tensor) -> Tensor:
+        """latents (B, N, C, h, w) VAE latent maps; extrinsics (B, N, 3, 4) or (N, 3, 4) -> v (B, d_v)."""
+        cfg = self.cfg
+        check_shape("latents", latents, (None, cfg.num_cameras, cfg.vae_latent_ch, self.latent_hw, self.latent_hw))
+        b, n = latents.shape[:2]
+        if extrinsics.dim() == 3:
+            extrinsics = extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
+        check_shape("extrinsics", extrinsics, (b, cfg.num_cameras, 3, 4))
+        g = self.feature(latents.flatten(0, 1)).mean(dim=(-2, -1)).view(b, n, -1)  # GAP
+        f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1))
+        return self.w_v(f.flatten(1))

@@ -1,0 +1,69 @@
+"""Heads on the decision representation (paper, Decoder):
+
+    r^_t(alpha) = MLP_r([e_t; c_alpha])     gamma^_t = sigma(MLP_gamma(e_t))     I^_t^(n) = D_img(W_d [e_t; e_ext^(n)])
+
+One decoder is shared by all cameras; which camera it draws is told by that camera's extrinsics embedding. On the CPU
+path the decoder predicts each camera's VAE latent map (reconstruction in VAE-latent space; pixels come from the
+frozen VAE decoder for inspection); on the pixel path a VAE-style decoder continues to pixels.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from .config import WorldModelConfig
+
+
+def mlp(d_in: int, hidden: int, d_out: int, layers: int = 2) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    d = d_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU()]
+        d = hidden
+    mods.append(nn.Linear(d, d_out))
+    return nn.Sequential(*mods)
+
+
+class RewardHead(nn.Module):
+    def __init__(self, d_e: int, d_style: int, hidden: int):
+        super().__init__()
+        self.net = mlp(d_e + d_style, hidden, 1)
+
+    def forward(self, e: Tensor, c_alpha: Tensor) -> Tensor:
+        import torch
+
+        return self.net(torch.cat([e, c_alpha], -1)).squeeze(-1)
+
+
+class ContinuationHead(nn.Module):
+    """Returns logits; sigma(logit) is the continuation probability gamma^_t."""
+
+    def __init__(self, d_e: int, hidden: int):
+        super().__init__()
+        self.net = mlp(d_e, hidden, 1)
+
+    def forward(self, e: Tensor) -> Tensor:
+        return self.net(e).squeeze(-1)
+
+
+class LatentMapDecoder(nn.Module):
+    """D_img on the CPU path: (…, d_e) + camera embedding -> the camera's VAE latent map (C, h, w)."""
+
+    def __init__(self, cfg: WorldModelConfig, d_e: int, latent_hw: int):
+        super().__init__()
+        self.c, self.hw = cfg.vae_latent_ch, latent_hw
+        self.w_d = nn.Linear(d_e + cfg.d_ext, 64 * (latent_hw // 2) ** 2 if latent_hw >= 2 else 64)
+        self.up = nn.Sequential(
+            nn.SiLU(), nn.ConvTranspose2d(64, 64, 4, stride=2, padding=1) if latent_hw >= 2 else nn.Identity(),
+            nn.SiLU(), nn.Conv2d(64, self.c, 3, padding=1),
+        )
+
+    def forward(self, e: Tensor, e_ext: Tensor) -> Tensor:
+        """e (B, d_e), e_ext (N, d_ext) -> (B, N, C, h, w)."""
+        import torch
+
+        b, n = e.shape[0], e_ext.shape[0]
+        x = torch.cat([e[:, None].expand(b, n, -1), e_ext[None].expand(b, n, -1)], -1)
+        half = max(self.hw // 2, 1)
+        y = self.w_d(x).view(b * n, 64, half, half)
+        return self.up(y).view(b, n, self.c, self.hw, self.hw)

@@ -1,0 +1,121 @@
+"""The world-model objective L_w (paper Sec. III-B-1) as small pure functions plus one function that assembles it.
+
+    L_w = E sum_t [ -log p(gamma_t | z~_t) + alpha_r ||r^_t - r_t||^2 + alpha_o ||I^_t - I_t||^2
+                    + beta_1 KL[q_ego || p_ego] + beta_2 KL[q_env || p_env] ]  - beta_rel/(T N) sum BCE(rho, y)
+
+The reward target r_t is recomputed from the logged raw reward quantities under a style configuration alpha sampled
+per sequence, so the reward head learns r(s, a; alpha) from one episode rescored for many alpha.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..policy.style import StyleSpace, reward_from_raw
+from ..sim.reward import RAW_NAMES
+from .relevance import relevance_bce
+from .state import Gaussian
+
+
+def kl_with_free_nats(post: Gaussian, prior: Gaussian, free_nats: float) -> Tensor:
+    """Mean over batch and time of max(KL(q || p), free_nats); KL summed over latent dimensions."""
+    kl = post.kl(prior)
+    return torch.clamp(kl, min=free_nats).mean() if free_nats > 0 else kl.mean()
+
+
+def mse(pred: Tensor, target: Tensor) -> Tensor:
+    """Squared error summed over all but the leading (time, batch) dims, averaged over those."""
+    return ((pred - target) ** 2).flatten(2).sum(-1).mean()
+
+
+def continuation_nll(logits: Tensor, cont: Tensor) -> Tensor:
+    return F.binary_cross_entropy_with_logits(logits, cont)
+
+
+def label_grid(grid: Tensor, n_reg: int) -> Tensor:
+    """BEV label grid (…, G, G) -> (…, n_reg) aligned with the latent map: max-pooled when n_reg < G*G."""
+    g = grid.shape[-1]
+    side = int(round(n_reg ** 0.5))
+    if side * side != n_reg or g % side:
+        raise ValueError(f"n_reg={n_reg} must be a square whose side divides the label grid size {g}")
+    k = g // side
+    x = grid.float().reshape(-1, 1, g, g)
+    if k > 1:
+        x = F.max_pool2d(x, k)
+    return x.reshape(*grid.shape[:-2], n_reg)
+
+
+def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Generator | None = None) -> Tensor | None:
+    """Region labels for the chosen supervision (Table 4 (d)-(g)); None for unsupervised variants."""
+    if kind == "none":
+        return None
+    needed = {"dist": ["rel_grid_dist"], "ttc": ["rel_grid_ttc"], "dist_ttc": ["rel_grid_dist", "rel_grid_ttc"],
+              "random": ["rel_grid_dist", "rel_grid_ttc"]}[kind]
+    missing = [k for k in needed if k not in batch]
+    if missing:
+        raise ValueError(f"relevance_labels={kind!r} needs {missing} in the data; this dataset has none "
+                         "(collect with crispdrive collect, or choose relevance_labels='none')")
+    if kind == "dist":
+        y = label_grid(batch["rel_grid_dist"], n_reg)
+    elif kind == "ttc":
+        y = label_grid(batch["rel_grid_ttc"], n_reg)
+    else:
+        y = torch.maximum(label_grid(batch["rel_grid_dist"], n_reg), label_grid(batch["rel_grid_ttc"], n_reg))
+    if kind == "random":  # same marginal rate as the real labels, positions shuffled
+        rate = y.mean().clamp(0.01, 0.99)
+        y = (torch.rand(y.shape, generator=generator, device=y.device) < rate).float()
+    return y
+
+
+@dataclass
+class LossOutput:
+    total: Tensor
+    terms: dict[str, float]
+
+
+def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Generator | None = None) -> LossOutput:
+    """Assemble L_w for one batch of windows (B, T, ...) from the latent cache."""
+    cfg = model.cfg
+    lat = batch["lat_mean"].float()
+    b, t = lat.shape[:2]
+    ext = batch["extrinsics"].float()
+    traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool())
+    # Style configuration sampled per sequence; reward targets rescored from the raw quantities.
+    s = torch.rand(b, generator=generator)
+    alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
+    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32)
+    raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
+    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)  # (T, B)
+    cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
+    recon_target = lat.transpose(0, 1)
+    c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
+    e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
+    y = relevance_targets(batch, cfg.relevance_labels, cfg.n_reg, generator) if cfg.relevance == "decomposed" else None
+    terms: dict[str, Tensor] = {}
+    total = torch.zeros(())
+    for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
+        if weight <= 0:
+            continue
+        z_ego, z_env = (traj.z_ego, traj.z_env) if path == "post" else (traj.zr_ego, traj.zr_env)
+        dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
+        feats = dec.features
+        recon = model.decoder(feats.flatten(0, 1), e_ext).view(t, b, *recon_target.shape[2:])
+        l_rec = mse(recon, recon_target)
+        l_rew = ((model.reward(feats, c_alpha) - r_target) ** 2).mean()
+        l_con = continuation_nll(model.cont(feats), cont_target)
+        terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con
+        total = total + weight * (cfg.alpha_o * l_rec + cfg.alpha_r * l_rew + l_con)
+        if y is not None and dec.rho is not None:
+            l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1))
+            terms[f"{path}/relevance"] = l_rel
+            total = total + weight * cfg.beta_rel * l_rel
+    kl_ego = kl_with_free_nats(traj.post_ego, traj.prior_ego, cfg.free_nats)
+    kl_env = kl_with_free_nats(traj.post_env, traj.prior_env, cfg.free_nats)
+    terms["kl_ego"], terms["kl_env"] = kl_ego, kl_env
+    total = total + cfg.beta_1 * kl_ego + cfg.beta_2 * kl_env
+    terms["total"] = total
+    return LossOutput(total, {k: float(v.detach()) for k, v in terms.items()})

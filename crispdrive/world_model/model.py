@@ -1,0 +1,165 @@
+"""The Crisp-Drive world model: encoder -> two-branch RSSM -> temporal refinement of priors -> relevance
+decomposition -> decision representation e~ over causal prefixes -> heads (reward(alpha), continuation, decoder).
+
+Two paths through the same modules (docs/design.md, "which states the heads read"):
+- posterior path: z_t ~ q(. | v_t, h_t) — what the agent believes after seeing o_t;
+- refined-prior path: z~_t = refine(z^_t, last m priors) — what the model predicts before seeing o_t; the path
+  imagination runs on, and the one the paper's loss reads.
+The recurrence is driven by posterior samples while observing and by refined priors while imagining.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..policy.style import StyleEncoder
+from .config import WorldModelConfig
+from .encoder import MultiCameraEncoder, check_shape
+from .heads import ContinuationHead, LatentMapDecoder, RewardHead
+from .relevance import decision_representation, make_relevance
+from .rssm import TwoBranchRSSM
+from .state import Gaussian
+from .temporal import PriorHistory, make_temporal
+
+
+@dataclass
+class Trajectory:
+    """Per-step states of a window, stacked time-major (T, B, ...)."""
+
+    h_ego: Tensor
+    h_env: Tensor
+    post_ego: Gaussian
+    post_env: Gaussian
+    prior_ego: Gaussian
+    prior_env: Gaussian
+    z_ego: Tensor  # posterior samples
+    z_env: Tensor
+    zr_ego: Tensor  # refined prior samples z~
+    zr_env: Tensor
+    gate: Tensor | None
+
+
+@dataclass
+class Decision:
+    """The decision representation of one path and the relevance quantities behind it (T, B, ...)."""
+
+    e_tilde: Tensor  # (T, B, d_rel)
+    features: Tensor  # (T, B, d_e): [e~; h_ego; h_env], what the heads read
+    attention: Tensor  # (T, B, N_reg)
+    rho: Tensor | None  # (T, B, N_reg)
+
+
+def _stack_gauss(gs: list[Gaussian]) -> Gaussian:
+    return Gaussian(torch.stack([g.mean for g in gs]), torch.stack([g.std for g in gs]))
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: WorldModelConfig, latent_hw: int):
+        super().__init__()
+        self.cfg = cfg
+        self.latent_hw = latent_hw
+        self.encoder = MultiCameraEncoder(cfg, latent_hw)
+        self.rssm = TwoBranchRSSM(cfg)
+        self.temporal = make_temporal(cfg.temporal, cfg.d_ego, cfg.d_env, d_model=cfg.d_temporal)
+        self.relevance = make_relevance(cfg.relevance, cfg.d_ego, cfg.n_reg, cfg.d_reg, d_out=cfg.d_rel,
+                                        kappa=cfg.kappa, tau_s=cfg.tau_s)
+        self.ego_proj = nn.Linear(cfg.d_ego, cfg.d_rel)  # z~_ego to the width of Z~^{env,r} for eq. et_method
+        self.d_e = cfg.d_rel + cfg.d_h_ego + cfg.d_h_env
+        self.style = StyleEncoder(cfg.d_style)
+        self.reward = RewardHead(self.d_e, cfg.d_style, cfg.head_hidden)
+        self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
+        self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
+        self.history = PriorHistory(cfg.history, cfg.d_ego + cfg.d_env)
+
+    # ------------------------------------------------------------------------------------------ observe
+    def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor) -> Trajectory:
+        """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4), prev_action (B, T, 2), is_first (B, T) bool."""
+        cfg = self.cfg
+        check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, self.latent_hw, self.latent_hw))
+        b, t = latents.shape[:2]
+        check_shape("prev_action", prev_action, (b, t, cfg.d_action))
+        check_shape("is_first", is_first.float(), (b, t))
+        ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
+        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0)).view(b, t, -1)
+        st = self.rssm.initial(b, latents.device)
+        h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
+        buf, mask = self.history.init(b, latents.device)
+        out: dict[str, list] = {k: [] for k in ("h_ego", "h_env", "post_ego", "post_env", "prior_ego", "prior_env",
+                                                "z_ego", "z_env", "zr_ego", "zr_env", "gate")}
+        for k in range(t):
+            keep = (~is_first[:, k]).float()[:, None]
+            h_ego, h_env, z_ego, z_env = h_ego * keep, h_env * keep, z_ego * keep, z_env * keep
+            mask = mask & (keep > 0)
+            a = prev_action[:, k] * keep
+            h_ego, h_env = self.rssm.deterministic(h_ego, h_env, z_ego, z_env, a)
+            pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
+            po_ego, po_env = self.rssm.posterior(h_ego, h_env, v[:, k])
+            zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
+            ref = self.temporal(zp_ego, zp_env, buf, mask)
+            buf, mask = self.history.push(buf, mask, torch.cat([zp_ego, zp_env], -1))
+            z_ego, z_env = po_ego.rsample(), po_env.rsample()
+            for name, val in (("h_ego", h_ego), ("h_env", h_env), ("post_ego", po_ego), ("post_env", po_env),
+                              ("prior_ego", pr_ego), ("prior_env", pr_env), ("z_ego", z_ego), ("z_env", z_env),
+                              ("zr_ego", ref.z_ego), ("zr_env", ref.z_env), ("gate", ref.gate)):
+                out[name].append(val)
+        gate = torch.stack(out["gate"]) if out["gate"][0] is not None else None
+        return Trajectory(
+            torch.stack(out["h_ego"]), torch.stack(out["h_env"]), _stack_gauss(out["post_ego"]),
+            _stack_gauss(out["post_env"]), _stack_gauss(out["prior_ego"]), _stack_gauss(out["prior_env"]),
+            torch.stack(out["z_ego"]), torch.stack(out["z_env"]), torch.stack(out["zr_ego"]),
+            torch.stack(out["zr_env"]), gate,
+        )
+
+    # ------------------------------------------------------------------------------------------ decision
+    def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor) -> Decision:
+        """Relevance decomposition per step and e~ over causal prefixes (eq. et_method); inputs (T, B, ...)."""
+        t, b = z_ego.shape[:2]
+        rel = self.relevance(z_ego.flatten(0, 1), z_env.flatten(0, 1))
+
+        def tb(x):
+            return None if x is None else x.view(t, b, *x.shape[1:])
+
+        e_tilde = decision_representation(self.ego_proj(z_ego), tb(rel.z_r), tb(rel.z_n))
+        return Decision(e_tilde, torch.cat([e_tilde, h_ego, h_env], -1), tb(rel.attention), tb(rel.rho))
+
+    def style_embedding(self, alpha_norm: Tensor) -> Tensor:
+        return self.style(alpha_norm)
+
+    # ------------------------------------------------------------------------------------------ imagine
+    def imagine(self, traj: Trajectory, start: int, horizon: int, policy=None, actions: Tensor | None = None) -> Decision:
+        """Prior-only rollout from the posterior state at step `start` of an observed window.
+
+        At imagined step k the decision representation e~ is computed from the causal prefix of refined priors
+        (eq. et_method), the action a_k is taken from it (`policy(features_k) -> (B, 2)`) or from `actions[k]`
+        (open-loop evaluation with logged actions, (horizon, B, 2)), and only then is step k+1 generated — so no
+        action depends on a later state. Returns the Decision of the imagined steps 1..horizon (time-major).
+        """
+        if (policy is None) == (actions is None):
+            raise ValueError("imagine needs exactly one of policy= or actions=")
+        h_ego, h_env = traj.h_ego[start], traj.h_env[start]
+        z_ego, z_env = traj.z_ego[start], traj.z_env[start]
+        b = h_ego.shape[0]
+        buf, mask = self.history.init(b, h_ego.device)
+        lo = max(0, start - self.cfg.history + 1)
+        for k in range(lo, start + 1):  # the history holds the raw priors of the observed steps
+            buf, mask = self.history.push(buf, mask, torch.cat([traj.prior_ego.mean[k], traj.prior_env.mean[k]], -1))
+        seq_ego, seq_env, seq_he, seq_hv = [z_ego], [z_env], [h_ego], [h_env]
+        for k in range(horizon):
+            if policy is not None:
+                dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
+                a = policy(dec.features[-1])
+            else:
+                a = actions[k]
+            h_ego, h_env = self.rssm.deterministic(h_ego, h_env, z_ego, z_env, a)
+            pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
+            zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
+            ref = self.temporal(zp_ego, zp_env, buf, mask)
+            buf, mask = self.history.push(buf, mask, torch.cat([zp_ego, zp_env], -1))
+            z_ego, z_env = ref.z_ego, ref.z_env
+            seq_ego.append(z_ego), seq_env.append(z_env), seq_he.append(h_ego), seq_hv.append(h_env)
+        dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
+        return Decision(dec.e_tilde[1:], dec.features[1:], dec.attention[1:],
+                        None if dec.rho is None else dec.rho[1:])

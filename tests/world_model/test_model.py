@@ -1,0 +1,156 @@
+"""The assembled world model: shapes, causality of the observed decision representation, the loss trains,
+every temporal and relevance variant runs, bad input is named."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from crispdrive.policy.style import StyleSpace
+from crispdrive.world_model.config import RELEVANCE_KINDS, TEMPORAL_KINDS, get_preset
+from crispdrive.world_model.losses import label_grid, relevance_targets, world_model_loss
+from crispdrive.world_model.model import WorldModel
+
+HW = 4
+
+
+def batch(cfg, b=2, t=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n, c = cfg.num_cameras, cfg.vae_latent_ch
+    out = {
+        "lat_mean": torch.randn(b, t, n, c, HW, HW, generator=g),
+        "extrinsics": torch.randn(b, n, 3, 4, generator=g),
+        "prev_action": torch.rand(b, t, 2, generator=g) * 2 - 1,
+        "is_first": torch.zeros(b, t, dtype=torch.bool),
+        "is_terminal": torch.zeros(b, t, dtype=torch.bool),
+        "rel_grid_dist": (torch.rand(b, t, 8, 8, generator=g) < 0.2).to(torch.uint8),
+        "rel_grid_ttc": (torch.rand(b, t, 8, 8, generator=g) < 0.1).to(torch.uint8),
+    }
+    out["is_first"][:, 0] = True
+    for k in ("n_pass", "dest_reached", "v_parallel", "v_perp", "d_perp", "collision", "collision_speed"):
+        out[f"rt_{k}"] = torch.rand(b, t, generator=g)
+    return out
+
+
+def model(**kw):
+    cfg = get_preset("debug").override(**kw)
+    torch.manual_seed(0)
+    return WorldModel(cfg, HW)
+
+
+def test_observe_and_decide_shapes():
+    m = model()
+    bt = batch(m.cfg)
+    traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    t, b = 6, 2
+    assert traj.z_ego.shape == (t, b, m.cfg.d_ego) and traj.zr_env.shape == (t, b, m.cfg.d_env)
+    dec = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
+    assert dec.e_tilde.shape == (t, b, m.cfg.d_rel) and dec.features.shape == (t, b, m.d_e)
+    assert dec.rho.shape == (t, b, m.cfg.n_reg)
+
+
+def test_decision_at_step_k_never_depends_on_later_observations():
+    m = model()
+    bt = batch(m.cfg)
+    for k in (0, 2, 4):
+        torch.manual_seed(1)
+        traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+        e1 = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env).e_tilde
+        later = dict(bt)
+        later["lat_mean"] = bt["lat_mean"].clone()
+        later["lat_mean"][:, k + 1:] += 5.0
+        later["prev_action"] = bt["prev_action"].clone()
+        later["prev_action"][:, k + 1:] *= -1
+        torch.manual_seed(1)
+        traj2 = m.observe(later["lat_mean"], later["extrinsics"], later["prev_action"], later["is_first"])
+        e2 = m.decide(traj2.z_ego, traj2.z_env, traj2.h_ego, traj2.h_env).e_tilde
+        torch.testing.assert_close(e1[: k + 1], e2[: k + 1])
+        assert not torch.allclose(e1[k + 1:], e2[k + 1:])
+
+
+@pytest.mark.parametrize("temporal", TEMPORAL_KINDS)
+def test_every_temporal_variant_trains_a_step(temporal):
+    m = model(temporal=temporal)
+    out = world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+    out.total.backward()
+    assert torch.isfinite(out.total)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.temporal.parameters()) or temporal == "none"
+
+
+@pytest.mark.parametrize("relevance", RELEVANCE_KINDS)
+def test_every_relevance_variant_trains_a_step(relevance):
+    m = model(relevance=relevance, relevance_labels="dist_ttc" if relevance == "decomposed" else "none")
+    out = world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+    out.total.backward()
+    assert ("post/relevance" in out.terms) == (relevance == "decomposed")
+
+
+def test_losses_go_down_on_a_fixed_batch():
+    m = model()
+    bt = batch(m.cfg, b=4, t=8)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = last = None
+    for step in range(40):
+        g = torch.Generator().manual_seed(step)
+        out = world_model_loss(m, bt, StyleSpace(), g)
+        opt.zero_grad()
+        out.total.backward()
+        opt.step()
+        if step == 0:
+            first = out.terms
+        last = out.terms
+    for k in ("post/recon", "post/relevance", "post/reward"):
+        assert last[k] < first[k], (k, first[k], last[k])
+
+
+def test_label_grid_pooling_and_missing_labels():
+    g = torch.zeros(1, 8, 8)
+    g[0, 0, 0] = 1
+    assert label_grid(g, 64)[0, 0] == 1 and label_grid(g, 16)[0, 0] == 1 and label_grid(g, 16).sum() == 1
+    with pytest.raises(ValueError, match="n_reg=10"):
+        label_grid(g, 10)
+    bt = batch(get_preset("debug"))
+    del bt["rel_grid_ttc"]
+    with pytest.raises(ValueError, match="rel_grid_ttc"):
+        relevance_targets(bt, "dist_ttc", 16)
+
+
+def test_bad_inputs_are_named():
+    m = model()
+    bt = batch(m.cfg)
+    with pytest.raises(ValueError, match="latents"):
+        m.observe(bt["lat_mean"][:, :, :3], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    with pytest.raises(ValueError, match="extrinsics"):
+        m.observe(bt["lat_mean"], bt["extrinsics"][..., :3], bt["prev_action"], bt["is_first"])
+    bad = bt["lat_mean"].clone()
+    bad[0, 0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        m.observe(bad, bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    with pytest.raises(ValueError, match="temporal='lstm'"):
+        get_preset("debug").override(temporal="lstm")
+    with pytest.raises(ValueError, match="unknown world-model options"):
+        get_preset("debug").override(colour=1)
+
+
+def test_imagined_action_at_k_never_depends_on_later_states():
+    m = model()
+    bt = batch(m.cfg)
+    traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    seen = []
+
+    def policy(feat):
+        seen.append(feat.detach().clone())
+        return torch.tanh(feat[:, :2])
+
+    torch.manual_seed(3)
+    dec = m.imagine(traj, start=2, horizon=5, policy=policy)
+    assert dec.features.shape[0] == 5 and len(seen) == 5
+    # The action at imagined step k was computed from the features of step k (index k of the prefix: start state
+    # for k=0), and the features of later imagined steps differ from what the policy saw.
+    for k in range(1, 5):
+        torch.testing.assert_close(seen[k], dec.features[k - 1])
+    # Open loop with logged actions works too and needs exactly one of policy/actions.
+    acts = bt["prev_action"].transpose(0, 1)[:5]
+    assert m.imagine(traj, start=0, horizon=5, actions=acts).features.shape[0] == 5
+    with pytest.raises(ValueError, match="exactly one"):
+        m.imagine(traj, start=0, horizon=2)
