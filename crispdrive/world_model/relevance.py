@@ -42,7 +42,8 @@ for j ≤ k. Choices:
   sum to 1, so the irrelevant term is a convex combination of the Z_n prefix and cannot blow up ẽ; (ii) always
   defined — softplus > 0, so the denominator never vanishes (unlike log(1 + x) on raw scores, which needs x ≥ 0);
   it is evaluated as Softmax(log softplus(s)) over the prefix, so it does not underflow to 0 / 0 for very negative
-  scores either (there it tends to Softmax(s)); (iii) trains stably — the derivative σ(s) ∈ (0, 1) never vanishes and never explodes; (iv) it is flatter than
+  scores either (there it tends to Softmax(s)); (iii) trains stably — softplus' derivative σ(s) is bounded by 1
+  and, unlike a ReLU-type clamp, nowhere exactly 0, so no step is cut off from the gradient; (iv) it is flatter than
   Softmax (linear, not exponential, growth in the score), so the ego-irrelevant context enters as a broad summary
   in which no single irrelevant step dominates, while the relevant term keeps the sharp Softmax selection. (When
   ``z_n_seq`` is None, e.g. variants without a decomposition, the logNorm term is omitted.)
@@ -51,7 +52,8 @@ for j ≤ k. Choices:
 * d(z_ego) must equal d(z_r) (= d(z_n)): the sum in eq. et_method needs it; project z̃_ego beforehand (or choose
   d_out = d_ego).
 * Causality: a (T, T) lower-triangular mask; future scores are set to −inf before both normalisations, so their
-  weights are exactly 0 and ẽ[:k+1] does not depend on z_*[k+1:] at all — values or gradients. Vectorised over T (no loop).
+  weights are exactly 0 and ẽ[:k+1] does not depend on z_*[k+1:] at all — values or gradients. Vectorised over T
+  (no Python loop over time).
 """
 
 from __future__ import annotations
