@@ -18,6 +18,8 @@ class WorldModelConfig:
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
+    vae_steps: int = 1500  # VAE pretraining steps (frames of random cameras)
+    vae_batch: int = 96
     feat_ch: int = 64  # E_img output channels before global average pooling
     d_ext: int = 32  # extrinsics embedding e_ext
     d_f: int = 128  # per-camera feature f^(n)
@@ -93,13 +95,13 @@ class WorldModelConfig:
 
 PRESETS: dict[str, WorldModelConfig] = {
     # Seconds on a laptop CPU: the smoke tests and CI.
-    "debug": WorldModelConfig(image_size=32, vae_base_ch=8, vae_latent_ch=4, feat_ch=16, d_ext=8, d_f=32, d_v=64,
+    "debug": WorldModelConfig(image_size=32, vae_base_ch=8, vae_latent_ch=4, vae_steps=10, vae_batch=12, feat_ch=16, d_ext=8, d_f=32, d_v=64,
                               d_h_ego=32, d_h_env=64, d_ego=8, n_reg=16, d_reg=4, d_temporal=16, d_rel=16,
                               d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20),
     # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
-    "demo": WorldModelConfig(image_size=64, seq_len=32, batch_size=16, steps=1500),
+    "demo": WorldModelConfig(image_size=64, vae_steps=1500, seq_len=32, batch_size=16, steps=1500),
     # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training).
-    "paper": WorldModelConfig(image_size=128, vae_base_ch=64, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
+    "paper": WorldModelConfig(image_size=128, vae_base_ch=64, vae_steps=50_000, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
                               d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,
                               recon_target="pixels", seq_len=64, batch_size=16, steps=200_000),
 }

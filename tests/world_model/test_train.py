@@ -1,0 +1,103 @@
+"""Dynamics training on a latent cache: runs, checkpoints atomically, resumes exactly, rejects bad settings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from crispdrive.data.format import Episode, write_episode
+from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.world_model.config import get_preset
+from crispdrive.world_model.train import load_checkpoint, resolve_device, train_dynamics
+
+N_CAM, C, HW = 6, 4, 4
+
+
+def make_cache(root, episodes=2, T=20, seed=0):
+    rng = np.random.default_rng(seed)
+    for e in range(episodes):
+        steps = {
+            "images": np.zeros((T, N_CAM, 2, 2, 3), np.uint8),
+            "lat_mean": rng.normal(size=(T, N_CAM, C, HW, HW)).astype(np.float16),
+            "action": rng.uniform(-1, 1, (T, 2)).astype(np.float32),
+            "reward": np.zeros(T, np.float32),
+            "is_first": np.arange(T) == 0, "is_last": np.arange(T) == T - 1,
+            "is_terminal": np.zeros(T, bool),
+            "rel_grid_dist": (rng.random((T, 8, 8)) < 0.2).astype(np.uint8),
+            "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
+        }
+        steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
+        for k in RAW_NAMES:
+            steps[f"rt_{k}"] = rng.random(T).astype(np.float32)
+        ep = Episode(steps=steps, static={"extrinsics": rng.normal(size=(N_CAM, 3, 4)).astype(np.float32)},
+                     meta={"scenario": "Synthetic", "seed": e})
+        write_episode(root, ep)
+    return root
+
+
+def cfg(**kw):
+    return get_preset("debug").override(**{"vae_latent_ch": C, "seq_len": 8, "batch_size": 2, "steps": 4, **kw})
+
+
+def test_train_resume_is_exact(tmp_path):
+    cache = make_cache(tmp_path / "lat")
+    straight = train_dynamics(cache, tmp_path / "a", cfg(), torch.device("cpu"), progress=False, checkpoint_every=2)
+    assert straight["steps"] == 4 and straight["skipped_steps"] == 0
+    part = train_dynamics(cache, tmp_path / "b", cfg(), torch.device("cpu"), progress=False, checkpoint_every=2,
+                          stop_after=2)
+    assert part["steps"] == 2
+    resumed = train_dynamics(cache, tmp_path / "b", cfg(), torch.device("cpu"), progress=False, checkpoint_every=2)
+    assert resumed["new_steps"] == 2
+    assert resumed["last"]["total"] == pytest.approx(straight["last"]["total"], rel=1e-5)
+    latest = json.loads((tmp_path / "b" / "ckpt" / "latest.json").read_text())
+    assert latest["step"] == 4
+    assert (tmp_path / "b" / "config.json").exists() and (tmp_path / "b" / "metrics.json").exists()
+    assert any((tmp_path / "b" / "tb").iterdir())
+
+
+def test_nan_steps_are_skipped_and_counted(tmp_path, monkeypatch):
+    import crispdrive.world_model.train as tr
+
+    cache = make_cache(tmp_path / "lat")
+    real = tr.world_model_loss
+    calls = {"n": 0}
+
+    def poisoned(*a, **k):
+        out = real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            out.total = out.total * float("nan")
+        return out
+
+    monkeypatch.setattr(tr, "world_model_loss", poisoned)
+    m = train_dynamics(cache, tmp_path / "n", cfg(), torch.device("cpu"), progress=False)
+    assert m["skipped_steps"] == 1 and m["new_steps"] == 3
+
+
+def test_bad_settings(tmp_path):
+    cache = make_cache(tmp_path / "lat", T=6)
+    with pytest.raises(ValueError, match="shorter than 8 steps"):
+        train_dynamics(cache, tmp_path / "x", cfg(), torch.device("cpu"), progress=False)
+    cache2 = make_cache(tmp_path / "lat2")
+    with pytest.raises(ValueError, match="latent channels"):
+        train_dynamics(cache2, tmp_path / "y", get_preset("debug").override(vae_latent_ch=8, seq_len=8, steps=1),
+                       torch.device("cpu"), progress=False)
+    with pytest.raises(ValueError, match="--device 'tpu'"):
+        resolve_device("tpu")
+    assert resolve_device("auto").type in ("cpu", "cuda")
+
+
+def test_checkpoint_from_another_version_is_refused(tmp_path):
+    cache = make_cache(tmp_path / "lat")
+    train_dynamics(cache, tmp_path / "c", cfg(steps=2), torch.device("cpu"), progress=False, checkpoint_every=2)
+    meta_path = next((tmp_path / "c" / "ckpt").glob("step-*.json"))
+    meta = json.loads(meta_path.read_text())
+    meta["code_version"] = "other"
+    meta_path.write_text(json.dumps(meta))
+    from crispdrive.world_model.model import WorldModel
+
+    with pytest.raises(ValueError, match="model version 'other'"):
+        load_checkpoint(tmp_path / "c" / "ckpt", WorldModel(cfg(), HW))
