@@ -150,6 +150,41 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _parse_overrides(items: list[str] | None) -> dict:
+    """KEY=VALUE pairs -> typed values for WorldModelConfig.override (ints, floats, bools, strings)."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set temporal=gru")
+        k, v = item.split("=", 1)
+        for cast in (int, float):
+            try:
+                out[k] = cast(v)
+                break
+            except ValueError:
+                continue
+        else:
+            out[k] = {"true": True, "false": False}.get(v.lower(), v)
+    return out
+
+
+def cmd_train_world_model(args) -> int:
+    from ..world_model.config import get_preset
+    from ..world_model.train import resolve_device, train_world_model
+
+    data = Path(args.data)
+    if not data.is_dir():
+        raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
+    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    device = resolve_device(args.device)
+    m = train_world_model(data, args.run, cfg, device, resume=args.resume, progress=not args.quiet)
+    last = m.get("last") or {}
+    print(f"world model ({args.preset}) trained to step {m['steps']} on {device}: total {last.get('total', float('nan')):.3f}"
+          f"  recon {last.get('post/recon', float('nan')):.4f}  ({m['skipped_steps']} skipped steps)")
+    print(f"  run: {Path(args.run) / 'world_model'}  (checkpoints, tb/, metrics.json, vae/vae.recon.png)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -194,6 +229,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quiet", action="store_true")
     _add_sim_args(e)
     e.set_defaults(fn=cmd_evaluate)
+
+    w = sub.add_parser("train-world-model", help="stage 1: VAE, latent cache and the Crisp-Drive world model")
+    w.add_argument("--data", required=True, help="dataset directory written by crispdrive collect")
+    w.add_argument("--preset", default="demo", help="debug | demo | paper")
+    w.add_argument("--run", required=True, help="run directory (later stages add to it)")
+    w.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                   help="continue from the newest checkpoint in RUN (default on)")
+    w.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    w.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set temporal=gru --set steps=500 (repeatable)")
+    w.add_argument("--quiet", action="store_true")
+    w.set_defaults(fn=cmd_train_world_model)
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
     d.add_argument("--out", default="demo_out")

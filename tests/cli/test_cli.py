@@ -48,3 +48,25 @@ def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "crispdrive.cli.main", "scenarios"], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0 and "CutIn" in r.stdout
+
+
+def test_train_world_model_debug_end_to_end(tmp_path, capsys):
+    data = tmp_path / "ds"
+    assert main(["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "2", "--out", str(data),
+                 "--image-size", "32", "--max-steps", "40", "--quiet"]) == 0
+    run = tmp_path / "run"
+    args = ["train-world-model", "--data", str(data), "--preset", "debug", "--run", str(run), "--device", "cpu",
+            "--quiet", "--set", "steps=6"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "trained to step 6" in out
+    wm = run / "world_model"
+    assert (wm / "ckpt" / "latest.json").exists() and (wm / "vae" / "vae.safetensors").exists()
+    assert any((wm / "latents").glob("ep-*.zip"))
+    # A rerun resumes: nothing new to do for the dynamics.
+    assert main(args) == 0
+    assert "trained to step 6" in capsys.readouterr().out
+    assert main(["train-world-model", "--data", str(tmp_path / "nope"), "--run", str(run)]) == 2
+    assert "no such dataset directory" in capsys.readouterr().err
+    assert main(["train-world-model", "--data", str(data), "--run", str(run), "--preset", "huge"]) == 2
+    assert "unknown preset 'huge'" in capsys.readouterr().err
