@@ -44,6 +44,7 @@ class WorldModelConfig:
     tau_s: float = 0.1
     # heads
     d_style: int = 16
+    dec_ch: int = 64  # channels of the latent-map decoder
     head_hidden: int = 256
     # loss weights (L_w)
     alpha_r: float = 1.0
@@ -99,7 +100,9 @@ PRESETS: dict[str, WorldModelConfig] = {
                               d_h_ego=32, d_h_env=64, d_ego=8, n_reg=16, d_reg=4, d_temporal=16, d_rel=16,
                               d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20),
     # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
-    "demo": WorldModelConfig(image_size=64, vae_steps=1500, seq_len=32, batch_size=16, steps=1500),
+    # Sized for <= 15 minutes on 2 CPU cores (BENCHMARKS.md): a narrow VAE, short pretraining, batch 8.
+    "demo": WorldModelConfig(image_size=64, vae_base_ch=16, vae_steps=600, vae_batch=48, dec_ch=32, seq_len=32,
+                             batch_size=8, steps=500),
     # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training).
     "paper": WorldModelConfig(image_size=128, vae_base_ch=64, vae_steps=50_000, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
                               d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,

@@ -51,11 +51,12 @@ class LatentMapDecoder(nn.Module):
 
     def __init__(self, cfg: WorldModelConfig, d_e: int, latent_hw: int):
         super().__init__()
-        self.c, self.hw = cfg.vae_latent_ch, latent_hw
-        self.w_d = nn.Linear(d_e + cfg.d_ext, 64 * (latent_hw // 2) ** 2 if latent_hw >= 2 else 64)
+        self.c, self.hw, self.ch = cfg.vae_latent_ch, latent_hw, cfg.dec_ch
+        ch = self.ch
+        self.w_d = nn.Linear(d_e + cfg.d_ext, ch * (latent_hw // 2) ** 2 if latent_hw >= 2 else ch)
         self.up = nn.Sequential(
-            nn.SiLU(), nn.ConvTranspose2d(64, 64, 4, stride=2, padding=1) if latent_hw >= 2 else nn.Identity(),
-            nn.SiLU(), nn.Conv2d(64, self.c, 3, padding=1),
+            nn.SiLU(), nn.ConvTranspose2d(ch, ch, 4, stride=2, padding=1) if latent_hw >= 2 else nn.Identity(),
+            nn.SiLU(), nn.Conv2d(ch, self.c, 3, padding=1),
         )
 
     def forward(self, e: Tensor, e_ext: Tensor) -> Tensor:
@@ -65,5 +66,5 @@ class LatentMapDecoder(nn.Module):
         b, n = e.shape[0], e_ext.shape[0]
         x = torch.cat([e[:, None].expand(b, n, -1), e_ext[None].expand(b, n, -1)], -1)
         half = max(self.hw // 2, 1)
-        y = self.w_d(x).view(b * n, 64, half, half)
+        y = self.w_d(x).view(b * n, self.ch, half, half)
         return self.up(y).view(b, n, self.c, self.hw, self.hw)

@@ -187,5 +187,32 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     check_cache(latents, vae_path)
     metrics = train_dynamics(latents, wm, cfg, device, resume=resume, progress=progress)
     metrics["vae"] = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
+    from .vae import load_vae
+    from .visualize import rollout_strip
+
+    model = load_world_model(wm, device="cpu")
+    vae = load_vae(vae_path)
+    metrics["images"] = [str(rollout_strip(model, vae, latents, data_dir, wm / "images" / "rollout.png"))]
     (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
+
+
+def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> WorldModel:
+    """The newest checkpoint of RUN/world_model as a WorldModel (config read from the checkpoint)."""
+    wm_dir = Path(wm_dir)
+    latest = wm_dir / "ckpt" / "latest.json"
+    if not latest.exists():
+        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
+    stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    cfg = WorldModelConfig(**meta["config"])
+    weights = load_file(str(stem.with_suffix(".safetensors")))
+    model = WorldModel(cfg, latent_hw=_latent_hw(weights, cfg))
+    load_checkpoint(wm_dir / "ckpt", model)
+    return model.to(device)
+
+
+def _latent_hw(weights: dict, cfg: WorldModelConfig) -> int:
+    # The decoder's first layer maps to dec_ch * (hw/2)^2 features.
+    n = weights["decoder.w_d.weight"].shape[0] // cfg.dec_ch
+    return int(round(n ** 0.5)) * 2

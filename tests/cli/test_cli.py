@@ -63,6 +63,8 @@ def test_train_world_model_debug_end_to_end(tmp_path, capsys):
     wm = run / "world_model"
     assert (wm / "ckpt" / "latest.json").exists() and (wm / "vae" / "vae.safetensors").exists()
     assert any((wm / "latents").glob("ep-*.zip"))
+    strip = iio.imread(wm / "images" / "rollout.png")
+    assert strip.ndim == 3 and strip.shape[0] > 4 * 32
     # A rerun resumes: nothing new to do for the dynamics.
     assert main(args) == 0
     assert "trained to step 6" in capsys.readouterr().out

@@ -1,0 +1,64 @@
+"""Pictures of what the world model learned: reconstructions and open-loop imagined rollouts (the first frames
+observed, then the logged actions with the prior only), decoded to pixels by the frozen camera VAE."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data.format import read_static, read_window, scan_episodes
+from ..sim.render_bev import tile_images
+from .latent_cache import decode_latents
+from .model import WorldModel
+
+
+@torch.no_grad()
+def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str | Path, out_png: str | Path,
+                  context: int = 5, horizon: int = 30, cameras: tuple[int, ...] = (0, 3), every: int = 3) -> Path:
+    """PNG: for each chosen camera, three rows over time — real frames, posterior reconstructions (context) then
+    imagined frames (prior only, logged actions) — every `every` steps."""
+    recs = scan_episodes(latent_dir)
+    if not recs:
+        raise ValueError(f"{latent_dir}: no cached episodes to draw")
+    rec = max(recs, key=lambda r: r.length)
+    length = min(rec.length, context + horizon)
+    horizon = length - context
+    if horizon < 1:
+        raise ValueError(f"episode {rec.path.name} is too short for {context} context steps")
+    keys = ["lat_mean", "prev_action", "is_first"]
+    w = read_window(rec.path, 0, length, keys)
+    ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
+    lat = torch.as_tensor(w["lat_mean"]).float()[None]
+    prev = torch.as_tensor(w["prev_action"]).float()[None]
+    first = torch.as_tensor(w["is_first"])[None]
+    model.eval()
+    traj = model.observe(lat[:, :context], ext, prev[:, :context], first[:, :context])
+    e_ext = model.encoder.ext(ext[0])
+    post = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
+    recon = model.decoder(post.features.flatten(0, 1), e_ext)  # (context, N, C, h, w)
+    actions = prev[0, context:context + horizon].unsqueeze(1)  # action leading into step context + k
+    imag = model.imagine(traj, context - 1, horizon, actions=actions)
+    pred = model.decoder(imag.features.flatten(0, 1), e_ext)  # (horizon, N, C, h, w)
+    model.train()
+    lat_all = torch.cat([recon, pred]).numpy()
+    pix = decode_latents(vae, lat_all)  # (length, N, H, W, 3)
+    real = read_window(Path(data_dir) / rec.path.name, 0, length, ["images"])["images"]
+    steps = list(range(0, length, every))
+    rows = []
+    for cam in cameras:
+        rows.append(tile_images(real[steps, cam], cols=len(steps), pad=1))
+        rows.append(tile_images(pix[steps, cam], cols=len(steps), pad=1))
+    sep = [np.full((3, rows[0].shape[1], 3), 255, np.uint8)]
+    img = np.concatenate([x for r in rows for x in (r, sep[0])][:-1])
+    # Mark where imagination starts: a red bar above the first imagined column.
+    col_w = real.shape[3] + 1
+    k0 = next((i for i, s in enumerate(steps) if s >= context), len(steps))
+    img[:2, k0 * col_w:] = (255, 0, 0)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    import imageio.v3 as iio
+
+    iio.imwrite(out_png, img)
+    return out_png
