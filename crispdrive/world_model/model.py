@@ -47,7 +47,7 @@ class Decision:
     """The decision representation of one path and the relevance quantities behind it (T, B, ...)."""
 
     e_tilde: Tensor  # (T, B, d_rel)
-    features: Tensor  # (T, B, d_e): [e~; h_ego; h_env], what the heads read
+    features: Tensor  # (T, B, d_e): [e~; h_ego; z_ego; h_env; z_env], what the heads read
     attention: Tensor  # (T, B, N_reg)
     rho: Tensor | None  # (T, B, N_reg)
 
@@ -67,7 +67,7 @@ class WorldModel(nn.Module):
         self.relevance = make_relevance(cfg.relevance, cfg.d_ego, cfg.n_reg, cfg.d_reg, d_out=cfg.d_rel,
                                         kappa=cfg.kappa, tau_s=cfg.tau_s)
         self.ego_proj = nn.Linear(cfg.d_ego, cfg.d_rel)  # z~_ego to the width of Z~^{env,r} for eq. et_method
-        self.d_e = cfg.d_rel + cfg.d_h_ego + cfg.d_h_env
+        self.d_e = cfg.d_rel + cfg.d_h_ego + cfg.d_ego + cfg.d_h_env + cfg.d_env
         self.style = StyleEncoder(cfg.d_style)
         self.reward = RewardHead(self.d_e, cfg.d_style, cfg.head_hidden)
         self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
@@ -123,7 +123,8 @@ class WorldModel(nn.Module):
             return None if x is None else x.view(t, b, *x.shape[1:])
 
         e_tilde = decision_representation(self.ego_proj(z_ego), tb(rel.z_r), tb(rel.z_n))
-        return Decision(e_tilde, torch.cat([e_tilde, h_ego, h_env], -1), tb(rel.attention), tb(rel.rho))
+        feats = torch.cat([e_tilde, h_ego, z_ego, h_env, z_env], -1)
+        return Decision(e_tilde, feats, tb(rel.attention), tb(rel.rho))
 
     def style_embedding(self, alpha_norm: Tensor) -> Tensor:
         return self.style(alpha_norm)
