@@ -48,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from ..utils.atomic import fsync_dir as _fsync_dir
+
 __all__ = [
     "FORMAT_VERSION",
     "FORMAT_NAME",
@@ -166,19 +168,6 @@ def _check_dtype(arr: np.ndarray, key: str, where: str) -> None:
 
 def _utcnow() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _sanitize_name_part(value: Any, default: str) -> str:

@@ -10,7 +10,6 @@ import csv
 import json
 import math
 import multiprocessing as mp
-import os
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ import numpy as np
 from ..sim.config import SimConfig
 from .agents import Agent, CameraObservation, make_agent
 from .bench import Bench, RouteSpec
+from ..utils.atomic import atomic_write_text as _atomic_write
 from .log import RouteLog
 
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
@@ -195,15 +195,6 @@ def load_results(path: Path) -> dict:
     for r in data["_checkpoint"]["records"]:
         RouteRecord.from_leaderboard_dict(r)  # validates, naming the bad field
     return data
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None = None, workers: int = 1,

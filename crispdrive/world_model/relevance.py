@@ -65,6 +65,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .temporal import _check_shape
+
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 BCE_CLAMP = 1e-6
 LOGNORM_ASYMPTOTE = 15.0
@@ -81,15 +83,6 @@ class RelevanceOutput:
     xi: Tensor | None = None  # (B, N_reg) semantic consistency ξ
     w_r: Tensor | None = None  # (B, N_reg) Â^r
     w_n: Tensor | None = None  # (B, N_reg) Â^n
-
-
-def _check_shape(name: str, x: Tensor, expected: tuple[int | None, ...], names: str) -> None:
-    """Raise a ValueError naming the tensor unless ``x.shape`` matches ``expected`` (None = any size)."""
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor of shape {names}, got {type(x).__name__}")
-    ok = x.dim() == len(expected) and all(e is None or s == e for s, e in zip(x.shape, expected))
-    if not ok:
-        raise ValueError(f"{name}: expected shape {names}, got {tuple(x.shape)}")
 
 
 class RelevanceModule(nn.Module):

@@ -27,6 +27,7 @@ from safetensors.torch import load_file, save_file
 from ..data.dataset import WindowDataset
 from ..policy.style import StyleSpace
 from ..sim.reward import RAW_NAMES
+from ..utils.atomic import atomic_write_bytes as _atomic_bytes
 from .config import WorldModelConfig
 from .losses import world_model_loss
 from .model import WorldModel
@@ -44,15 +45,6 @@ def resolve_device(spec: str) -> torch.device:
     if spec.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {spec!r} but no CUDA GPU is available; use --device cpu or auto")
     return torch.device(spec)
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer, step: int, meta: dict) -> Path:

@@ -47,7 +47,6 @@ import io
 import json
 import math
 import os
-import secrets
 import time
 import warnings
 from collections.abc import Sequence
@@ -61,6 +60,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..data.dataset import DEFAULT_CACHE_BYTES, WindowDataset
+from ..utils.atomic import atomic_write_bytes as _atomic_write
 from .state import Gaussian
 
 __all__ = [
@@ -393,37 +393,6 @@ def vae_digest(state: ImageVAE | dict[str, Tensor], config: VAEConfig | None = N
         h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
         h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.view(torch.int16).numpy().tobytes())
     return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(final: Path, data: bytes) -> None:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".tmp-{final.name}.{os.getpid()}.{secrets.token_hex(4)}")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(final.parent)
 
 
 def _weights_bytes(model: ImageVAE, step: int, digest: str) -> bytes:
