@@ -42,8 +42,13 @@ class MultiCameraEncoder(nn.Module):
         self.cfg = cfg
         self.latent_hw = latent_hw
         c = cfg.vae_latent_ch
+        # Two coordinate channels (CoordConv) let E_img's features say *where* something is in the view, which
+        # global average pooling would otherwise erase: a translation-equivariant conv followed by GAP cannot
+        # tell a car on the left from one on the right (docs/design.md).
+        yy, xx = torch.meshgrid(torch.linspace(-1, 1, latent_hw), torch.linspace(-1, 1, latent_hw), indexing="ij")
+        self.register_buffer("coords", torch.stack([yy, xx])[None], persistent=False)
         self.feature = nn.Sequential(
-            nn.Conv2d(c, cfg.feat_ch, 3, padding=1), nn.GroupNorm(8 if cfg.feat_ch % 8 == 0 else 1, cfg.feat_ch),
+            nn.Conv2d(c + 2, cfg.feat_ch, 3, padding=1), nn.GroupNorm(8 if cfg.feat_ch % 8 == 0 else 1, cfg.feat_ch),
             nn.SiLU(), nn.Conv2d(cfg.feat_ch, cfg.feat_ch, 3, padding=1), nn.SiLU(),
         )
         self.ext = ExtrinsicsEncoder(cfg.d_ext)
@@ -58,6 +63,8 @@ class MultiCameraEncoder(nn.Module):
         if extrinsics.dim() == 3:
             extrinsics = extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
         check_shape("extrinsics", extrinsics, (b, cfg.num_cameras, 3, 4))
-        g = self.feature(latents.flatten(0, 1)).mean(dim=(-2, -1)).view(b, n, -1)  # GAP
+        x = latents.flatten(0, 1)
+        x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
+        g = self.feature(x).mean(dim=(-2, -1)).view(b, n, -1)  # GAP
         f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1))
         return self.w_v(f.flatten(1))
