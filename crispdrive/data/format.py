@@ -35,7 +35,6 @@ import json
 import os
 import platform
 import re
-import secrets
 import time
 import uuid
 import warnings
@@ -48,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from ..utils.atomic import fsync_dir as _fsync_dir
+from ..utils.atomic import atomic_write
 
 __all__ = [
     "FORMAT_VERSION",
@@ -566,22 +565,8 @@ class DatasetInfo:
 
 
 def _write_bytes_atomic(final: Path, write: Callable[[io.BufferedWriter], None]) -> Path:
-    """Write via ``write(fileobj)`` to a temp file beside ``final``, fsync, rename; no temp file survives an error."""
-    tmp = final.with_name(f"{TMP_PREFIX}{final.name}.{os.getpid()}.{secrets.token_hex(4)}")
-    try:
-        with open(tmp, "xb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(final.parent)
-    return final
+    """Write via ``write(fileobj)`` to a temp file beside ``final`` (readers ignore ``TMP_PREFIX`` names)."""
+    return atomic_write(final, write, tmp_prefix=TMP_PREFIX)
 
 
 def open_dataset(root: os.PathLike | str, *, create: bool = False,

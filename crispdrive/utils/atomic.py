@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 
 def fsync_dir(path: Path) -> None:
@@ -22,13 +24,14 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(final: Path, data: bytes) -> None:
+def atomic_write(final: Path, write: Callable[[BinaryIO], None], tmp_prefix: str = ".tmp-") -> Path:
+    """Write via ``write(fileobj)`` to a temp file beside ``final``, fsync, rename; no temp file survives an error."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".tmp-{final.name}.{os.getpid()}.{secrets.token_hex(4)}")
+    tmp = final.with_name(f"{tmp_prefix}{final.name}.{os.getpid()}.{secrets.token_hex(4)}")
     try:
         with open(tmp, "xb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, final)
@@ -39,6 +42,11 @@ def atomic_write_bytes(final: Path, data: bytes) -> None:
             pass
         raise
     fsync_dir(final.parent)
+    return final
+
+
+def atomic_write_bytes(final: Path, data: bytes) -> None:
+    atomic_write(final, lambda f: f.write(data))
 
 
 def atomic_write_text(final: Path, text: str) -> None:
