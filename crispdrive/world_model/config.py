@@ -15,6 +15,10 @@ class WorldModelConfig:
     # observation
     num_cameras: int = 6
     image_size: int = 64
+    # ego measurements (speed, command, target point) beside the cameras (measurements.py; False = paper's cameras only)
+    use_measurements: bool = True
+    d_meas: int = 32
+    alpha_m: float = 1.0  # weight of the measurement reconstruction term
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8

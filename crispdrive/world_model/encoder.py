@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import WorldModelConfig
+from .measurements import D_MEAS, MeasurementEncoder
 
 
 def check_shape(name: str, t: Tensor, shape: tuple) -> None:
@@ -53,10 +54,12 @@ class MultiCameraEncoder(nn.Module):
         )
         self.ext = ExtrinsicsEncoder(cfg.d_ext)
         self.w_f = nn.Linear(cfg.feat_ch + cfg.d_ext, cfg.d_f)
-        self.w_v = nn.Linear(cfg.num_cameras * cfg.d_f, cfg.d_v)
+        self.meas = MeasurementEncoder(cfg.d_meas) if cfg.use_measurements else None
+        self.w_v = nn.Linear(cfg.num_cameras * cfg.d_f + (cfg.d_meas if cfg.use_measurements else 0), cfg.d_v)
 
-    def forward(self, latents: Tensor, extrinsics: Tensor) -> Tensor:
-        """latents (B, N, C, h, w) VAE latent maps; extrinsics (B, N, 3, 4) or (N, 3, 4) -> v (B, d_v)."""
+    def forward(self, latents: Tensor, extrinsics: Tensor, meas: Tensor | None = None) -> Tensor:
+        """latents (B, N, C, h, w) VAE latent maps; extrinsics (B, N, 3, 4) or (N, 3, 4); meas (B, 9) the ego
+        measurements (`measurement_vector`; required when cfg.use_measurements) -> v (B, d_v)."""
         cfg = self.cfg
         check_shape("latents", latents, (None, cfg.num_cameras, cfg.vae_latent_ch, self.latent_hw, self.latent_hw))
         b, n = latents.shape[:2]
@@ -66,5 +69,11 @@ class MultiCameraEncoder(nn.Module):
         x = latents.flatten(0, 1)
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         g = self.feature(x).mean(dim=(-2, -1)).view(b, n, -1)  # GAP
-        f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1))
-        return self.w_v(f.flatten(1))
+        f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1)).flatten(1)
+        if self.meas is not None:
+            if meas is None:
+                raise ValueError("use_measurements=True but no ego measurements were given (speed, command, "
+                                 "target_point)")
+            check_shape("measurements", meas, (b, D_MEAS))
+            f = torch.cat([f, self.meas(meas)], -1)
+        return self.w_v(f)

@@ -46,6 +46,17 @@ class ContinuationHead(nn.Module):
         return self.net(e).squeeze(-1)
 
 
+class MeasurementHead(nn.Module):
+    """Reconstructs the ego measurement vector m_t (measurements.py) from the heads' features."""
+
+    def __init__(self, d_e: int, hidden: int, d_out: int):
+        super().__init__()
+        self.net = mlp(d_e, hidden, d_out, layers=1)
+
+    def forward(self, e: Tensor) -> Tensor:
+        return self.net(e)
+
+
 class LatentMapDecoder(nn.Module):
     """D_img on the CPU path: (…, d_e) + camera embedding -> the camera's VAE latent map (C, h, w)."""
 

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from ..policy.style import StyleSpace, reward_from_raw
 from ..sim.reward import RAW_NAMES
+from .measurements import measurement_vector
 from .relevance import relevance_bce
 from .state import Gaussian
 
@@ -71,6 +72,15 @@ def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Gener
     return y
 
 
+def batch_measurements(batch: dict) -> Tensor:
+    """The ego measurement vectors (B, T, 9) of a batch; a clear error when the data lacks them."""
+    missing = [k for k in ("speed", "command", "target_point") if k not in batch]
+    if missing:
+        raise ValueError(f"use_measurements=True needs {missing} in the data (recorded by crispdrive collect); "
+                         "or set use_measurements=false")
+    return measurement_vector(batch["speed"], batch["command"], batch["target_point"])
+
+
 @dataclass
 class LossOutput:
     total: Tensor
@@ -83,7 +93,8 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     lat = batch["lat_mean"].float()
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
-    traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool())
+    meas = batch_measurements(batch) if cfg.use_measurements else None
+    traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     # Style configuration sampled per sequence; reward targets rescored from the raw quantities.
     s = torch.rand(b, generator=generator)
     alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
@@ -109,6 +120,10 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         l_con = continuation_nll(model.cont(feats), cont_target)
         terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con
         total = total + weight * (cfg.alpha_o * l_rec + cfg.alpha_r * l_rew + l_con)
+        if meas is not None:
+            l_meas = mse(model.meas_head(feats), meas.transpose(0, 1))
+            terms[f"{path}/meas"] = l_meas
+            total = total + weight * cfg.alpha_m * l_meas
         if y is not None and dec.rho is not None:
             l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1))
             terms[f"{path}/relevance"] = l_rel

@@ -18,7 +18,8 @@ from torch import Tensor, nn
 from ..policy.style import StyleEncoder
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder, check_shape
-from .heads import ContinuationHead, LatentMapDecoder, RewardHead
+from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
+from .measurements import D_MEAS
 from .relevance import decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
@@ -72,21 +73,41 @@ class WorldModel(nn.Module):
         self.reward = RewardHead(self.d_e, cfg.d_style, cfg.head_hidden)
         self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
         self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
+        self.meas_head = MeasurementHead(self.d_e, cfg.head_hidden, D_MEAS) if cfg.use_measurements else None
         self.history = PriorHistory(cfg.history, cfg.d_ego + cfg.d_env)
 
     # ------------------------------------------------------------------------------------------ observe
-    def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor) -> Trajectory:
-        """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4), prev_action (B, T, 2), is_first (B, T) bool."""
+    def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor,
+                meas: Tensor | None = None) -> Trajectory:
+        """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4), prev_action (B, T, 2), is_first (B, T) bool,
+        meas (B, T, 9) ego measurements (when cfg.use_measurements)."""
         cfg = self.cfg
         check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, self.latent_hw, self.latent_hw))
         b, t = latents.shape[:2]
         check_shape("prev_action", prev_action, (b, t, cfg.d_action))
         check_shape("is_first", is_first.float(), (b, t))
         ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
-        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0)).view(b, t, -1)
-        st = self.rssm.initial(b, latents.device)
+        if meas is not None:
+            check_shape("measurements", meas, (b, t, D_MEAS))
+            meas = meas.flatten(0, 1)
+        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0), meas).view(b, t, -1)
+        return self.filter(v, prev_action, is_first)
+
+    def observe_batch(self, batch: dict) -> Trajectory:
+        """`observe` on a batch of windows as the dataset gives them (lat_mean, extrinsics, prev_action, is_first and,
+        when cfg.use_measurements, speed, command, target_point)."""
+        from .losses import batch_measurements
+
+        meas = batch_measurements(batch) if self.cfg.use_measurements else None
+        return self.observe(batch["lat_mean"].float(), batch["extrinsics"].float(), batch["prev_action"].float(),
+                            batch["is_first"].bool(), meas)
+
+    def filter(self, v: Tensor, prev_action: Tensor, is_first: Tensor) -> Trajectory:
+        """The recurrence over encoded observations v (B, T, d_v): posterior updates and refined priors."""
+        b, t = v.shape[:2]
+        st = self.rssm.initial(b, v.device)
         h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
-        buf, mask = self.history.init(b, latents.device)
+        buf, mask = self.history.init(b, v.device)
         out: dict[str, list] = {k: [] for k in ("h_ego", "h_env", "post_ego", "post_env", "prior_ego", "prior_env",
                                                 "z_ego", "z_env", "zr_ego", "zr_env", "gate")}
         for k in range(t):
@@ -130,14 +151,21 @@ class WorldModel(nn.Module):
         return self.style(alpha_norm)
 
     # ------------------------------------------------------------------------------------------ imagine
-    def imagine(self, traj: Trajectory, start: int, horizon: int, policy=None, actions: Tensor | None = None) -> Decision:
+    def imagine(self, traj: Trajectory, start: int, horizon: int, policy=None, actions: Tensor | None = None,
+                context: int = 1) -> Decision:
         """Prior-only rollout from the posterior state at step `start` of an observed window.
 
         At imagined step k the decision representation e~ is computed from the causal prefix of refined priors
         (eq. et_method), the action a_k is taken from it (`policy(features_k) -> (B, 2)`) or from `actions[k]`
         (open-loop evaluation with logged actions, (horizon, B, 2)), and only then is step k+1 generated — so no
         action depends on a later state. Returns the Decision of the imagined steps 1..horizon (time-major).
+
+        `context` observed steps (start-context+1 .. start, posterior samples) open the causal prefix over which e~
+        is computed, so imagined decisions see the same kind of prefix as a driving agent that keeps its recent
+        posterior states (crispdrive.policy.agent); context=1 starts the prefix at the start state.
         """
+        if not 1 <= context <= start + 1:
+            raise ValueError(f"imagine: context={context} must be in 1..start+1={start + 1}")
         if (policy is None) == (actions is None):
             raise ValueError("imagine needs exactly one of policy= or actions=")
         h_ego, h_env = traj.h_ego[start], traj.h_env[start]
@@ -147,7 +175,9 @@ class WorldModel(nn.Module):
         lo = max(0, start - self.cfg.history + 1)
         for k in range(lo, start + 1):  # the history holds the raw priors of the observed steps
             buf, mask = self.history.push(buf, mask, torch.cat([traj.prior_ego.mean[k], traj.prior_env.mean[k]], -1))
-        seq_ego, seq_env, seq_he, seq_hv = [z_ego], [z_env], [h_ego], [h_env]
+        c0 = start + 1 - context
+        seq_ego, seq_env = list(traj.z_ego[c0:start + 1]), list(traj.z_env[c0:start + 1])
+        seq_he, seq_hv = list(traj.h_ego[c0:start + 1]), list(traj.h_env[c0:start + 1])
         for k in range(horizon):
             if policy is not None:
                 dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
@@ -162,5 +192,5 @@ class WorldModel(nn.Module):
             z_ego, z_env = ref.z_ego, ref.z_env
             seq_ego.append(z_ego), seq_env.append(z_env), seq_he.append(h_ego), seq_hv.append(h_env)
         dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
-        return Decision(dec.e_tilde[1:], dec.features[1:], dec.attention[1:],
-                        None if dec.rho is None else dec.rho[1:])
+        return Decision(dec.e_tilde[context:], dec.features[context:], dec.attention[context:],
+                        None if dec.rho is None else dec.rho[context:])

@@ -30,11 +30,16 @@ from ..sim.reward import RAW_NAMES
 from ..utils.atomic import atomic_write_bytes as _atomic_bytes
 from .config import WorldModelConfig
 from .losses import world_model_loss
+from .measurements import MEAS_KEYS
 from .model import WorldModel
 
-CODE_VERSION = "crispdrive-wm-1"
+CODE_VERSION = "crispdrive-wm-2"
 STEP_KEYS = ["lat_mean", "prev_action", "is_first", "is_terminal", "rel_grid_dist", "rel_grid_ttc"] + \
     [f"rt_{k}" for k in RAW_NAMES]
+
+
+def step_keys(cfg: WorldModelConfig) -> list[str]:
+    return STEP_KEYS + (list(MEAS_KEYS) if cfg.use_measurements else [])
 
 
 def resolve_device(spec: str) -> torch.device:
@@ -99,7 +104,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=STEP_KEYS, static_keys=["extrinsics"])
+    ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=step_keys(cfg), static_keys=["extrinsics"])
     if len(ds) == 0:
         raise ValueError(f"{latent_dir}: no window of {cfg.seq_len} steps (episodes too short or no episodes)")
     probe = ds[0]

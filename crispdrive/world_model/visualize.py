@@ -27,14 +27,16 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     horizon = length - context
     if horizon < 1:
         raise ValueError(f"episode {rec.path.name} is too short for {context} context steps")
-    keys = ["lat_mean", "prev_action", "is_first"]
+    keys = ["lat_mean", "prev_action", "is_first"] + (["speed", "command", "target_point"]
+                                                      if model.cfg.use_measurements else [])
     w = read_window(rec.path, 0, length, keys)
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
     lat = torch.as_tensor(w["lat_mean"]).float()[None]
     prev = torch.as_tensor(w["prev_action"]).float()[None]
     first = torch.as_tensor(w["is_first"])[None]
     model.eval()
-    traj = model.observe(lat[:, :context], ext, prev[:, :context], first[:, :context])
+    ctx = {k: torch.as_tensor(np.asarray(v))[None, :context] for k, v in w.items()}
+    traj = model.observe_batch({**ctx, "extrinsics": ext})
     e_ext = model.encoder.ext(ext[0])
     post = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
     recon = model.decoder(post.features.flatten(0, 1), e_ext)  # (context, N, C, h, w)

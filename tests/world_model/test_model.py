@@ -25,6 +25,8 @@ def batch(cfg, b=2, t=6, seed=0):
         "is_terminal": torch.zeros(b, t, dtype=torch.bool),
         "rel_grid_dist": (torch.rand(b, t, 8, 8, generator=g) < 0.2).to(torch.uint8),
         "rel_grid_ttc": (torch.rand(b, t, 8, 8, generator=g) < 0.1).to(torch.uint8),
+        "speed": torch.rand(b, t, generator=g) * 12, "command": torch.randint(0, 6, (b, t), generator=g),
+        "target_point": torch.randn(b, t, 2, generator=g) * 10,
     }
     out["is_first"][:, 0] = True
     for k in ("n_pass", "dest_reached", "v_parallel", "v_perp", "d_perp", "collision", "collision_speed"):
@@ -41,7 +43,7 @@ def model(**kw):
 def test_observe_and_decide_shapes():
     m = model()
     bt = batch(m.cfg)
-    traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    traj = m.observe_batch(bt)
     t, b = 6, 2
     assert traj.z_ego.shape == (t, b, m.cfg.d_ego) and traj.zr_env.shape == (t, b, m.cfg.d_env)
     dec = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
@@ -54,7 +56,7 @@ def test_decision_at_step_k_never_depends_on_later_observations():
     bt = batch(m.cfg)
     for k in (0, 2, 4):
         torch.manual_seed(1)
-        traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+        traj = m.observe_batch(bt)
         e1 = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env).e_tilde
         later = dict(bt)
         later["lat_mean"] = bt["lat_mean"].clone()
@@ -62,7 +64,7 @@ def test_decision_at_step_k_never_depends_on_later_observations():
         later["prev_action"] = bt["prev_action"].clone()
         later["prev_action"][:, k + 1:] *= -1
         torch.manual_seed(1)
-        traj2 = m.observe(later["lat_mean"], later["extrinsics"], later["prev_action"], later["is_first"])
+        traj2 = m.observe_batch(later)
         e2 = m.decide(traj2.z_ego, traj2.z_env, traj2.h_ego, traj2.h_env).e_tilde
         torch.testing.assert_close(e1[: k + 1], e2[: k + 1])
         assert not torch.allclose(e1[k + 1:], e2[k + 1:])
@@ -119,13 +121,21 @@ def test_bad_inputs_are_named():
     m = model()
     bt = batch(m.cfg)
     with pytest.raises(ValueError, match="latents"):
-        m.observe(bt["lat_mean"][:, :, :3], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+        m.observe_batch({**bt, "lat_mean": bt["lat_mean"][:, :, :3]})
     with pytest.raises(ValueError, match="extrinsics"):
-        m.observe(bt["lat_mean"], bt["extrinsics"][..., :3], bt["prev_action"], bt["is_first"])
+        m.observe_batch({**bt, "extrinsics": bt["extrinsics"][..., :3]})
     bad = bt["lat_mean"].clone()
     bad[0, 0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
-        m.observe(bad, bt["extrinsics"], bt["prev_action"], bt["is_first"])
+        m.observe_batch({**bt, "lat_mean": bad})
+    with pytest.raises(ValueError, match="speed"):
+        m.observe_batch({k: v for k, v in bt.items() if k != "speed"})
+    with pytest.raises(ValueError, match="command values"):
+        m.observe_batch({**bt, "command": bt["command"] + 6})
+    with pytest.raises(ValueError, match="no ego measurements"):
+        m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    cams_only = model(use_measurements=False)
+    cams_only.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])  # the paper's encoder
     with pytest.raises(ValueError, match="temporal='lstm'"):
         get_preset("debug").override(temporal="lstm")
     with pytest.raises(ValueError, match="unknown world-model options"):
@@ -135,7 +145,7 @@ def test_bad_inputs_are_named():
 def test_imagined_action_at_k_never_depends_on_later_states():
     m = model()
     bt = batch(m.cfg)
-    traj = m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
+    traj = m.observe_batch(bt)
     seen = []
 
     def policy(feat):

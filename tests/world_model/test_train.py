@@ -28,6 +28,8 @@ def make_cache(root, episodes=2, T=20, seed=0):
             "is_terminal": np.zeros(T, bool),
             "rel_grid_dist": (rng.random((T, 8, 8)) < 0.2).astype(np.uint8),
             "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
+            "speed": rng.uniform(0, 12, T).astype(np.float32), "command": rng.integers(0, 6, T),
+            "target_point": rng.normal(0, 10, (T, 2)).astype(np.float32),
         }
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:
