@@ -74,7 +74,7 @@ class BetaAction:
         if action.ndim < 1 or action.shape[-1] != ACTION_DIM:
             raise ValueError(f"BetaAction.log_prob: action must have shape (..., {ACTION_DIM}), got {tuple(action.shape)}")
         x = ((action + 1.0) * 0.5).clamp(X_EPS, 1.0 - X_EPS)
-        return self.base.log_prob(x).sum(-1)
+        return self.base.log_prob(x).sum(-1) - ACTION_DIM * _LOG2
 
     def entropy(self) -> Tensor:
         """(...): differential entropy of a, sum_d H_Beta + 2 log 2."""
