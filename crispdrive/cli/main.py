@@ -185,6 +185,55 @@ def cmd_train_world_model(args) -> int:
     return 0
 
 
+def cmd_train_policy(args) -> int:
+    from ..policy.config import get_preset
+    from ..policy.ppo import train_policy
+    from ..world_model.train import resolve_device
+
+    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    _check_run(args.run)
+    device = resolve_device(args.device)
+    m = train_policy(args.run, cfg, device, resume=args.resume, progress=not args.quiet)
+    last = m.get("last") or {}
+    print(f"policy ({args.preset}, {cfg.variant}) trained by PPO in imagination to update {m['updates']} on {device}: "
+          f"imagined reward {last.get('imagined_reward', float('nan')):.3f}, entropy {last.get('entropy', float('nan')):.2f}")
+    print(f"  run: {Path(args.run) / 'policy'}  (checkpoints, tb/, metrics.json)")
+    return 0
+
+
+def cmd_finetune(args) -> int:
+    from ..policy.config import get_preset
+    from ..policy.grpo import finetune
+
+    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    if args.workers is not None:
+        cfg = cfg.override(workers=args.workers)
+    _check_run(args.run)
+    m = finetune(args.run, cfg, resume=args.resume, progress=not args.quiet)
+    last = m.get("last") or {}
+    print(f"policy fine-tuned by GRPO to update {m['updates']} ({cfg.groups_per_update} groups x K={cfg.group_size} "
+          f"per update, beta_KL={cfg.beta_kl}): rollout DS {last.get('driving_score', float('nan')):.1f}, "
+          f"{m['zero_var_groups']} zero-variance groups, {m['restarts']} worker restarts")
+    print(f"  run: {Path(args.run) / 'grpo'}  (checkpoints, tb/, metrics.json)")
+    return 0
+
+
+def _check_run(run: str) -> None:
+    if not (Path(run) / "world_model" / "ckpt" / "latest.json").exists():
+        raise FileNotFoundError(f"--run {run}: no trained world model there (run crispdrive train-world-model "
+                                f"--run {run} first)")
+
+
+def _add_stage_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory holding the trained world model")
+    p.add_argument("--preset", default="demo", help="debug | demo | paper")
+    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                   help="continue from the newest checkpoint in RUN (default on)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set horizon=9 (repeatable)")
+    p.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -215,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     n.set_defaults(fn=cmd_snapshot, image_size=128)
 
     e = sub.add_parser("evaluate", help="closed-loop evaluation on a bench with Bench2Drive's metrics")
-    e.add_argument("--agent", required=True, help="expert | random | constant | lane-keep | PATH to a run")
+    e.add_argument("--agent", required=True,
+                   help="expert | random | constant | lane-keep | RUN (its newest policy; RUN#ppo or RUN#grpo)")
     e.add_argument("--bench", default="crisp-bench")
     e.add_argument("--out", required=True, help="output directory (a rerun resumes)")
     e.add_argument("--style", default=None,
@@ -241,6 +291,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config field, e.g. --set temporal=gru --set steps=500 (repeatable)")
     w.add_argument("--quiet", action="store_true")
     w.set_defaults(fn=cmd_train_world_model)
+
+    t = sub.add_parser("train-policy", help="stage 2a: PPO on imagined rollouts of the frozen world model")
+    _add_stage_args(t)
+    t.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    t.set_defaults(fn=cmd_train_policy)
+
+    f = sub.add_parser("finetune", help="stage 2b: GRPO on parallel closed-loop rollouts from the PPO policy")
+    _add_stage_args(f)
+    f.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: the preset's)")
+    f.set_defaults(fn=cmd_finetune)
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
     d.add_argument("--out", default="demo_out")

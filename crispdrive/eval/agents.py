@@ -127,12 +127,16 @@ BUILTIN_AGENTS = {"expert": ExpertAgent, "random": RandomAgent, "constant": Cons
 
 
 def make_agent(spec: str) -> Agent:
-    """`expert`, `random`, `constant`, `lane-keep`, or a path to a run directory with a policy checkpoint."""
+    """`expert`, `random`, `constant`, `lane-keep`, or a run directory with a policy checkpoint (its newest policy:
+    GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage)."""
     if spec in BUILTIN_AGENTS:
         return BUILTIN_AGENTS[spec]()
-    path = Path(spec)
-    if not path.exists():
+    path, _, stage = spec.partition("#")
+    if not Path(path).exists():
         raise ValueError(f"unknown agent {spec!r}: use one of {', '.join(BUILTIN_AGENTS)} or a path to a run "
                          "directory holding a policy checkpoint")
-    raise ValueError(f"agent path {spec!r} holds no policy checkpoint this version can load (learned agents "
-                     "are written by `crispdrive train-policy`, the policy stage)")
+    if stage not in ("", "ppo", "grpo"):
+        raise ValueError(f"agent {spec!r}: the stage after '#' must be ppo or grpo")
+    from ..policy.agent import PolicyAgent
+
+    return PolicyAgent(path, stage or "newest")

@@ -59,7 +59,8 @@ def _junction_completion(world) -> float | None:
 
 
 def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | None = None,
-              video: Path | None = None, max_steps: int | None = None) -> RouteLog:
+              video: Path | None = None, max_steps: int | None = None, on_step=None) -> RouteLog:
+    """Drive `agent` on `route`; `on_step(info)` (optional) sees every step's info dict (GRPO reads its rewards)."""
     from ..sim import make_env
 
     render = agent.needs_images or video is not None
@@ -83,6 +84,8 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
             action = agent.act_privileged(cam, world) if agent.privileged else agent.act(cam)
             action = np.clip(np.nan_to_num(np.asarray(action, np.float64), nan=0.0), -1.0, 1.0)
             obs, _, terminated, truncated, info = env.step(action)
+            if on_step is not None:
+                on_step(info)
             e = info["ego"]
             xy = np.array([e["x"], e["y"]])
             rows["completion"].append(info["route"]["completion"])

@@ -1,0 +1,129 @@
+"""The learned agent: drives from the cameras (and the speed / command / target point every Bench2Drive agent gets),
+never from ground truth.
+
+At each control step it encodes the 6 camera images with the frozen image VAE, updates the world model's posterior
+(one recurrent step with the previous action), computes e~ over the causal prefix of its last `context` posterior
+states — the prefix length imagination trained on — and acts on [feature; c_alpha]. The style is set per episode
+(`setup(style)`), any s in [0, 1]. Deterministic by default (the mode of the Beta policy); `sample=True` draws
+actions (GRPO rollouts) and `record=True` keeps what GRPO needs to recompute log-probabilities.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..eval.agents import Agent, CameraObservation
+from ..world_model.measurements import measurement_vector
+from ..world_model.train import load_world_model
+from ..world_model.vae import load_vae, prepare_images
+from .actor_critic import ActorCritic, style_tensor
+from .config import PolicyConfig
+from .imagination import select_input
+from .style import NAMED_STYLES, StyleSpace
+
+
+def check_style(style: float | None) -> float:
+    s = NAMED_STYLES["moderate"] if style is None else style
+    try:
+        s = float(s)
+    except (TypeError, ValueError):
+        raise ValueError(f"style {style!r} must be a number in [0, 1]") from None
+    if not np.isfinite(s) or not 0.0 <= s <= 1.0:
+        raise ValueError(f"style {style!r} must be finite and in [0, 1] (0 conservative, 1 aggressive)")
+    return s
+
+
+def load_parts(run_dir: Path) -> tuple:
+    """The frozen world model and image VAE of RUN (eval mode)."""
+    wm_dir = Path(run_dir) / "world_model"
+    return load_world_model(wm_dir).eval(), load_vae(wm_dir / "vae" / "vae.safetensors")
+
+
+class PolicyAgent(Agent):
+    needs_images = True
+
+    def __init__(self, run_dir: str | Path, stage: str = "newest", sample: bool = False, record: bool = False,
+                 seed: int = 0, ac: ActorCritic | None = None, cfg: PolicyConfig | None = None,
+                 parts: tuple | None = None):
+        """`ac`/`cfg` give a policy in memory (GRPO workers); `parts` = (world model, VAE) already loaded."""
+        from .ppo import load_policy
+
+        run_dir = Path(run_dir)
+        self.model, self.vae = parts if parts is not None else load_parts(run_dir)
+        if ac is None:
+            ac, cfg, meta = load_policy(run_dir, stage)
+            self.stage = meta.get("stage", stage)
+        else:
+            self.stage = stage
+        self.ac, self.cfg = ac.eval(), cfg
+        self.name = f"policy:{run_dir.name}:{self.stage}"
+        self.sample, self.record = sample, record
+        self.space = StyleSpace()
+        self.sample_seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.sample_seed)
+        self.setup(None)
+        self.reset("", 0)
+
+    def setup(self, style: float | None = None) -> None:
+        self.style = check_style(style)
+        _, self.alpha_norm = style_tensor(self.space, self.style)
+
+    def reset(self, route_id: str, seed: int) -> None:
+        self.first = True
+        self.window: list[tuple[torch.Tensor, ...]] = []
+        self.trace: dict[str, list] = {"inputs": [], "actions": [], "logp": []}
+        if self.sample:
+            self.generator.manual_seed(self.sample_seed * 1_000_003 + int(seed))
+
+    @torch.no_grad()
+    def act(self, obs: CameraObservation) -> np.ndarray:
+        m, cfg = self.model, self.model.cfg
+        imgs = np.asarray(obs.images)
+        if imgs.ndim != 4 or imgs.shape[0] != cfg.num_cameras:
+            raise ValueError(f"observation images have shape {imgs.shape}; this world model needs "
+                             f"({cfg.num_cameras}, H, W, 3)")
+        x = prepare_images(imgs, self.vae.config.image_size, name="observation images")
+        lat = self.vae.encode(x).mean.half().float()[None]  # as the latent cache stores it (float16)
+        ext = torch.as_tensor(np.asarray(obs.extrinsics), dtype=torch.float32)[None]
+        meas = None
+        if cfg.use_measurements:
+            meas = measurement_vector(torch.tensor([obs.speed]), torch.tensor([int(obs.command)]),
+                                      torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None])
+        v = m.encoder(lat, ext, meas)
+        if self.first:
+            st = m.rssm.initial(1)
+            h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
+            a_prev = torch.zeros(1, cfg.d_action)
+        else:
+            h_ego, h_env, z_ego, z_env = self.window[-1]
+            a_prev = self.prev_action
+        h_ego, h_env = m.rssm.deterministic(h_ego, h_env, z_ego, z_env, a_prev)
+        po_ego, po_env = m.rssm.posterior(h_ego, h_env, v)
+        self.window = (self.window + [(h_ego, h_env, po_ego.mean, po_env.mean)])[-self.cfg.context:]
+        he, hv, ze, zv = (torch.stack([w[i] for w in self.window]) for i in range(4))
+        feat = select_input(m, m.decide(ze, zv, he, hv).features[-1], self.cfg.policy_input)
+        dist = self.ac.dist(self.ac.policy_feature(feat, self.alpha_norm[None]))
+        if self.sample:
+            a = _seeded_sample(dist, self.generator)
+        else:
+            a = dist.mode()
+        a = a.clamp(-1, 1)
+        if self.record:
+            self.trace["inputs"].append(feat[0].numpy().copy())
+            self.trace["actions"].append(a[0].numpy().copy())
+            self.trace["logp"].append(float(dist.log_prob(a)[0]))
+        self.prev_action = a
+        self.first = False
+        return a[0].numpy().astype(np.float32)
+
+
+def _seeded_sample(dist, generator: torch.Generator) -> torch.Tensor:
+    """dist.sample() drawn from a seed taken from `generator` (torch's Beta sampler takes no generator), so a
+    rollout's actions are a function of its seed, whatever else ran in the process."""
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return dist.sample()

@@ -1,0 +1,101 @@
+"""Typed configuration of the policy stage (PPO in imagination, then GRPO in closed loop), with named presets."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
+POLICY_INPUTS = ("features", "e_tilde")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    # networks: actor pi(a | h) and critic V(h), h = [world-model feature; c_alpha]
+    policy_input: str = "features"  # "features" = [e~; h_ego; z_ego; h_env; z_env] (what the heads read) or "e_tilde"
+    hidden: int = 256
+    layers: int = 2
+    d_style: int = 16
+    # imagination (stage 1)
+    horizon: int = 6  # tau, imagined steps per rollout (Table 9: 3, 6, 9, 12)
+    context: int = 8  # observed steps opening the causal prefix of e~ (the agent keeps as many)
+    batch: int = 1024  # imagined rollouts per update
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip_eps: float = 0.2
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 3e-4
+    entropy_coef: float = 1e-3
+    value_coef: float = 0.5
+    grad_clip: float = 1.0
+    updates: int = 300
+    variant: str = "ppo"
+    longer_factor: float = 2.0  # PPO-longer: this many times the updates
+    # GRPO (stage 2)
+    grpo_updates: int = 20
+    groups_per_update: int = 4  # (style, scenario-seed) groups per update
+    group_size: int = 6  # K rollouts from identical initial states
+    grpo_epochs: int = 2
+    grpo_lr: float = 5e-5
+    grpo_clip_eps: float = 0.2
+    beta_kl: float = 0.05  # 0 = "GRPO w/o KL"
+    kl_estimator: str = "analytic"  # "analytic" (Beta KL) or "k3" (Schulman's sample estimator)
+    grpo_max_steps: int = 300  # control steps per closed-loop rollout (10 Hz)
+    workers: int = 2
+    # misc
+    seed: int = 0
+    checkpoint_every: int = 50
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
+                              ("kl_estimator", ("analytic", "k3"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",
+                     "updates", "grpo_updates", "groups_per_update", "grpo_epochs", "grpo_max_steps", "workers",
+                     "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.group_size < 2:
+            raise ValueError(f"PolicyConfig.group_size={self.group_size}: a group needs K >= 2 rollouts")
+        for name in ("gamma", "lam"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"PolicyConfig.{name}={getattr(self, name)} must be in [0, 1]")
+        if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
+            raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
+        if self.batch % self.minibatches:
+            raise ValueError(f"PolicyConfig.batch={self.batch} must be divisible by minibatches={self.minibatches}")
+
+    @property
+    def ppo_updates(self) -> int:
+        return int(round(self.updates * self.longer_factor)) if self.variant == "ppo_longer" else self.updates
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def override(self, **kw: Any) -> "PolicyConfig":
+        known = {f.name for f in fields(self)}
+        bad = set(kw) - known
+        if bad:
+            raise ValueError(f"unknown policy options {sorted(bad)}; known: {sorted(known)}")
+        return replace(self, **kw)
+
+
+PRESETS: dict[str, PolicyConfig] = {
+    "debug": PolicyConfig(hidden=32, d_style=8, context=4, batch=32, minibatches=2, epochs=2, updates=3,
+                          grpo_updates=1, groups_per_update=1, group_size=2, grpo_epochs=1, grpo_max_steps=15,
+                          workers=1, checkpoint_every=2),
+    "demo": PolicyConfig(batch=512, updates=150, grpo_updates=4, groups_per_update=3, group_size=4,
+                         grpo_max_steps=200, checkpoint_every=25),
+    # The paper: 100,000 imagined episodes at tau = 6 (~100 updates of 1024), K = 6 closed-loop rollouts per group.
+    "paper": PolicyConfig(batch=1024, updates=100, grpo_updates=200, groups_per_update=8, group_size=6,
+                          grpo_max_steps=1000, workers=8),
+}
+
+
+def get_preset(name: str) -> PolicyConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None

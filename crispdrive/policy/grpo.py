@@ -1,0 +1,275 @@
+"""Stage 2b: GRPO on parallel closed-loop rollouts (paper Sec. III-B-2, eqs. grpo_group, group_return_normalization,
+conditional_grpo).
+
+Each update draws `groups_per_update` groups (alpha = g_style(s), s ~ U[0, 1]; a training scenario and seed); every
+group is K = `group_size` rollouts of the camera-only agent from identical initial states (same scenario seed),
+differing only by action sampling. Returns G = sum_t gamma^(t-1) r_t with r_t recomputed from the simulator's raw
+reward quantities under the group's alpha; normalised within the group (population std); the normalised return is
+every step's advantage. The actor and the style encoder are updated with the clipped ratio against the rollout
+policy (pi_old, refreshed every update) minus beta_KL * KL(pi_theta || pi_ref), pi_ref the frozen PPO policy; the
+critic is not updated. Groups whose K returns are all equal carry no preference and are counted (`zero_var_groups`).
+
+Rollouts run in `workers` spawned processes; a worker that dies (segfault, OOM kill) is replaced and its whole group
+is run again — never dropped (`restarts` counts it).
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..sim.config import SimConfig
+from ..sim.reward import RAW_NAMES, total_reward
+from ..sim.scenarios import SCENARIO_NAMES
+from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from .actor_critic import ActorCritic, style_tensor
+from .config import PolicyConfig
+from .distributions import BetaAction
+from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
+from .ppo import CODE_VERSION, load_policy
+from .style import StyleSpace
+
+
+@dataclass(frozen=True)
+class RolloutTask:
+    run_dir: str
+    scenario: str
+    seed: int  # scenario seed: identical initial state for the whole group
+    style: float
+    sample_seed: int  # action sampling
+    max_steps: int
+    policy_state: bytes  # the behaviour snapshot pi_old (torch.save of the actor-critic state dict)
+    policy_cfg: dict
+    d_feature: int
+    sim: SimConfig
+    crash_marker: str | None = None  # tests: the first task that finds no marker file kills its worker
+
+
+_PARTS: dict[str, tuple] = {}
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def run_rollout(task: RolloutTask) -> dict:
+    """One closed-loop rollout of the sampling policy; per-step policy inputs, actions, log-probs and rewards."""
+    if task.crash_marker is not None and not os.path.exists(task.crash_marker):
+        Path(task.crash_marker).write_text("crashed once")
+        os._exit(3)
+    from ..eval.bench import RouteSpec
+    from ..eval.criteria import score_route
+    from ..eval.runner import run_route
+    from .agent import PolicyAgent, load_parts
+
+    if task.run_dir not in _PARTS:
+        _PARTS[task.run_dir] = load_parts(Path(task.run_dir))
+    cfg = PolicyConfig(**task.policy_cfg)
+    ac = ActorCritic(task.d_feature, cfg.hidden, cfg.layers, cfg.d_style)
+    ac.load_state_dict(torch.load(io.BytesIO(task.policy_state), weights_only=True))
+    agent = PolicyAgent(task.run_dir, ac=ac, cfg=cfg, sample=True, record=True, seed=task.sample_seed,
+                        parts=_PARTS[task.run_dir], stage="grpo-rollout")
+    agent.setup(task.style)
+    weights = StyleSpace().weights(task.style)
+    rewards: list[float] = []
+
+    def on_step(info: dict) -> None:
+        rt = info["reward_terms"]
+        rewards.append(float(total_reward({k: rt[k] for k in RAW_NAMES}, weights)))
+
+    route = RouteSpec(f"grpo/{task.scenario}/{task.seed}", task.scenario, task.seed)
+    log = run_route(agent, route, task.sim, task.style, max_steps=task.max_steps, on_step=on_step)
+    rec = score_route(log)
+    tr = agent.trace
+    return {"inputs": np.stack(tr["inputs"]).astype(np.float32), "actions": np.stack(tr["actions"]),
+            "logp": np.asarray(tr["logp"], np.float32), "rewards": np.asarray(rewards, np.float32),
+            "driving_score": float(rec.scores["score_composed"]), "completion": float(rec.score_route),
+            "collided": any(ev["type"] == "collision" for ev in log.events), "steps": len(rewards)}
+
+
+class RolloutPool:
+    """`workers` spawned processes (or this process when workers == 1) that run groups and survive crashes."""
+
+    def __init__(self, workers: int, max_restarts: int = 3):
+        self.workers, self.max_restarts, self.restarts = workers, max_restarts, 0
+        self.pool = self._new() if workers > 1 else None
+
+    def _new(self) -> ProcessPoolExecutor:
+        import multiprocessing as mp
+
+        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+
+    def run_groups(self, groups: list[list[RolloutTask]]) -> list[list[dict]]:
+        if self.pool is None:
+            return [[run_rollout(t) for t in g] for g in groups]
+        results: list[list[dict] | None] = [None] * len(groups)
+        pending = list(range(len(groups)))
+        while pending:
+            futs = {g: [self.pool.submit(run_rollout, t) for t in groups[g]] for g in pending}
+            failed = []
+            for g, fs in futs.items():
+                try:
+                    results[g] = [f.result() for f in fs]
+                except BrokenProcessPool:
+                    failed.append(g)
+            if failed:  # a worker died: new pool, the whole group again
+                self.restarts += 1
+                if self.restarts > self.max_restarts:
+                    raise RuntimeError(f"rollout workers crashed {self.restarts} times; giving up")
+                self.pool.shutdown(wait=False, cancel_futures=True)
+                self.pool = self._new()
+            pending = failed
+        return results  # type: ignore[return-value]
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def group_advantages(groups: list[list[dict]], gamma: float) -> tuple[list[np.ndarray], int]:
+    """Per-trajectory normalised returns (one array (K,) per group) and the number of zero-variance groups."""
+    out, zero = [], 0
+    for g in groups:
+        returns = torch.stack([discounted_return(torch.as_tensor(r["rewards"]), gamma) for r in g])
+        adv, zv = group_normalise(returns)
+        zero += int(zv)
+        out.append(adv.numpy())
+    return out, zero
+
+
+def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, groups: list[list[dict]],
+              styles: list[float], cfg: PolicyConfig) -> dict:
+    advs, zero = group_advantages(groups, cfg.gamma)
+    space = StyleSpace()
+    x, a, lp, ad, al = [], [], [], [], []
+    for g, adv, s in zip(groups, advs, styles):
+        _, an = style_tensor(space, s)
+        for r, A in zip(g, adv):
+            n = len(r["logp"])
+            x.append(torch.as_tensor(r["inputs"])), a.append(torch.as_tensor(r["actions"]))
+            lp.append(torch.as_tensor(r["logp"])), ad.append(torch.full((n,), float(A)))
+            al.append(an[None].expand(n, -1))
+    x, a, lp, ad, al = (torch.cat(v) for v in (x, a, lp, ad, al))
+    with torch.no_grad():
+        ref_dist = ref.dist(ref.policy_feature(x, al))
+    stats: dict[str, list[float]] = {}
+    for _ in range(cfg.grpo_epochs):
+        d = ac.dist(ac.policy_feature(x, al))
+        logp = d.log_prob(a)
+        kl = d.kl(ref_dist) if cfg.kl_estimator == "analytic" else kl_estimator_k3(logp, ref_dist.log_prob(a))
+        loss, st = grpo_loss(logp, lp, ad, kl, cfg.grpo_clip_eps, cfg.beta_kl)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([p for grp in opt.param_groups for p in grp["params"]], cfg.grad_clip)
+        opt.step()
+        for k, v in (("loss", loss.item()), *st.items()):
+            stats.setdefault(k, []).append(float(v))
+    flat = [r for g in groups for r in g]
+    out = {k: float(np.mean(v)) for k, v in stats.items()}
+    out.update(zero_var_groups=zero, groups=len(groups), rollouts=len(flat), steps=int(x.shape[0]),
+               mean_return=float(np.mean([r["rewards"].sum() for r in flat])),
+               driving_score=float(np.mean([r["driving_score"] for r in flat])),
+               completion=float(np.mean([r["completion"] for r in flat])),
+               collision_rate=float(np.mean([r["collided"] for r in flat])))
+    return out
+
+
+def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes, d_feature: int, sim: SimConfig,
+                  crash_marker: str | None = None) -> tuple[list[list[RolloutTask]], list[float]]:
+    rng = np.random.default_rng([cfg.seed, update, 11])
+    groups, styles = [], []
+    for g in range(cfg.groups_per_update):
+        scenario = SCENARIO_NAMES[int(rng.integers(len(SCENARIO_NAMES)))]
+        seed = int(rng.integers(0, 1_000_000))  # training seeds only (crispdrive.sim.seeds)
+        s = float(rng.uniform(0.0, 1.0))
+        groups.append([RolloutTask(str(run_dir), scenario, seed, s, int(rng.integers(2**31 - 1)), cfg.grpo_max_steps,
+                                   snapshot, cfg.to_dict(), d_feature, sim, crash_marker)
+                       for _ in range(cfg.group_size)])
+        styles.append(s)
+    return groups, styles
+
+
+def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progress: bool = True,
+             sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
+    """GRPO from the PPO policy of RUN; writes RUN/grpo."""
+    run_dir = Path(run_dir)
+    ref, _, ppo_meta = load_policy(run_dir, "ppo")
+    for p in ref.parameters():
+        p.requires_grad_(False)
+    ac = copy.deepcopy(ref)
+    for p in ac.parameters():
+        p.requires_grad_(True)
+    for p in ac.critic.parameters():  # the PPO critic stays fixed
+        p.requires_grad_(False)
+    params = list(ac.actor.parameters()) + list(ac.style.parameters())
+    opt = torch.optim.Adam(params, lr=cfg.grpo_lr, eps=1e-5)
+    out_dir = run_dir / "grpo"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    ckpt = out_dir / "ckpt"
+    start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    sim = sim or _sim_of_run(run_dir)
+    d_feature = int(ppo_meta["d_feature"])
+    meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"]}
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = SummaryWriter(str(out_dir / "tb"))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.grpo_updates, initial=start, desc="GRPO (closed loop)", unit="update")
+    pool = RolloutPool(cfg.workers)
+    history, t0, step, n_rollouts = [], time.time(), start, 0
+    try:
+        while step < cfg.grpo_updates:
+            torch.manual_seed(cfg.seed * 7_919 + step)
+            buf = io.BytesIO()
+            torch.save(ac.state_dict(), buf)
+            groups, styles = sample_groups(cfg, step, run_dir, buf.getvalue(), d_feature, sim, crash_marker)
+            results = pool.run_groups(groups)
+            stats = grpo_step(ac, ref, opt, results, styles, cfg)
+            stats["restarts"] = pool.restarts
+            n_rollouts += stats["rollouts"]
+            step += 1
+            history.append(stats)
+            for k, v in stats.items():
+                tb.add_scalar(f"grpo/{k}", v, step)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(DS=f"{stats['driving_score']:.1f}", ret=f"{stats['mean_return']:.1f}")
+            if step % max(1, cfg.checkpoint_every // 10) == 0 or step == cfg.grpo_updates:
+                save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
+            if stop_after is not None and step - start >= stop_after:
+                break
+    finally:
+        pool.close()
+        if bar:
+            bar.close()
+        tb.close()
+    elapsed = time.time() - t0
+    metrics = {"updates": step, "new_updates": len(history), "seconds": elapsed,
+               "rollouts_per_s": n_rollouts / elapsed if elapsed > 0 and n_rollouts else None,
+               "restarts": pool.restarts, "zero_var_groups": int(sum(h["zero_var_groups"] for h in history)),
+               "first": history[0] if history else None, "last": history[-1] if history else None}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def _sim_of_run(run_dir: Path) -> SimConfig:
+    """Simulator settings whose cameras render at the world model's image size (defaults otherwise)."""
+    cfg_path = run_dir / "world_model" / "config.json"
+    if cfg_path.exists():
+        image = int(json.loads(cfg_path.read_text()).get("image_size", 64))
+        return SimConfig(image_width=image, image_height=image)
+    return SimConfig()

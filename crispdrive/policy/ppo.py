@@ -1,0 +1,179 @@
+"""Stage 2a: PPO on imagined rollouts of the frozen world model (paper Sec. III-B-2).
+
+Each update: `batch` imagined episodes of `horizon` steps, each with its own style s ~ U[0, 1] held fixed; GAE over
+the predicted rewards and continuations; `epochs` passes of clipped-surrogate minibatch updates of the actor, critic
+and style encoder together. Table 6 variants: "ppo"; "ppo_longer" (longer_factor times the updates);
+"trajectory_return" (every step's advantage is its imagined trajectory's discounted return, normalised over the
+batch — trajectory-level returns without GRPO's per-group normalisation).
+
+Run directory: RUN/policy/{config.json, ckpt/, tb/, metrics.json}. Exact resume as in the world-model stage: the
+randomness of update k is a function of (seed, k) only.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from ..world_model.model import WorldModel
+from ..world_model.train import load_world_model
+from .actor_critic import ActorCritic
+from .config import PolicyConfig
+from .imagination import Rollout, StartStates, imagine_batch, select_input
+from .losses import gae, normalise_advantages, ppo_policy_loss, value_loss
+from .style import StyleSpace
+
+CODE_VERSION = "crispdrive-policy-1"
+
+
+def build_actor_critic(model: WorldModel, cfg: PolicyConfig) -> ActorCritic:
+    d = model.d_e if cfg.policy_input == "features" else model.cfg.d_rel
+    return ActorCritic(d, cfg.hidden, cfg.layers, cfg.d_style)
+
+
+def advantages(ro: Rollout, cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(advantages (tau, B), value targets (tau, B)) for the chosen variant."""
+    adv, ret = gae(ro.rewards, ro.values[:-1], ro.values[-1], ro.continues, cfg.gamma, cfg.lam)
+    if cfg.variant == "trajectory_return":
+        disc = torch.cumprod(torch.cat([torch.ones_like(ro.continues[:1]), cfg.gamma * ro.continues[:-1]]), 0)
+        g = (disc * ro.rewards).sum(0)  # (B,) discounted imagined return of each trajectory
+        adv = normalise_advantages(g)[None].expand_as(ro.rewards)
+    return adv, ret
+
+
+def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
+               generator: torch.Generator) -> dict[str, float]:
+    adv, ret = advantages(ro, cfg)
+    tau, b = ro.actions.shape[:2]
+    flat = {"x": ro.inputs[:-1].reshape(tau * b, -1), "a": ro.actions.reshape(tau * b, -1),
+            "logp": ro.logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1),
+            "v_old": ro.values[:-1].reshape(-1), "alpha": ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1)}
+    if cfg.variant != "trajectory_return":
+        flat["adv"] = normalise_advantages(flat["adv"])
+    n = tau * b
+    mb = n // cfg.minibatches
+    stats: dict[str, list[float]] = {}
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=generator)
+        for i in range(cfg.minibatches):
+            j = perm[i * mb:(i + 1) * mb]
+            h = ac.policy_feature(flat["x"][j], flat["alpha"][j])
+            d = ac.dist(h)
+            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps)
+            vl = value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.clip_eps)
+            ent = d.entropy().mean()
+            loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
+            opt.step()
+            for k, v in (("policy_loss", pl.item()), ("value_loss", vl.item()), ("entropy", ent.item()),
+                         ("grad_norm", float(gn)), *st.items()):
+                stats.setdefault(k, []).append(float(v))
+    out = {k: float(np.mean(v)) for k, v in stats.items()}
+    out["imagined_reward"] = float(ro.rewards.mean())
+    for name, lo, hi in (("conservative", 0.0, 1 / 3), ("aggressive", 2 / 3, 1.0)):
+        sel = (ro.style >= lo) & (ro.style <= hi)
+        if sel.any():
+            out[f"imagined_reward_{name}"] = float(ro.rewards[:, sel].mean())
+            out[f"throttle_{name}"] = float(ro.actions[..., 1][:, sel].mean())
+    out["continue"] = float(ro.continues.mean())
+    out["steer_abs"] = float(ro.actions[..., 0].abs().mean())
+    return out
+
+
+def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, resume: bool = True,
+                 progress: bool = True, stop_after: int | None = None) -> dict:
+    """PPO in imagination on the world model of RUN; writes RUN/policy."""
+    run_dir = Path(run_dir)
+    wm_dir = run_dir / "world_model"
+    model = load_world_model(wm_dir, device="cpu").eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    latents = wm_dir / "latents"
+    out_dir = run_dir / "policy"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    torch.manual_seed(cfg.seed)
+    ac = build_actor_critic(model, cfg).to(device)
+    opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr, eps=1e-5)
+    ckpt = out_dir / "ckpt"
+    start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    starts = StartStates.build(model, latents, cfg.context, progress=progress).to(device)
+    model.to(device)
+    ac.to(device)
+    space = StyleSpace()
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = SummaryWriter(str(out_dir / "tb"))
+    total = cfg.ppo_updates
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=start, desc="PPO (imagination)", unit="update")
+    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature}
+    history, t0, step = [], time.time(), start
+    try:
+        while step < total:
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+            torch.manual_seed(cfg.seed * 7_919 + step)
+            ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen)
+            stats = ppo_update(ac, opt, ro, cfg, gen)
+            step += 1
+            history.append(stats)
+            for k, v in stats.items():
+                tb.add_scalar(f"ppo/{k}", v, step)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(reward=f"{stats['imagined_reward']:.3f}", ent=f"{stats['entropy']:.2f}")
+            if step % cfg.checkpoint_every == 0 or step == total:
+                save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
+            if stop_after is not None and step - start >= stop_after:
+                break
+    finally:
+        if bar:
+            bar.close()
+        tb.close()
+    elapsed = time.time() - t0
+    n = len(history)
+    metrics = {"updates": step, "new_updates": n, "seconds": elapsed,
+               "imagined_steps_per_s": n * cfg.batch * cfg.horizon / elapsed if n and elapsed > 0 else None,
+               "start_states": len(starts), "first": history[0] if history else None,
+               "last": history[-1] if history else None}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def _wm_identity(wm_dir: Path) -> dict:
+    latest = json.loads((wm_dir / "ckpt" / "latest.json").read_text())
+    return {"step": latest["step"], "stem": latest["stem"]}
+
+
+def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic, PolicyConfig, dict]:
+    """The newest policy of RUN: the GRPO one when there is one (stage="newest"), else PPO; or stage="ppo"/"grpo"."""
+    run_dir = Path(run_dir)
+    order = {"newest": ["grpo", "policy"], "grpo": ["grpo"], "ppo": ["policy"]}
+    if stage not in order:
+        raise ValueError(f"stage={stage!r}; use newest, ppo or grpo")
+    from ..utils.checkpoint import latest_meta
+
+    for sub in order[stage]:
+        found = latest_meta(run_dir / sub / "ckpt", CODE_VERSION)
+        if found is None:
+            continue
+        _, meta = found
+        cfg = PolicyConfig(**meta["config"])
+        ac = ActorCritic(int(meta["d_feature"]), cfg.hidden, cfg.layers, cfg.d_style)
+        load_checkpoint(run_dir / sub / "ckpt", ac, CODE_VERSION)
+        return ac.eval(), cfg, meta
+    raise ValueError(f"{run_dir}: no policy checkpoint (run crispdrive train-policy --run {run_dir} first)")
+
+
+__all__ = ["CODE_VERSION", "build_actor_critic", "advantages", "ppo_update", "train_policy", "load_policy",
+           "select_input"]
