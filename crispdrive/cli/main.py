@@ -102,30 +102,24 @@ def cmd_snapshot(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Demo scale of everything built so far: collect a small dataset, picture the cameras per ability."""
-    from ..data.collect import CollectConfig, collect
-    from ..data.format import scan_episodes
+    """The whole pipeline at demo scale (crispdrive.cli.demo)."""
+    from ..eval.bench import parse_seeds
     from ..sim.scenarios import SCENARIO_NAMES
+    from .demo import run_demo
 
     out = Path(args.out)
-    data = out / "data"
-    cfg = CollectConfig(episodes=args.episodes or len(SCENARIO_NAMES), workers=args.workers)
-    t0 = time.time()
-    collect(data, cfg, progress=True)
-    images = []
-    for ability, (scenario, seed, step) in ABILITY_EXAMPLES.items():
-        images.append(write_snapshot(scenario, seed, step, out / "images" / f"{ability}.png", 128))
-    recs = scan_episodes(data)
-    total = sum(r.length for r in recs)
-    size = sum(r.n_bytes for r in recs)
-    summary = {"episodes": len(recs), "steps": total, "bytes_per_step": size / max(total, 1),
-               "seconds": time.time() - t0, "dataset": str(data), "images": [str(p) for p in images]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"\ndemo done in {summary['seconds']:.0f} s: {len(recs)} episodes, {total} steps, "
-          f"{summary['bytes_per_step']:.0f} bytes/step")
-    print(f"  dataset:  {data}")
-    print(f"  pictures: {out / 'images'}  ({', '.join(p.name for p in images)})")
-    print(f"  summary:  {out / 'summary.json'}")
+    summary = run_demo(out, args.episodes or 2 * len(SCENARIO_NAMES), args.workers,
+                       parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
+                       wm_overrides=_parse_overrides(args.set_wm), policy_overrides=_parse_overrides(args.set_policy),
+                       progress=not args.quiet, max_steps=args.max_steps,
+                       eval_scenarios=args.eval_scenarios.split(",") if args.eval_scenarios else None)
+    print("\n" + (out / "summary.md").read_text())
+    print(f"demo done in {summary['total_seconds'] / 60:.1f} min")
+    print(f"  dataset:   {out / 'data'}")
+    print(f"  run:       {out / 'run'}  (world_model/, policy/, grpo/ — checkpoints, tb/, metrics.json)")
+    print(f"  pictures:  {out / 'images'}, {out / 'run' / 'world_model' / 'images'}")
+    print(f"  eval:      {out / 'eval'}")
+    print(f"  summary:   {out / 'summary.md'}, {out / 'summary.json'}")
     return 0
 
 
@@ -304,8 +298,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
     d.add_argument("--out", default="demo_out")
-    d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: one per scenario)")
+    d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: two per scenario)")
     d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--preset", default="demo", help="preset of the world-model and policy stages (debug | demo)")
+    d.add_argument("--eval-seeds", default=None, help="crisp-bench evaluation seeds (default: 1000000)")
+    d.add_argument("--set-wm", action="append", metavar="KEY=VALUE", help="world-model config override")
+    d.add_argument("--set-policy", action="append", metavar="KEY=VALUE", help="policy config override")
+    d.add_argument("--eval-scenarios", default=None, help="comma-separated scenario types to evaluate (default all)")
+    d.add_argument("--max-steps", type=int, default=None, help="cut episodes and evaluation routes (smoke tests)")
+    d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
     return p
 

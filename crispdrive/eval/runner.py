@@ -73,7 +73,7 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
         agent.reset(route.route_id, route.seed)
         rows: dict[str, list] = {k: [] for k in ("completion", "distance", "speed", "acceleration",
                                                  "angular_velocity", "forward", "right", "outside_lane",
-                                                 "step_length", "background_speed")}
+                                                 "step_length", "background_speed", "clearance")}
         events: list[dict] = []
         prev_xy = np.array([info["ego"]["x"], info["ego"]["y"]])
         end_reason = "max_steps"
@@ -99,6 +99,7 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
             rows["outside_lane"].append(info["flags"]["outside_route_lanes"])
             rows["step_length"].append(float(np.linalg.norm(xy - prev_xy)))
             rows["background_speed"].append(_background_speed(info))
+            rows["clearance"].append(_clearance(info))
             prev_xy = xy
             for ev in info["events"]:
                 events.append({"step": t, **{kk: (float(v) if isinstance(v, np.floating) else v)
@@ -127,7 +128,7 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
             step_length=np.asarray(rows["step_length"], float),
             background_speed=np.asarray(rows["background_speed"], float), events=events, end_reason=end_reason,
             junction_completion=_junction_completion(world),
-            meta={"duration_s": world.time, "style": style, "agent": agent.name},
+            meta={"duration_s": world.time, "style": style, "agent": agent.name, **_style_quantities(rows, sim)},
         )
     finally:
         env.close()
@@ -137,6 +138,39 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
         video.parent.mkdir(parents=True, exist_ok=True)
         iio.imwrite(video, np.stack(frames), duration=200, loop=0)
     return log
+
+
+def _clearance(info: dict) -> float:
+    """Centre distance (m) from the ego to the nearest other road user this step (inf when there is none)."""
+    a, m = info["agents"], info["agents_mask"]
+    if not m.any():
+        return float("inf")
+    e = info["ego"]
+    return float(np.min(np.hypot(a[m, 2] - e["x"], a[m, 3] - e["y"])))
+
+
+def _style_quantities(rows: dict, sim: SimConfig) -> dict:
+    """What tells driving styles apart (docs/design.md): minimum clearance, longitudinal jerk, mean speed."""
+    dt = 1.0 / sim.control_hz
+    acc_v = np.asarray(rows["acceleration"], float).reshape(len(rows["acceleration"]), -1)
+    fwd = np.asarray(rows["forward"], float).reshape(len(rows["forward"]), -1)
+    k = min(acc_v.shape[1], fwd.shape[1]) if len(acc_v) else 0
+    acc = (acc_v[:, :k] * fwd[:, :k]).sum(1) if k else np.zeros(0)  # longitudinal acceleration
+    jerk = np.abs(np.diff(acc)) / dt if len(acc) > 1 else np.zeros(1)
+    clear = np.asarray(rows["clearance"], float)
+    finite = clear[np.isfinite(clear)]
+    return {"min_clearance_m": float(finite.min()) if len(finite) else None,
+            "mean_abs_jerk": float(jerk.mean()), "mean_speed": float(np.mean(rows["speed"])) if rows["speed"] else 0.0}
+
+
+def style_summary(records: list[dict]) -> dict:
+    """Means over routes of the per-route style quantities (routes without another road user are left out of the
+    clearance mean)."""
+    def mean(key):
+        vals = [r["meta"].get(key) for r in records if r.get("meta", {}).get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {k: mean(k) for k in ("min_clearance_m", "mean_abs_jerk", "mean_speed")}
 
 
 def _background_speed(info: dict, radius: float = 50.0) -> float:
@@ -269,13 +303,15 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     per_style = {}
     for lbl, _ in style_list:
         recs = [r for r in records if r.get("meta", {}).get("style") == lbl]
-        per_style[lbl or "default"] = aggregate(_as_records(recs), mode=mode, n_routes=len(bench.routes))
+        per_style[lbl or "default"] = {**aggregate(_as_records(recs), mode=mode, n_routes=len(bench.routes)),
+                                       "style_quantities": style_summary(recs)}
     if styles:
         summary["styles_results"] = per_style
         first = per_style[style_list[0][0]]
     else:
         first = per_style["default"]
-    summary.update({k: first[k] for k in ("driving_score", "success_rate", "efficiency", "comfort", "abilities")})
+    summary.update({k: first[k] for k in ("driving_score", "success_rate", "efficiency", "comfort", "abilities",
+                                          "style_quantities")})
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     _write_csv(out / "routes.csv", records)
     return summary
