@@ -17,8 +17,8 @@ import torch
 
 from ..eval.agents import Agent, CameraObservation
 from ..world_model.measurements import measurement_vector
-from ..world_model.train import load_world_model
-from ..world_model.vae import load_vae, prepare_images
+from ..world_model.train import load_world_model, load_world_model_vae
+from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import select_input
@@ -39,7 +39,7 @@ def check_style(style: float | None) -> float:
 def load_parts(run_dir: Path) -> tuple:
     """The frozen world model and image VAE of RUN (eval mode)."""
     wm_dir = Path(run_dir) / "world_model"
-    return load_world_model(wm_dir).eval(), load_vae(wm_dir / "vae" / "vae.safetensors")
+    return load_world_model(wm_dir).eval(), load_world_model_vae(wm_dir)
 
 
 class PolicyAgent(Agent):

@@ -2,9 +2,11 @@
 
     r^_t(alpha) = MLP_r([e_t; c_alpha])     gamma^_t = sigma(MLP_gamma(e_t))     I^_t^(n) = D_img(W_d [e_t; e_ext^(n)])
 
-One decoder is shared by all cameras; which camera it draws is told by that camera's extrinsics embedding. On the CPU
-path the decoder predicts each camera's VAE latent map (reconstruction in VAE-latent space; pixels come from the
-frozen VAE decoder for inspection); on the pixel path a VAE-style decoder continues to pixels.
+One decoder is shared by all cameras; which camera it draws is told by that camera's extrinsics embedding. It always
+predicts each camera's VAE latent map. On the latent path (CPU presets) that map is the reconstruction (loss in
+VAE-latent space; pixels come from the frozen VAE decoder for inspection only); on the pixel path
+(`recon_target="pixels"`, `crispdrive.world_model.pixels`) the map continues through the jointly fine-tuned VAE
+decoder to pixels, and the loss is on pixels.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ class MeasurementHead(nn.Module):
 
 
 class LatentMapDecoder(nn.Module):
-    """D_img on the CPU path: (…, d_e) + camera embedding -> the camera's VAE latent map (C, h, w)."""
+    """D_img up to the VAE latent map: (…, d_e) + camera embedding -> the camera's VAE latent map (C, h, w)."""
 
     def __init__(self, cfg: WorldModelConfig, d_e: int, latent_hw: int):
         super().__init__()

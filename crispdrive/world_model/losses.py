@@ -5,6 +5,11 @@
 
 The reward target r_t is recomputed from the logged raw reward quantities under a style configuration alpha sampled
 per sequence, so the reward head learns r(s, a; alpha) from one episode rescored for many alpha.
+
+What I_t is depends on the reconstruction path (`cfg.recon_target`, docs/design.md "Reconstruction target"): on the
+latent path (`LatentRecon`, the default) the observations are the cached VAE latent maps and I_t is that latent map;
+on the pixel path (`crispdrive.world_model.pixels.PixelRecon`) the VAE encoder turns the raw frames into the latent
+maps the model observes, the decoder head's latent map goes through the VAE decoder, and I_t is the frame in [0, 1].
 """
 
 from __future__ import annotations
@@ -68,7 +73,7 @@ def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Gener
         y = torch.maximum(label_grid(batch["rel_grid_dist"], n_reg), label_grid(batch["rel_grid_ttc"], n_reg))
     if kind == "random":  # same marginal rate as the real labels, positions shuffled
         rate = y.mean().clamp(0.01, 0.99)
-        y = (torch.rand(y.shape, generator=generator, device=y.device) < rate).float()
+        y = (torch.rand(y.shape, generator=generator).to(y.device) < rate).float()  # CPU generator, any device
     return y
 
 
@@ -81,16 +86,35 @@ def batch_measurements(batch: dict) -> Tensor:
     return measurement_vector(batch["speed"], batch["command"], batch["target_point"])
 
 
+class LatentRecon:
+    """Reconstruction path of `recon_target="latent"`: the batch holds cached VAE latents (`lat_mean`), the model
+    observes them as they are, and the decoder head's latent map is compared with them (VAE-latent space)."""
+
+    def observations(self, batch: dict) -> tuple[Tensor, Tensor]:
+        """(latents (B, T, N, C, h, w) the model observes, reconstruction target (T, B, ...))."""
+        lat = batch["lat_mean"].float()
+        return lat, lat.transpose(0, 1)
+
+    def render(self, lat_hat: Tensor) -> Tensor:
+        """Decoder-head latent maps (T, B, N, C, h, w) -> the prediction compared with the target."""
+        return lat_hat
+
+
 @dataclass
 class LossOutput:
     total: Tensor
     terms: dict[str, float]
 
 
-def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Generator | None = None) -> LossOutput:
-    """Assemble L_w for one batch of windows (B, T, ...) from the latent cache."""
+def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Generator | None = None,
+                     recon: LatentRecon | None = None) -> LossOutput:
+    """Assemble L_w for one batch of windows (B, T, ...).
+
+    `recon` is the reconstruction path: None or `LatentRecon()` for a batch from the latent cache, a
+    `pixels.PixelRecon` (which holds the trainable VAE) for a batch of raw `images`."""
     cfg = model.cfg
-    lat = batch["lat_mean"].float()
+    recon = recon if recon is not None else LatentRecon()
+    lat, recon_target = recon.observations(batch)
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
@@ -98,24 +122,24 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     # Style configuration sampled per sequence; reward targets rescored from the raw quantities.
     s = torch.rand(b, generator=generator)
     alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
-    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32)
+    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32).to(lat.device)
+    alpha = alpha.to(lat.device)  # drawn on the CPU (the generator's device), used where the batch is
     raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
     r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)  # (T, B)
     cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
-    recon_target = lat.transpose(0, 1)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
     y = relevance_targets(batch, cfg.relevance_labels, cfg.n_reg, generator) if cfg.relevance == "decomposed" else None
     terms: dict[str, Tensor] = {}
-    total = torch.zeros(())
+    total = torch.zeros((), device=lat.device)
     for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
         if weight <= 0:
             continue
         z_ego, z_env = (traj.z_ego, traj.z_env) if path == "post" else (traj.zr_ego, traj.zr_env)
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
-        recon = model.decoder(feats.flatten(0, 1), e_ext).view(t, b, *recon_target.shape[2:])
-        l_rec = mse(recon, recon_target)
+        lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
+        l_rec = mse(recon.render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target)
         l_rew = ((model.reward(feats, c_alpha) - r_target) ** 2).mean()
         l_con = continuation_nll(model.cont(feats), cont_target)
         terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con

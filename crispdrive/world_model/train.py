@@ -1,10 +1,16 @@
 """Stage 1 training: pretrain the camera VAE, cache the dataset's latents once, train the dynamics on latents.
 
+That is the latent path (`recon_target="latent"`, every CPU preset). The pixel path (`recon_target="pixels"`, the
+`paper` preset; `crispdrive.world_model.pixels`) pretrains the VAE the same way but builds no latent cache: the
+dynamics train on raw image windows read from the dataset, through the VAE, which is fine-tuned jointly and saved
+with every checkpoint (`step-XXXXXXX.vae.safetensors`).
+
 Run directory layout (RUN is shared with the later stages):
 
     RUN/world_model/config.json            resolved WorldModelConfig
     RUN/world_model/vae/vae.safetensors    image VAE (+ its sidecars), RUN/world_model/latents/ the latent cache
-    RUN/world_model/ckpt/step-XXXXXXX.*    checkpoints (safetensors weights, optimiser state, JSON metadata)
+    RUN/world_model/ckpt/step-XXXXXXX.*    checkpoints (safetensors weights, optimiser state, JSON metadata; on the
+                                           pixel path also the fine-tuned VAE, step-XXXXXXX.vae.safetensors)
     RUN/world_model/ckpt/latest.json       pointer to the newest complete checkpoint (written last, atomically)
     RUN/world_model/tb/                    TensorBoard scalars
     RUN/world_model/metrics.json           final metrics;  RUN/world_model/images/*.png  pictures
@@ -36,10 +42,14 @@ from .model import WorldModel
 CODE_VERSION = "crispdrive-wm-2"
 STEP_KEYS = ["lat_mean", "prev_action", "is_first", "is_terminal", "rel_grid_dist", "rel_grid_ttc"] + \
     [f"rt_{k}" for k in RAW_NAMES]
+VAE_SUFFIX = ".vae.safetensors"  # the fine-tuned VAE of a pixel-path checkpoint, beside step-XXXXXXX.safetensors
 
 
 def step_keys(cfg: WorldModelConfig) -> list[str]:
-    return STEP_KEYS + (list(MEAS_KEYS) if cfg.use_measurements else [])
+    """Step keys a training window needs: the latent path reads `lat_mean` from the latent cache, the pixel path
+    reads raw `images` from the dataset."""
+    keys = STEP_KEYS if cfg.recon_target == "latent" else ["images"] + STEP_KEYS[1:]
+    return keys + (list(MEAS_KEYS) if cfg.use_measurements else [])
 
 
 def resolve_device(spec: str) -> torch.device:
@@ -52,13 +62,20 @@ def resolve_device(spec: str) -> torch.device:
     return torch.device(spec)
 
 
-def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer, step: int, meta: dict) -> Path:
+def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
+                    vae=None) -> Path:
+    """Write checkpoint `step`; `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     stem = ckpt_dir / f"step-{step:07d}"
     tmp = stem.with_name(f".{stem.name}.{os.getpid()}.safetensors")
     save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp),
               metadata={"step": str(step), "code_version": CODE_VERSION})
     os.replace(tmp, stem.with_suffix(".safetensors"))
+    if vae is not None:
+        from .vae import _weights_bytes, vae_digest
+
+        _atomic_bytes(stem.with_name(stem.name + VAE_SUFFIX), _weights_bytes(vae, step, vae_digest(vae)))
+        meta = {**meta, "vae_file": stem.name + VAE_SUFFIX}
     import io
 
     buf = io.BytesIO()
@@ -70,8 +87,10 @@ def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimize
     return stem
 
 
-def load_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer | None = None) -> int:
-    """Load the newest complete checkpoint; returns its step (0 when there is none)."""
+def load_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer | None = None,
+                    vae=None) -> int:
+    """Load the newest complete checkpoint; returns its step (0 when there is none). With `vae` (pixel path), also
+    load the checkpoint's fine-tuned VAE into it."""
     latest = ckpt_dir / "latest.json"
     if not latest.exists():
         return 0
@@ -81,10 +100,25 @@ def load_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimize
     if meta.get("code_version") != CODE_VERSION:
         raise ValueError(f"checkpoint {stem} is from model version {meta.get('code_version')!r}; this code reads "
                          f"{CODE_VERSION!r} (start a new run directory)")
+    saved = meta.get("config", {}).get("recon_target", "latent")
+    if saved != model.cfg.recon_target:
+        raise ValueError(f"checkpoint {stem} was trained with recon_target={saved!r}, this run has "
+                         f"recon_target={model.cfg.recon_target!r} (start a new run directory)")
     model.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))))
+    if vae is not None:
+        vae.load_state_dict(_read_checkpoint_vae(stem, meta)[0])
     if opt is not None:
         opt.load_state_dict(torch.load(stem.with_suffix(".opt.pt"), weights_only=False))
     return int(info["step"])
+
+
+def _read_checkpoint_vae(stem: Path, meta: dict) -> tuple[dict, object]:
+    from .vae import _read_weights
+
+    name = meta.get("vae_file")
+    if not name:
+        raise ValueError(f"checkpoint {stem} holds no VAE (not a recon_target='pixels' checkpoint)")
+    return _read_weights(stem.parent / name)
 
 
 def _batch(ds: WindowDataset, idx: np.ndarray, device: torch.device) -> dict:
@@ -97,26 +131,67 @@ def _seeded(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]
     return np.random.default_rng([seed, step]), torch.Generator().manual_seed(seed * 7_919 + step)
 
 
+def _pixel_setup(data_dir: Path, ds: WindowDataset, cfg: WorldModelConfig, vae_path: str | Path | None,
+                 device: torch.device):
+    """The pixel path's VAE (initialised from `vae_path`) after checking it against the dataset and the config."""
+    from .vae import load_vae
+
+    if vae_path is None:
+        raise ValueError("recon_target='pixels' trains through the image VAE: pass vae_path= (the pretrained VAE)")
+    vae = load_vae(vae_path, device).train()
+    n_cam, h, w = (int(x) for x in ds.specs["images"].shape[:3])
+    s = vae.config.image_size
+    if n_cam != cfg.num_cameras:
+        raise ValueError(f"dataset {data_dir} has {n_cam} cameras; the config expects {cfg.num_cameras}")
+    if vae.config.latent_ch != cfg.vae_latent_ch:
+        raise ValueError(f"VAE {vae_path} has {vae.config.latent_ch} latent channels; the config expects "
+                         f"{cfg.vae_latent_ch}")
+    if h != w or h % s:
+        raise ValueError(f"dataset {data_dir} has {h}x{w} images; the VAE {vae_path} reads {s}x{s} (or square "
+                         f"frames an integer multiple of it)")
+    return vae
+
+
 def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelConfig, device: torch.device,
                    resume: bool = True, progress: bool = True, checkpoint_every: int = 100,
-                   stop_after: int | None = None) -> dict:
-    """Train the world model on a latent cache. `stop_after` ends the call after that many steps (tests of resume)."""
+                   stop_after: int | None = None, vae_path: str | Path | None = None) -> dict:
+    """Train the world model. `stop_after` ends the call after that many steps (tests of resume).
+
+    Latent path (`cfg.recon_target == "latent"`): `latent_dir` is a latent cache. Pixel path ("pixels"): `latent_dir`
+    is the raw dataset directory and `vae_path` the pretrained VAE, which initialises the jointly trained VAE (a
+    resumed run takes the VAE from its checkpoint instead)."""
+    from .losses import LatentRecon
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=step_keys(cfg), static_keys=["extrinsics"])
     if len(ds) == 0:
         raise ValueError(f"{latent_dir}: no window of {cfg.seq_len} steps (episodes too short or no episodes)")
-    probe = ds[0]
-    lat_shape = tuple(probe["lat_mean"].shape[1:])
-    if lat_shape[0] != cfg.num_cameras or lat_shape[1] != cfg.vae_latent_ch:
-        raise ValueError(f"latent cache {latent_dir} holds {lat_shape[0]} cameras x {lat_shape[1]} latent channels; "
-                         f"the config expects {cfg.num_cameras} x {cfg.vae_latent_ch}")
+    vae = None
+    if cfg.recon_target == "pixels":
+        vae = _pixel_setup(Path(latent_dir), ds, cfg, vae_path, device)
+        from .pixels import PixelRecon
+
+        recon, latent_hw = PixelRecon(vae), vae.config.latent_size
+    else:
+        probe = ds[0]
+        lat_shape = tuple(probe["lat_mean"].shape[1:])
+        if lat_shape[0] != cfg.num_cameras or lat_shape[1] != cfg.vae_latent_ch:
+            raise ValueError(f"latent cache {latent_dir} holds {lat_shape[0]} cameras x {lat_shape[1]} latent "
+                             f"channels; the config expects {cfg.num_cameras} x {cfg.vae_latent_ch}")
+        recon, latent_hw = LatentRecon(), lat_shape[-1]
     torch.manual_seed(cfg.seed)
-    model = WorldModel(cfg, latent_hw=lat_shape[-1]).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    model = WorldModel(cfg, latent_hw=latent_hw).to(device)
+    params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_dir = out_dir / "ckpt"
-    start = load_checkpoint(ckpt_dir, model, opt) if resume else 0
+    start = load_checkpoint(ckpt_dir, model, opt, vae=vae) if resume else 0
+    meta_extra = {}
+    if vae is not None:
+        from .vae import read_vae_info
+
+        meta_extra["vae_init"] = {"path": str(Path(vae_path).resolve()), "digest": read_vae_info(vae_path).digest}
     style = StyleSpace()
     from torch.utils.tensorboard import SummaryWriter
 
@@ -132,7 +207,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
         while step < cfg.steps:
             rng, gen = _seeded(cfg.seed, step)
             batch = _batch(ds, rng.integers(0, len(ds), cfg.batch_size), device)
-            out = world_model_loss(model, batch, style, gen)
+            out = world_model_loss(model, batch, style, gen, recon=recon)
             if not torch.isfinite(out.total):
                 skipped += 1  # NaN/Inf guard: skip and report, never apply
                 tb.add_scalar("train/skipped_steps", skipped, step)
@@ -140,7 +215,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
                 continue
             opt.zero_grad(set_to_none=True)
             out.total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
             step += 1
             history.append(out.terms)
@@ -150,7 +225,8 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
                 bar.update(1)
                 bar.set_postfix(loss=f"{out.terms['total']:.3f}", recon=f"{out.terms.get('post/recon', 0):.3f}")
             if step % checkpoint_every == 0 or step == cfg.steps:
-                save_checkpoint(ckpt_dir, model, opt, step, {"config": cfg.to_dict(), "skipped": skipped})
+                save_checkpoint(ckpt_dir, model, opt, step, {"config": cfg.to_dict(), "skipped": skipped,
+                                                             **meta_extra}, vae=vae)
             if stop_after is not None and step - start >= stop_after:
                 break
     finally:
@@ -168,7 +244,8 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
 
 def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModelConfig, device: torch.device,
                       resume: bool = True, progress: bool = True) -> dict:
-    """The whole stage: VAE pretraining -> latent cache -> dynamics. Each part resumes where it stopped."""
+    """The whole stage: VAE pretraining -> latent cache -> dynamics (latent path), or VAE pretraining -> dynamics on
+    raw images through the jointly fine-tuned VAE (pixel path). Each part resumes where it stopped."""
     from .latent_cache import build_latent_cache, check_cache
     from .vae import pretrain_vae
 
@@ -179,11 +256,21 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     vae_metrics = pretrain_vae(data_dir, vae_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch,
                                image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
                                resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch)
+    vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
+    if cfg.recon_target == "pixels":
+        from .pixels import pixel_rollout_strip
+
+        metrics = train_dynamics(data_dir, wm, cfg, device, resume=resume, progress=progress, vae_path=vae_path)
+        metrics["vae"] = vae_summary
+        model, vae = load_world_model(wm, device="cpu"), load_world_model_vae(wm, device="cpu")
+        metrics["images"] = [str(pixel_rollout_strip(model, vae, data_dir, wm / "images" / "rollout.png"))]
+        (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        return metrics
     latents = wm / "latents"
     build_latent_cache(data_dir, vae_path, latents, device=device, progress=progress)
     check_cache(latents, vae_path)
     metrics = train_dynamics(latents, wm, cfg, device, resume=resume, progress=progress)
-    metrics["vae"] = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
+    metrics["vae"] = vae_summary
     from .vae import load_vae
     from .visualize import rollout_strip
 
@@ -207,6 +294,26 @@ def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> 
     model = WorldModel(cfg, latent_hw=_latent_hw(weights, cfg))
     load_checkpoint(wm_dir / "ckpt", model)
     return model.to(device)
+
+
+def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu"):
+    """The image VAE whose encoder makes the latents the newest checkpoint's model observes (eval mode): the VAE
+    fine-tuned with the model (saved in the checkpoint) on the pixel path, the pretrained RUN/world_model/vae on the
+    latent path."""
+    from .vae import ImageVAE, load_vae
+
+    wm_dir = Path(wm_dir)
+    latest = wm_dir / "ckpt" / "latest.json"
+    if not latest.exists():
+        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
+    stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    if meta.get("config", {}).get("recon_target", "latent") != "pixels":
+        return load_vae(wm_dir / "vae" / "vae.safetensors", device)
+    tensors, info = _read_checkpoint_vae(stem, meta)
+    vae = ImageVAE.from_config(info.config)
+    vae.load_state_dict(tensors)
+    return vae.to(device).eval()
 
 
 def _latent_hw(weights: dict, cfg: WorldModelConfig) -> int:

@@ -1,0 +1,112 @@
+"""PPO in imagination: runs, resumes exactly, the update moves the policy the way the advantages say."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from crispdrive.policy.actor_critic import ActorCritic
+from crispdrive.policy.config import PolicyConfig, get_preset
+from crispdrive.policy.imagination import Rollout, StartStates
+from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
+from crispdrive.world_model.train import load_world_model
+
+CPU = torch.device("cpu")
+
+
+def _weights(ac):
+    return {k: v.clone() for k, v in ac.state_dict().items()}
+
+
+def test_train_policy_runs_and_resumes_exactly(wm_run, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        shutil.copytree(wm_run / "world_model", d / "world_model")
+    cfg = get_preset("debug").override(updates=4, checkpoint_every=2)
+    m = train_policy(a, cfg, CPU, progress=False)
+    assert m["updates"] == 4 and m["start_states"] > 0 and m["imagined_steps_per_s"] > 0
+    assert (a / "policy" / "ckpt" / "latest.json").exists() and (a / "policy" / "config.json").exists()
+    assert any((a / "policy" / "tb").iterdir())
+    train_policy(b, cfg, CPU, progress=False, stop_after=2)
+    resumed = train_policy(b, cfg, CPU, progress=False)
+    assert resumed["new_updates"] == 2
+    wa, wb = _weights(load_policy(a)[0]), _weights(load_policy(b)[0])
+    for k in wa:
+        assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+
+
+def test_start_states_never_cross_episodes(wm_run):
+    model = load_world_model(wm_run / "world_model")
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    from crispdrive.data.format import scan_episodes
+
+    n0, n1 = (r.length for r in scan_episodes(wm_run / "world_model" / "latents"))
+    # Starts 3..n0-1 and n0+3..n0+n1-1, never n0..n0+2 (their context would reach into the first episode).
+    assert set(st.valid.tolist()) == set(range(3, n0)) | set(range(n0 + 3, n0 + n1))
+    last = n0 + n1 - 1
+    traj = st.gather(torch.tensor([3, last]))
+    assert traj.z_ego.shape[:2] == (4, 2)
+    assert torch.equal(traj.z_ego[-1, 1], st.z_ego[last]) and torch.equal(traj.z_ego[0, 0], st.z_ego[0])
+
+
+def _rollout(tau=3, b=64, d=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    acts = torch.rand(tau, b, 2, generator=g) * 2 - 1
+    return Rollout(inputs=torch.randn(tau + 1, b, d, generator=g), actions=acts, logp=torch.zeros(tau, b),
+                   values=torch.zeros(tau + 1, b), rewards=acts[..., 1].clone(),  # reward = throttle
+                   continues=torch.ones(tau, b), style=torch.rand(b, generator=g), alpha_norm=torch.rand(b, 5, generator=g))
+
+
+def test_update_moves_the_policy_towards_rewarded_actions():
+    torch.manual_seed(0)
+    ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
+    cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, entropy_coef=0.0)
+    ro = _rollout()
+    with torch.no_grad():
+        h = ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])
+        ro.logp = ac.dist(h).log_prob(ro.actions)
+        before = ac.dist(h).mean()[..., 1].mean()
+    for k in range(5):
+        ppo_update(ac, torch.optim.Adam(ac.parameters(), lr=cfg.lr), ro, cfg, torch.Generator().manual_seed(k))
+    with torch.no_grad():
+        after = ac.dist(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])).mean()[..., 1].mean()
+    assert after > before + 0.05
+
+
+def test_trajectory_return_variant_gives_one_advantage_per_trajectory():
+    ro = _rollout()
+    adv, ret = advantages(ro, PolicyConfig(variant="trajectory_return"))
+    assert torch.allclose(adv, adv[:1].expand_as(adv))
+    assert abs(float(adv[0].mean())) < 1e-5 and abs(float(adv[0].std(unbiased=False)) - 1) < 1e-3
+    gae_adv, _ = advantages(ro, PolicyConfig())
+    assert not torch.allclose(gae_adv, gae_adv[:1].expand_as(gae_adv))
+
+
+def test_ppo_longer_and_bad_options():
+    assert PolicyConfig(variant="ppo_longer", updates=10, longer_factor=2.0).ppo_updates == 20
+    with pytest.raises(ValueError, match="variant='sac'"):
+        PolicyConfig(variant="sac")
+    with pytest.raises(ValueError, match="group_size"):
+        PolicyConfig(group_size=1)
+    with pytest.raises(ValueError, match="unknown policy options"):
+        get_preset("debug").override(colour=1)
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_preset("huge")
+
+
+def test_checkpoint_of_another_version_is_refused(wm_run, tmp_path):
+    run = tmp_path / "r"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    train_policy(run, get_preset("debug").override(updates=1), CPU, progress=False)
+    latest = json.loads((run / "policy" / "ckpt" / "latest.json").read_text())
+    meta_path = run / "policy" / "ckpt" / f"{latest['stem']}.json"
+    meta = json.loads(meta_path.read_text())
+    meta["code_version"] = "crispdrive-policy-0"
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=f"model version 'crispdrive-policy-0'; this code reads '{CODE_VERSION}'"):
+        load_policy(run)
+    with pytest.raises(ValueError, match="no policy checkpoint"):
+        load_policy(tmp_path / "nothing")
