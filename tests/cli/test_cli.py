@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import subprocess
 import sys
 
@@ -44,6 +46,18 @@ def test_bad_input_names_the_value(tmp_path, capsys):
     assert "9" in capsys.readouterr().err
 
 
+def test_demo_runs_the_whole_pipeline_at_debug_scale(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--preset", "debug", "--episodes", "2", "--max-steps", "30",
+                 "--eval-scenarios", "HardBrake", "--workers", "1", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "crisp-drive/grpo (aggressive)" in text and "lane-keep" in text and "demo done in" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["eval"]["routes"] == 1 and len(summary["eval"]["results"]) == 9
+    for stage in ("world_model", "policy", "grpo"):
+        assert (out / "run" / stage / "ckpt" / "latest.json").exists()
+
+
 def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "crispdrive.cli.main", "scenarios"], capture_output=True, text=True,
                        timeout=120)
@@ -68,6 +82,20 @@ def test_train_world_model_debug_end_to_end(tmp_path, capsys):
     # A rerun resumes: nothing new to do for the dynamics.
     assert main(args) == 0
     assert "trained to step 6" in capsys.readouterr().out
+    # Stage 2 on the same run: PPO in imagination, GRPO in closed loop, then the learned agent on the bench.
+    assert main(["train-policy", "--run", str(run), "--preset", "debug", "--device", "cpu", "--quiet"]) == 0
+    assert "trained by PPO in imagination to update 3" in capsys.readouterr().out
+    assert main(["finetune", "--run", str(run), "--preset", "debug", "--quiet", "--set", "grpo_max_steps=8"]) == 0
+    assert "fine-tuned by GRPO to update 1" in capsys.readouterr().out
+    ev = tmp_path / "ev"
+    assert main(["evaluate", "--agent", str(run), "--out", str(ev), "--seeds", "1000000", "--style", "conservative,0.8",
+                 "--max-steps", "5", "--image-size", "32", "--quiet"]) == 0
+    summary = json.loads((ev / "summary.json").read_text())
+    assert set(summary["styles_results"]) == {"conservative", "s=0.8"} and summary["num_routes"] == 30
+    assert main(["evaluate", "--agent", str(run), "--out", str(tmp_path / "ev2"), "--style", "1.5", "--quiet"]) == 2
+    assert "1.5" in capsys.readouterr().err
+    assert main(["train-policy", "--run", str(tmp_path / "empty"), "--quiet"]) == 2
+    assert "no trained world model" in capsys.readouterr().err
     assert main(["train-world-model", "--data", str(tmp_path / "nope"), "--run", str(run)]) == 2
     assert "no such dataset directory" in capsys.readouterr().err
     assert main(["train-world-model", "--data", str(data), "--run", str(run), "--preset", "huge"]) == 2
