@@ -38,10 +38,12 @@ class StartStates:
     prior_env: Tensor
     valid: Tensor  # (V,) step indices usable as starts
     context: int
+    actions: Tensor | None = None  # (S, 2) the logged (expert) action taken after observing each step
 
     def to(self, device: torch.device | str) -> "StartStates":
         return StartStates(*(getattr(self, k).to(device) for k in ("h_ego", "h_env", "z_ego", "z_env", "prior_ego",
-                                                                      "prior_env", "valid")), context=self.context)
+                                                                      "prior_env", "valid")), context=self.context,
+                           actions=None if self.actions is None else self.actions.to(device))
 
     @classmethod
     @torch.no_grad()
@@ -51,8 +53,9 @@ class StartStates:
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
         keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first", "speed",
-                                                                  "command", "target_point"))]
-        parts: dict[str, list[Tensor]] = {k: [] for k in ("h_ego", "h_env", "z_ego", "z_env", "prior_ego", "prior_env")}
+                                                                  "command", "target_point"))] + ["action"]
+        parts: dict[str, list[Tensor]] = {k: [] for k in ("h_ego", "h_env", "z_ego", "z_env", "prior_ego", "prior_env",
+                                                           "actions")}
         valid, offset = [], 0
         it = recs
         if progress:
@@ -63,6 +66,7 @@ class StartStates:
             if offset >= max_steps:
                 break
             w = read_window(rec.path, 0, rec.length, keys)
+            parts["actions"].append(torch.as_tensor(np.asarray(w.pop("action")), dtype=torch.float32))
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
             batch["extrinsics"] = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
             traj = model.observe_batch(batch)
@@ -74,6 +78,14 @@ class StartStates:
             valid.append(torch.arange(offset + context - 1, offset + rec.length))
             offset += rec.length
         return cls(**{k: torch.cat(v) for k, v in parts.items()}, valid=torch.cat(valid), context=context)
+
+    @torch.no_grad()
+    def decision_features(self, model: WorldModel, idx: Tensor, policy_input: str) -> Tensor:
+        """The policy's world-model input at the observed steps `idx` (B,), from their causal context — what the
+        driving agent computes there."""
+        traj = self.gather(idx)
+        dec = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
+        return select_input(model, dec.features[-1], policy_input)
 
     def __len__(self) -> int:
         return int(self.valid.numel())

@@ -22,7 +22,7 @@ import torch
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..world_model.model import WorldModel
 from ..world_model.train import load_world_model
-from .actor_critic import ActorCritic
+from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .losses import gae, normalise_advantages, ppo_policy_loss, value_loss
@@ -47,7 +47,10 @@ def advantages(ro: Rollout, cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tens
 
 
 def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
-               generator: torch.Generator) -> dict[str, float]:
+               generator: torch.Generator, bc: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+               bc_weight: float = 0.0) -> dict[str, float]:
+    """One PPO update on an imagined batch. `bc` = (features, expert actions, normalised alpha) of observed steps
+    adds the (optional, not in the paper) expert-action term -bc_weight * log pi(a_expert | h)."""
     adv, ret = advantages(ro, cfg)
     tau, b = ro.actions.shape[:2]
     flat = {"x": ro.inputs[:-1].reshape(tau * b, -1), "a": ro.actions.reshape(tau * b, -1),
@@ -68,6 +71,11 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             vl = value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.clip_eps)
             ent = d.entropy().mean()
             loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
+            if bc is not None and bc_weight > 0:
+                k = torch.randint(bc[0].shape[0], (mb,), generator=generator)
+                nll = -ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob(bc[1][k]).mean()
+                loss = loss + bc_weight * nll
+                stats.setdefault("bc_nll", []).append(float(nll))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
@@ -124,7 +132,13 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             torch.manual_seed(cfg.seed * 7_919 + step)
             ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen)
-            stats = ppo_update(ac, opt, ro, cfg, gen)
+            bc, w = None, cfg.bc_coef * (1.0 - step / total)
+            if w > 0:
+                idx = starts.valid[torch.randint(len(starts), (cfg.batch,), generator=gen)]
+                feats = starts.decision_features(model, idx.to(device), cfg.policy_input)
+                _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
+                bc = (feats, starts.actions[idx.to(device)].clamp(-1, 1), an.to(device))
+            stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
             step += 1
             history.append(stats)
             for k, v in stats.items():

@@ -110,3 +110,23 @@ def test_checkpoint_of_another_version_is_refused(wm_run, tmp_path):
         load_policy(run)
     with pytest.raises(ValueError, match="no policy checkpoint"):
         load_policy(tmp_path / "nothing")
+
+
+def test_expert_action_term_pulls_the_actor_towards_the_expert():
+    torch.manual_seed(0)
+    ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
+    ro = _rollout()
+    ro.rewards.zero_()
+    g = torch.Generator().manual_seed(3)
+    feats, an = torch.randn(128, 6, generator=g), torch.rand(128, 5, generator=g)
+    expert = torch.tensor([[0.5, -0.6]]).expand(128, -1)
+    with torch.no_grad():
+        ro.logp = ac.dist(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])).log_prob(ro.actions)
+        before = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
+    cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3)
+    opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
+    for k in range(5):
+        stats = ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), (feats, expert, an), bc_weight=1.0)
+    with torch.no_grad():
+        after = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
+    assert after > before + 0.5 and "bc_nll" in stats
