@@ -10,7 +10,7 @@ The recurrence is driven by posterior samples while observing and by refined pri
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor, nn
@@ -20,7 +20,7 @@ from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder, check_shape
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .measurements import D_MEAS
-from .relevance import decision_representation, make_relevance
+from .relevance import RelevanceOutput, decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
 from .temporal import PriorHistory, make_temporal
@@ -55,6 +55,12 @@ class Decision:
 
 def _stack_gauss(gs: list[Gaussian]) -> Gaussian:
     return Gaussian(torch.stack([g.mean for g in gs]), torch.stack([g.std for g in gs]))
+
+
+def _stack_rel(rels: list[RelevanceOutput]) -> RelevanceOutput:
+    """Per-step relevance outputs (B, ...) -> one time-major RelevanceOutput (T, B, ...)."""
+    return RelevanceOutput(*(None if getattr(rels[0], f.name) is None else torch.stack([getattr(r, f.name) for r in rels])
+                             for f in fields(rels[0])))
 
 
 class WorldModel(nn.Module):
@@ -135,17 +141,20 @@ class WorldModel(nn.Module):
         )
 
     # ------------------------------------------------------------------------------------------ decision
-    def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor) -> Decision:
-        """Relevance decomposition per step and e~ over causal prefixes (eq. et_method); inputs (T, B, ...)."""
+    def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor,
+               rel: RelevanceOutput | None = None) -> Decision:
+        """Relevance decomposition per step and e~ over causal prefixes (eq. et_method); inputs (T, B, ...).
+
+        `rel` (time-major fields (T, B, ...)) reuses per-step relevance outputs already computed — the decomposition
+        of a step does not depend on the others, so imagination computes it once per new step."""
         t, b = z_ego.shape[:2]
-        rel = self.relevance(z_ego.flatten(0, 1), z_env.flatten(0, 1))
-
-        def tb(x):
-            return None if x is None else x.view(t, b, *x.shape[1:])
-
-        e_tilde = decision_representation(self.ego_proj(z_ego), tb(rel.z_r), tb(rel.z_n))
+        if rel is None:
+            flat = self.relevance(z_ego.flatten(0, 1), z_env.flatten(0, 1))
+            rel = RelevanceOutput(*(None if x is None else x.view(t, b, *x.shape[1:])
+                                    for x in (getattr(flat, f.name) for f in fields(flat))))
+        e_tilde = decision_representation(self.ego_proj(z_ego), rel.z_r, rel.z_n)
         feats = torch.cat([e_tilde, h_ego, z_ego, h_env, z_env], -1)
-        return Decision(e_tilde, feats, tb(rel.attention), tb(rel.rho))
+        return Decision(e_tilde, feats, rel.attention, rel.rho)
 
     def style_embedding(self, alpha_norm: Tensor) -> Tensor:
         return self.style(alpha_norm)
@@ -178,9 +187,11 @@ class WorldModel(nn.Module):
         c0 = start + 1 - context
         seq_ego, seq_env = list(traj.z_ego[c0:start + 1]), list(traj.z_env[c0:start + 1])
         seq_he, seq_hv = list(traj.h_ego[c0:start + 1]), list(traj.h_env[c0:start + 1])
+        rels = [self.relevance(ze, zv) for ze, zv in zip(seq_ego, seq_env)]  # once per step, reused below
         for k in range(horizon):
             if policy is not None:
-                dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
+                dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv),
+                                  _stack_rel(rels))
                 a = policy(dec.features[-1])
             else:
                 a = actions[k]
@@ -191,6 +202,9 @@ class WorldModel(nn.Module):
             buf, mask = self.history.push(buf, mask, torch.cat([zp_ego, zp_env], -1))
             z_ego, z_env = ref.z_ego, ref.z_env
             seq_ego.append(z_ego), seq_env.append(z_env), seq_he.append(h_ego), seq_hv.append(h_env)
-        dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv))
+            if policy is not None:
+                rels.append(self.relevance(z_ego, z_env))
+        dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv),
+                          _stack_rel(rels) if policy is not None else None)
         return Decision(dec.e_tilde[context:], dec.features[context:], dec.attention[context:],
                         None if dec.rho is None else dec.rho[context:])

@@ -164,3 +164,15 @@ def test_imagined_action_at_k_never_depends_on_later_states():
     assert m.imagine(traj, start=0, horizon=5, actions=acts).features.shape[0] == 5
     with pytest.raises(ValueError, match="exactly one"):
         m.imagine(traj, start=0, horizon=2)
+
+
+def test_decide_with_per_step_relevance_equals_decide_over_the_window():
+    from crispdrive.world_model.model import _stack_rel
+
+    m = model()
+    traj = m.observe_batch(batch(m.cfg))
+    whole = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
+    rels = _stack_rel([m.relevance(ze, zv) for ze, zv in zip(traj.z_ego, traj.z_env)])
+    step = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env, rels)
+    assert torch.allclose(whole.features, step.features, atol=1e-6)
+    assert torch.allclose(whole.rho, step.rho, atol=1e-6)
