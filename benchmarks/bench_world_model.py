@@ -1,69 +1,98 @@
-"""World-model throughput on this machine: training sequence steps/s per preset (on a synthetic latent cache of the
-preset's shapes) and imagination latency (per step and for a tau = 6 rollout) with and without the temporal module.
+"""World-model throughput on this machine, in one run:
 
-    python benchmarks/bench_world_model.py [--presets debug,demo] [--steps 10]
+- training: sequence steps/s (= batch * seq_len / median seconds per update: loss, backward, Adam) of the two-branch
+  world model and of the single-branch RSSM baseline of the same width (crispdrive.world_model.baselines), on a
+  synthetic batch of each preset's shapes (ego measurements included); the two models' updates alternate so both see
+  the same load, and process CPU seconds per update are reported beside wall seconds;
+- imagination latency per step and per tau = 6 rollout (policy in the loop) at batch 1 and 1024, without and with
+  the temporal module (gated cross-attention), and for the single-branch baseline.
+
+Prints one line per measurement, then a JSON document and Markdown tables.
+
+    python benchmarks/bench_world_model.py [--train-presets demo,paper] [--imagine-presets demo] [--steps 8]
+                                           [--paper-steps 1] [--threads N] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from world_model.test_train import make_cache  # noqa: E402  (a synthetic cache of the right keys)
+from crispdrive.policy.style import StyleSpace
+from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss
+from crispdrive.world_model.config import WorldModelConfig, get_preset
+from crispdrive.world_model.losses import world_model_loss
+from crispdrive.world_model.model import WorldModel
 
-from crispdrive.policy.style import StyleSpace  # noqa: E402
-from crispdrive.world_model.config import get_preset  # noqa: E402
-from crispdrive.world_model.losses import world_model_loss  # noqa: E402
-from crispdrive.world_model.model import WorldModel  # noqa: E402
+MODELS = {"two-branch": (WorldModel, world_model_loss), "single-branch": (SingleBranchWorldModel, single_branch_loss)}
 
 
-def train_rate(preset: str, steps: int) -> dict:
-    cfg = get_preset(preset)
+def synthetic_batch(cfg: WorldModelConfig, b: int, t: int, seed: int = 0) -> dict:
+    """A batch of windows with every key the loss reads, in the shapes of `cfg` (latent maps of image_size / 8)."""
     hw = cfg.image_size // 8
-    b, t = cfg.batch_size, cfg.seq_len
-    g = torch.Generator().manual_seed(0)
+    g = torch.Generator().manual_seed(seed)
     batch = {
         "lat_mean": torch.randn(b, t, cfg.num_cameras, cfg.vae_latent_ch, hw, hw, generator=g),
         "extrinsics": torch.randn(b, cfg.num_cameras, 3, 4, generator=g),
-        "prev_action": torch.rand(b, t, 2, generator=g), "is_first": torch.zeros(b, t, dtype=torch.bool),
+        "prev_action": torch.rand(b, t, 2, generator=g) * 2 - 1,
+        "is_first": torch.zeros(b, t, dtype=torch.bool),
         "is_terminal": torch.zeros(b, t, dtype=torch.bool),
         "rel_grid_dist": (torch.rand(b, t, 8, 8, generator=g) < 0.2).to(torch.uint8),
         "rel_grid_ttc": (torch.rand(b, t, 8, 8, generator=g) < 0.1).to(torch.uint8),
+        "speed": torch.rand(b, t, generator=g) * 12,
+        "command": torch.randint(0, 6, (b, t), generator=g),
+        "target_point": torch.randn(b, t, 2, generator=g) * 10,
     }
-    for k in ("n_pass", "dest_reached", "v_parallel", "v_perp", "d_perp", "collision", "collision_speed"):
+    batch["is_first"][:, 0] = True
+    for k in RAW_NAMES:
         batch[f"rt_{k}"] = torch.rand(b, t, generator=g)
-    model = WorldModel(cfg, hw)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    return batch
+
+
+def train_rates(preset: str, steps: int, warmup: int) -> list[dict]:
+    """Median seconds per update of each model in MODELS on one fixed batch. The models' updates alternate, so both
+    see the same load on a shared machine."""
+    cfg = get_preset(preset)
+    b, t = cfg.batch_size, cfg.seq_len
+    batch = synthetic_batch(cfg, b, t)
     style = StyleSpace()
-    times = []
-    for k in range(steps + 2):
-        t0 = time.perf_counter()
-        out = world_model_loss(model, batch, style, torch.Generator().manual_seed(k))
-        opt.zero_grad()
-        out.total.backward()
-        opt.step()
-        times.append(time.perf_counter() - t0)
-    dt = float(np.median(times[2:]))
-    return {"preset": preset, "batch": b, "seq_len": t, "s_per_update": dt, "sequence_steps_per_s": b * t / dt,
-            "params_M": sum(p.numel() for p in model.parameters()) / 1e6}
+    runs = {}
+    for kind, (cls, loss_fn) in MODELS.items():
+        torch.manual_seed(0)
+        model = cls(cfg, cfg.image_size // 8)
+        runs[kind] = (model, loss_fn, torch.optim.Adam(model.parameters(), lr=cfg.lr), [], [])
+    for k in range(warmup + steps):
+        for model, loss_fn, opt, times, cpu in runs.values():
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = loss_fn(model, batch, style, torch.Generator().manual_seed(k))
+            opt.zero_grad(set_to_none=True)
+            out.total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    res = []
+    for kind, (model, _, _, times, cpu) in runs.items():
+        dt = float(np.median(times[warmup:]))
+        res.append({"preset": preset, "model": kind, "batch": b, "seq_len": t, "updates_timed": steps,
+                    "warmup": warmup, "s_per_update": dt, "sequence_steps_per_s": b * t / dt,
+                    "cpu_s_per_update": float(np.median(cpu[warmup:])),
+                    "params_M": sum(p.numel() for p in model.parameters()) / 1e6})
+    return res
 
 
 @torch.no_grad()
-def imagine_latency(preset: str, temporal: str, batch: int = 1, tau: int = 6, reps: int = 30) -> dict:
+def imagine_latency(preset: str, kind: str, temporal: str, batch: int = 1, tau: int = 6, reps: int = 30) -> dict:
     cfg = get_preset(preset).override(temporal=temporal)
-    hw = cfg.image_size // 8
-    model = WorldModel(cfg, hw).eval()
-    lat = torch.randn(batch, 4, cfg.num_cameras, cfg.vae_latent_ch, hw, hw)
-    traj = model.observe(lat, torch.randn(batch, cfg.num_cameras, 3, 4), torch.zeros(batch, 4, 2),
-                         torch.zeros(batch, 4, dtype=torch.bool))
+    cls, _ = MODELS[kind]
+    torch.manual_seed(0)
+    model = cls(cfg, cfg.image_size // 8).eval()
+    traj = model.observe_batch(synthetic_batch(cfg, batch, 4))
     policy = lambda f: torch.tanh(f[:, :2])  # noqa: E731
     for _ in range(3):
         model.imagine(traj, 3, tau, policy=policy)
@@ -71,25 +100,55 @@ def imagine_latency(preset: str, temporal: str, batch: int = 1, tau: int = 6, re
     for _ in range(reps):
         model.imagine(traj, 3, tau, policy=policy)
     per = (time.perf_counter() - t0) / reps
-    return {"preset": preset, "temporal": temporal, "batch": batch, "tau": tau, "ms_per_rollout": 1000 * per,
-            "ms_per_step": 1000 * per / tau}
+    return {"preset": preset, "model": kind, "temporal": temporal if kind == "two-branch" else "-", "batch": batch,
+            "tau": tau, "reps": reps, "ms_per_rollout": 1000 * per, "ms_per_step": 1000 * per / tau}
+
+
+def markdown(res: dict) -> str:
+    lines = ["| preset | model | batch × seq | params | s / update | CPU s / update | sequence steps / s |",
+             "|---|---|---|---|---|---|---|"]
+    for r in res["train"]:
+        lines.append(f"| {r['preset']} | {r['model']} | {r['batch']} × {r['seq_len']} | {r['params_M']:.2f} M | "
+                     f"{r['s_per_update']:.3g} | {r['cpu_s_per_update']:.3g} | {r['sequence_steps_per_s']:.0f} |")
+    lines += ["", "| preset | model | temporal | batch | ms / rollout (τ = 6) | ms / step |",
+              "|---|---|---|---|---|---|"]
+    for r in res["imagine"]:
+        lines.append(f"| {r['preset']} | {r['model']} | {r['temporal']} | {r['batch']} | {r['ms_per_rollout']:.1f} | "
+                     f"{r['ms_per_step']:.2f} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--presets", default="debug,demo")
-    p.add_argument("--steps", type=int, default=8)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--train-presets", default="demo,paper")
+    p.add_argument("--imagine-presets", default="demo")
+    p.add_argument("--steps", type=int, default=8, help="timed updates per model (after 2 warm-up updates)")
+    p.add_argument("--paper-steps", type=int, default=1,
+                   help="timed updates for the paper preset (no warm-up: one update takes minutes on a CPU)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: torch's choice; 1 is robust to other jobs on a shared machine)")
+    p.add_argument("--json", default=None, help="also write the JSON document here")
     args = p.parse_args()
-    torch.manual_seed(0)
-    res = {"threads": torch.get_num_threads(), "train": [], "imagine": []}
-    for pr in args.presets.split(","):
-        res["train"].append(train_rate(pr, args.steps))
-        print(res["train"][-1], flush=True)
-        for tmp in ("none", "gated_xattn"):
-            for b in (1, 1024):
-                res["imagine"].append(imagine_latency(pr, tmp, batch=b, reps=10 if b > 1 else 30))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    res = {"threads": torch.get_num_threads(), "torch": torch.__version__, "train": [], "imagine": []}
+    for pr in filter(None, args.train_presets.split(",")):
+        steps, warmup = (args.paper_steps, 0) if pr == "paper" else (args.steps, 2)
+        for r in train_rates(pr, steps, warmup):
+            res["train"].append(r)
+            print(r, flush=True)
+    for pr in filter(None, args.imagine_presets.split(",")):
+        for b in (1, 1024):
+            reps = 10 if b > 1 else 30
+            for kind, tmp in (("two-branch", "none"), ("two-branch", "gated_xattn"), ("single-branch", "none")):
+                res["imagine"].append(imagine_latency(pr, kind, tmp, batch=b, reps=reps))
                 print(res["imagine"][-1], flush=True)
-    print(json.dumps(res))
+    doc = json.dumps(res)
+    print(doc)
+    print(markdown(res))
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(doc)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,225 @@
+"""Baselines of the world model: a plain single-branch RSSM ("Base WM") of the same width as the two-branch model.
+
+The single-branch RSSM follows DreamerV3's RSSM (Hafner et al., 2023) with diagonal Gaussian instead of categorical
+latents, and with the encoder, heads and loss terms of the Crisp-Drive world model, so that what differs from
+`crispdrive.world_model.model.WorldModel` is only the dynamics:
+
+    h_t = GRU(h_{t-1}, [z_{t-1}; a_{t-1}])        one recurrent state, d_h = d_h_ego + d_h_env
+    prior:     z^_t ~ p(. | h_t)                   one stochastic state, d_z = d_ego + d_env
+    posterior: z_t  ~ q(. | v_t, h_t)
+
+- no split into an ego (action-driven) and an environment branch: the action enters the one recurrence;
+- no temporal refinement of the priors (the prior path reads the raw prior samples z^_t);
+- no relevance decomposition and no decision representation e~: the heads (reward with the style embedding,
+  continuation, latent-map decoder, measurements) read the model state [h_t; z_t].
+
+The loss (`single_branch_loss`) mirrors `world_model_loss` term by term — reconstruction of the cached VAE latents,
+reward rescored from the raw reward quantities under a style sampled per sequence, continuation, measurements, on the
+posterior path and on the prior path with the config's head weights — with one KL(q || p) under the free-nats floor
+(weight beta_1; beta_1 = beta_2 in every preset). There is no relevance term. Like the two-branch model (and unlike
+DreamerV3) there is no KL balancing, symlog or two-hot reward: the comparison isolates the dynamics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..policy.style import StyleEncoder, StyleSpace, reward_from_raw
+from ..sim.reward import RAW_NAMES
+from .config import WorldModelConfig
+from .encoder import MultiCameraEncoder, check_shape
+from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
+from .losses import LossOutput, batch_measurements, continuation_nll, kl_with_free_nats, mse
+from .measurements import D_MEAS
+from .rssm import GaussianHead, Recurrent
+from .state import Gaussian
+
+
+def _stack_gauss(gs: list[Gaussian]) -> Gaussian:
+    return Gaussian(torch.stack([g.mean for g in gs]), torch.stack([g.std for g in gs]))
+
+
+@dataclass
+class SingleTrajectory:
+    """Per-step states of an observed window, stacked time-major (T, B, ...)."""
+
+    h: Tensor  # (T, B, d_h) deterministic states
+    post: Gaussian  # q(z_t | v_t, h_t), (T, B, d_z)
+    prior: Gaussian  # p(z_t | h_t)
+    z: Tensor  # posterior samples
+    z_prior: Tensor  # prior samples z^ (the prior path of the loss)
+
+
+@dataclass
+class SingleImagined:
+    """The imagined steps 1..horizon of a rollout (time-major)."""
+
+    h: Tensor  # (H, B, d_h)
+    z: Tensor  # (H, B, d_z) prior samples
+    features: Tensor  # (H, B, d_h + d_z): [h; z], what the heads read
+
+
+class SingleBranchRSSM(nn.Module):
+    """One GRU over [z; a], one prior head p(z | h), one posterior head q(z | [v; h]); Gaussian latents."""
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.d_h = cfg.d_h_ego + cfg.d_h_env
+        self.d_z = cfg.d_ego + cfg.d_env
+        hid = cfg.head_hidden
+        self.rec = Recurrent(self.d_z + cfg.d_action, self.d_h, hid)
+        self.prior_head = GaussianHead(self.d_h, self.d_z, hid, cfg.min_std)
+        self.post_head = GaussianHead(cfg.d_v + self.d_h, self.d_z, hid, cfg.min_std)
+
+    def initial(self, batch: int, device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+        """(h_0, z_0): zeros."""
+        return torch.zeros(batch, self.d_h, device=device), torch.zeros(batch, self.d_z, device=device)
+
+    def deterministic(self, h: Tensor, z: Tensor, action: Tensor) -> Tensor:
+        """h_t = GRU(h_{t-1}, [z_{t-1}; a_{t-1}])."""
+        return self.rec(h, torch.cat([z, action], -1))
+
+    def prior(self, h: Tensor) -> Gaussian:
+        return self.prior_head(h)
+
+    def posterior(self, h: Tensor, v: Tensor) -> Gaussian:
+        return self.post_head(torch.cat([v, h], -1))
+
+
+class SingleBranchWorldModel(nn.Module):
+    """Encoder -> single-branch RSSM -> heads on [h; z]. The same encoder and heads as `WorldModel`."""
+
+    def __init__(self, cfg: WorldModelConfig, latent_hw: int):
+        super().__init__()
+        self.cfg = cfg
+        self.latent_hw = latent_hw
+        self.encoder = MultiCameraEncoder(cfg, latent_hw)
+        self.rssm = SingleBranchRSSM(cfg)
+        self.d_e = self.rssm.d_h + self.rssm.d_z
+        self.style = StyleEncoder(cfg.d_style)
+        self.reward = RewardHead(self.d_e, cfg.d_style, cfg.head_hidden)
+        self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
+        self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
+        self.meas_head = MeasurementHead(self.d_e, cfg.head_hidden, D_MEAS) if cfg.use_measurements else None
+
+    # ------------------------------------------------------------------------------------------ observe
+    def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor,
+                meas: Tensor | None = None) -> SingleTrajectory:
+        """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4) or (N, 3, 4), prev_action (B, T, 2), is_first (B, T)
+        bool, meas (B, T, 9) ego measurements (when cfg.use_measurements)."""
+        cfg = self.cfg
+        hw = self.latent_hw
+        check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, hw, hw))
+        b, t = latents.shape[:2]
+        check_shape("prev_action", prev_action, (b, t, cfg.d_action))
+        check_shape("is_first", is_first.float(), (b, t))
+        ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
+        if meas is not None:
+            check_shape("measurements", meas, (b, t, D_MEAS))
+            meas = meas.flatten(0, 1)
+        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0), meas).view(b, t, -1)
+        return self.filter(v, prev_action, is_first)
+
+    def observe_batch(self, batch: dict) -> SingleTrajectory:
+        """`observe` on a batch of windows as the dataset gives them (lat_mean, extrinsics, prev_action, is_first and,
+        when cfg.use_measurements, speed, command, target_point)."""
+        meas = batch_measurements(batch) if self.cfg.use_measurements else None
+        return self.observe(batch["lat_mean"].float(), batch["extrinsics"].float(), batch["prev_action"].float(),
+                            batch["is_first"].bool(), meas)
+
+    def filter(self, v: Tensor, prev_action: Tensor, is_first: Tensor) -> SingleTrajectory:
+        """The recurrence over encoded observations v (B, T, d_v), driven by posterior samples; the state is reset
+        where is_first."""
+        b, t = v.shape[:2]
+        h, z = self.rssm.initial(b, v.device)
+        hs, posts, priors, zs, zps = [], [], [], [], []
+        for k in range(t):
+            keep = (~is_first[:, k]).float()[:, None]
+            h, z = h * keep, z * keep
+            h = self.rssm.deterministic(h, z, prev_action[:, k] * keep)
+            pr = self.rssm.prior(h)
+            po = self.rssm.posterior(h, v[:, k])
+            zps.append(pr.rsample())
+            z = po.rsample()
+            hs.append(h), posts.append(po), priors.append(pr), zs.append(z)
+        return SingleTrajectory(torch.stack(hs), _stack_gauss(posts), _stack_gauss(priors), torch.stack(zs),
+                                torch.stack(zps))
+
+    @staticmethod
+    def features(h: Tensor, z: Tensor) -> Tensor:
+        """What the heads read: [h; z]."""
+        return torch.cat([h, z], -1)
+
+    def style_embedding(self, alpha_norm: Tensor) -> Tensor:
+        return self.style(alpha_norm)
+
+    # ------------------------------------------------------------------------------------------ imagine
+    def imagine(self, traj: SingleTrajectory, start: int, horizon: int, policy=None,
+                actions: Tensor | None = None) -> SingleImagined:
+        """Prior-only rollout from the posterior state at step `start` of an observed window.
+
+        The action a_k is taken from the features of step k (`policy(features_k) -> (B, 2)`, the start state for
+        k = 0) or from `actions[k]` ((horizon, B, 2), open loop), and only then is step k+1 generated. Returns the
+        imagined steps 1..horizon.
+        """
+        if (policy is None) == (actions is None):
+            raise ValueError("imagine needs exactly one of policy= or actions=")
+        h, z = traj.h[start], traj.z[start]
+        hs, zs = [], []
+        for k in range(horizon):
+            a = policy(self.features(h, z)) if policy is not None else actions[k]
+            h = self.rssm.deterministic(h, z, a)
+            z = self.rssm.prior(h).rsample()
+            hs.append(h), zs.append(z)
+        h_all, z_all = torch.stack(hs), torch.stack(zs)
+        return SingleImagined(h_all, z_all, self.features(h_all, z_all))
+
+
+def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleSpace,
+                       generator: torch.Generator | None = None) -> LossOutput:
+    """The single-branch counterpart of `world_model_loss` for one batch of windows (B, T, ...) of the latent cache:
+
+        L = sum over paths (posterior z_t, prior z^_t) of w_path [alpha_o ||D(h, z) - x||^2 + alpha_r (r^ - r)^2
+            - log p(gamma | h, z) + alpha_m ||m^ - m||^2]  +  beta_1 max(KL[q || p], free_nats)
+    """
+    cfg = model.cfg
+    lat = batch["lat_mean"].float()
+    b, t = lat.shape[:2]
+    ext = batch["extrinsics"].float()
+    meas = batch_measurements(batch) if cfg.use_measurements else None
+    traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
+    # Style configuration sampled per sequence; reward targets rescored from the raw quantities (as world_model_loss).
+    s = torch.rand(b, generator=generator)
+    alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
+    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32)
+    raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
+    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)  # (T, B)
+    cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
+    recon_target = lat.transpose(0, 1)
+    c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
+    e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
+    terms: dict[str, Tensor] = {}
+    total = torch.zeros(())
+    for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
+        if weight <= 0:
+            continue
+        feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
+        recon = model.decoder(feats.flatten(0, 1), e_ext).view(t, b, *recon_target.shape[2:])
+        l_rec = mse(recon, recon_target)
+        l_rew = ((model.reward(feats, c_alpha) - r_target) ** 2).mean()
+        l_con = continuation_nll(model.cont(feats), cont_target)
+        terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con
+        total = total + weight * (cfg.alpha_o * l_rec + cfg.alpha_r * l_rew + l_con)
+        if meas is not None:
+            l_meas = mse(model.meas_head(feats), meas.transpose(0, 1))
+            terms[f"{path}/meas"] = l_meas
+            total = total + weight * cfg.alpha_m * l_meas
+    kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats)
+    terms["kl"] = kl
+    total = total + cfg.beta_1 * kl
+    terms["total"] = total
+    return LossOutput(total, {k: float(v.detach()) for k, v in terms.items()})
