@@ -65,8 +65,9 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
 
         bench = Bench(bench.name, bench.version, tuple(r for r in bench.routes if r.scenario in eval_scenarios))
     results: dict[str, dict] = {}
-    for agent, styles in ((f"{run}#ppo", STYLES), (f"{run}#grpo", STYLES), ("lane-keep", None), ("constant", None),
-                          ("random", None)):
+    # The GRPO policy (the system's final output) in the three styles and the baselines; PPO vs GRPO over the whole
+    # bench is measured outside the demo (BENCHMARKS.md) — it would double the demo's longest stage.
+    for agent, styles in ((f"{run}#grpo", STYLES), ("lane-keep", None), ("constant", None), ("random", None)):
         label = agent.replace(f"{run}#", "crisp-drive/") if "#" in agent else agent
         summ = evaluate(agent, bench, out / "eval" / label.replace("/", "-"), styles=styles, workers=workers,
                         sim=sim, progress=progress, max_steps=max_steps)

@@ -194,6 +194,18 @@ class EvalJob:
     max_steps: int | None
 
 
+def _one_thread() -> None:
+    """Worker processes use one torch thread each: N workers x the default thread count on N cores oversubscribes
+    the CPU, and OpenMP's spinning then makes a learned agent several times slower (measured: 100 s vs ~20 s per
+    route with 2 workers on 2 cores)."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
 def _run_job(job: EvalJob) -> dict:
     from .criteria import score_route
 
@@ -283,7 +295,7 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
                     bar.update(1)
         else:
             ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread) as pool:
                 pending = {pool.submit(_run_job, j) for j in jobs}
                 while pending:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)

@@ -30,9 +30,14 @@ class PolicyConfig:
     value_coef: float = 0.5
     grad_clip: float = 1.0
     updates: int = 300
+    # "batch": advantages standardised per batch (classic PPO); "dreamer": divided by max(1, P95 - P5 of the
+    # lambda-returns) as DreamerV3 does, so small, noisy imagined reward differences are not blown up to unit scale.
+    adv_norm: str = "dreamer"
     # Expert-action regularisation of the actor during PPO (NOT in the paper; docs/design.md): adds
     # -bc_coef * (1 - k/updates) * log pi(a_expert | h) on observed dataset steps, styles drawn at random. 0 = the paper.
     bc_coef: float = 0.0
+    bc_final: float = 0.0  # the expert-action weight decays linearly from bc_coef to this over the PPO updates
+    bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
     # GRPO (stage 2)
@@ -52,7 +57,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
-                              ("kl_estimator", ("analytic", "k3"))):
+                              ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",
@@ -65,8 +70,8 @@ class PolicyConfig:
         for name in ("gamma", "lam"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)} must be in [0, 1]")
-        if self.bc_coef < 0:
-            raise ValueError(f"PolicyConfig.bc_coef={self.bc_coef} must be >= 0")
+        if self.bc_coef < 0 or self.bc_final < 0:
+            raise ValueError(f"PolicyConfig.bc_coef={self.bc_coef} and bc_final={self.bc_final} must be >= 0")
         if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
             raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
         if self.batch % self.minibatches:
@@ -91,7 +96,7 @@ PRESETS: dict[str, PolicyConfig] = {
     "debug": PolicyConfig(hidden=32, d_style=8, context=4, batch=32, minibatches=2, epochs=2, updates=3,
                           grpo_updates=1, groups_per_update=1, group_size=2, grpo_epochs=1, grpo_max_steps=15,
                           workers=1, checkpoint_every=2),
-    "demo": PolicyConfig(batch=512, updates=150, bc_coef=1.0, grpo_updates=4, groups_per_update=3, group_size=4,
+    "demo": PolicyConfig(batch=512, updates=60, bc_coef=1.0, bc_final=1.0, grpo_updates=4, groups_per_update=3, group_size=4,
                          grpo_max_steps=200, checkpoint_every=25),
     # The paper: 100,000 imagined episodes at tau = 6 (~100 updates of 1024), K = 6 closed-loop rollouts per group.
     "paper": PolicyConfig(batch=1024, updates=100, grpo_updates=200, groups_per_update=8, group_size=6,

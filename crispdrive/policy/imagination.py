@@ -39,11 +39,13 @@ class StartStates:
     valid: Tensor  # (V,) step indices usable as starts
     context: int
     actions: Tensor | None = None  # (S, 2) the logged (expert) action taken after observing each step
+    speed: Tensor | None = None  # (S,) the ego speed at each step (m/s)
 
     def to(self, device: torch.device | str) -> "StartStates":
         return StartStates(*(getattr(self, k).to(device) for k in ("h_ego", "h_env", "z_ego", "z_env", "prior_ego",
                                                                       "prior_env", "valid")), context=self.context,
-                           actions=None if self.actions is None else self.actions.to(device))
+                           actions=None if self.actions is None else self.actions.to(device),
+                           speed=None if self.speed is None else self.speed.to(device))
 
     @classmethod
     @torch.no_grad()
@@ -53,9 +55,10 @@ class StartStates:
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
         keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first", "speed",
-                                                                  "command", "target_point"))] + ["action"]
+                                                                  "command", "target_point"))] + ["action"] + \
+            ([] if model.cfg.use_measurements else ["speed"])
         parts: dict[str, list[Tensor]] = {k: [] for k in ("h_ego", "h_env", "z_ego", "z_env", "prior_ego", "prior_env",
-                                                           "actions")}
+                                                           "actions", "speed")}
         valid, offset = [], 0
         it = recs
         if progress:
@@ -67,6 +70,7 @@ class StartStates:
                 break
             w = read_window(rec.path, 0, rec.length, keys)
             parts["actions"].append(torch.as_tensor(np.asarray(w.pop("action")), dtype=torch.float32))
+            parts["speed"].append(torch.as_tensor(np.asarray(w["speed"]), dtype=torch.float32).reshape(-1))
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
             batch["extrinsics"] = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
             traj = model.observe_batch(batch)
@@ -86,6 +90,12 @@ class StartStates:
         traj = self.gather(idx)
         dec = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
         return select_input(model, dec.features[-1], policy_input)
+
+    def expert_steps(self, min_speed: float) -> Tensor:
+        """Valid start indices where the logged ego speed is at least `min_speed` (all when min_speed <= 0)."""
+        if min_speed <= 0 or self.speed is None:
+            return self.valid
+        return self.valid[self.speed[self.valid] >= min_speed]
 
     def __len__(self) -> int:
         return int(self.valid.numel())

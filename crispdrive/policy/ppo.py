@@ -46,6 +46,12 @@ def advantages(ro: Rollout, cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tens
     return adv, ret
 
 
+def return_scale(returns: torch.Tensor) -> torch.Tensor:
+    """DreamerV3's return normaliser: max(1, P95 - P5) of the lambda-returns of the batch."""
+    q = torch.quantile(returns.detach().float(), torch.tensor([0.05, 0.95], device=returns.device))
+    return torch.clamp(q[1] - q[0], min=1.0)
+
+
 def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
                generator: torch.Generator, bc: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
                bc_weight: float = 0.0) -> dict[str, float]:
@@ -57,7 +63,10 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             "logp": ro.logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1),
             "v_old": ro.values[:-1].reshape(-1), "alpha": ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1)}
     if cfg.variant != "trajectory_return":
-        flat["adv"] = normalise_advantages(flat["adv"])
+        if cfg.adv_norm == "batch":
+            flat["adv"] = normalise_advantages(flat["adv"])
+        else:
+            flat["adv"] = flat["adv"] / return_scale(flat["ret"])
     n = tau * b
     mb = n // cfg.minibatches
     stats: dict[str, list[float]] = {}
@@ -75,7 +84,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
                 k = torch.randint(bc[0].shape[0], (mb,), generator=generator)
                 nll = -ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob(bc[1][k]).mean()
                 loss = loss + bc_weight * nll
-                stats.setdefault("bc_nll", []).append(float(nll))
+                stats.setdefault("bc_nll", []).append(float(nll.detach()))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
@@ -127,14 +136,18 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         bar = tqdm(total=total, initial=start, desc="PPO (imagination)", unit="update")
     meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature}
     history, t0, step = [], time.time(), start
+    bc_pool = starts.expert_steps(cfg.bc_min_speed).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
+    if bc_pool is not None and len(bc_pool) == 0:
+        raise ValueError(f"bc_min_speed={cfg.bc_min_speed}: no dataset step is that fast; lower it")
     try:
         while step < total:
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             torch.manual_seed(cfg.seed * 7_919 + step)
             ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen)
-            bc, w = None, cfg.bc_coef * (1.0 - step / total)
+            bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
             if w > 0:
-                idx = starts.valid[torch.randint(len(starts), (cfg.batch,), generator=gen)]
+                pool = bc_pool if bc_pool is not None else starts.valid
+                idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
                 feats = starts.decision_features(model, idx.to(device), cfg.policy_input)
                 _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
                 bc = (feats, starts.actions[idx.to(device)].clamp(-1, 1), an.to(device))

@@ -53,7 +53,7 @@ def test_demo_runs_the_whole_pipeline_at_debug_scale(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "crisp-drive/grpo (aggressive)" in text and "lane-keep" in text and "demo done in" in text
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["eval"]["routes"] == 1 and len(summary["eval"]["results"]) == 9
+    assert summary["eval"]["routes"] == 1 and len(summary["eval"]["results"]) == 6
     for stage in ("world_model", "policy", "grpo"):
         assert (out / "run" / stage / "ckpt" / "latest.json").exists()
 
