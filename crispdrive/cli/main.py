@@ -108,7 +108,7 @@ def cmd_demo(args) -> int:
     from .demo import run_demo
 
     out = Path(args.out)
-    summary = run_demo(out, args.episodes or 2 * len(SCENARIO_NAMES), args.workers,
+    summary = run_demo(out, args.episodes or 4 * len(SCENARIO_NAMES), args.workers,
                        parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
                        wm_overrides=_parse_overrides(args.set_wm), policy_overrides=_parse_overrides(args.set_policy),
                        progress=not args.quiet, max_steps=args.max_steps,
@@ -298,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
     d.add_argument("--out", default="demo_out")
-    d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: two per scenario)")
+    d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: four per scenario)")
     d.add_argument("--workers", type=int, default=2)
     d.add_argument("--preset", default="demo", help="preset of the world-model and policy stages (debug | demo)")
     d.add_argument("--eval-seeds", default=None, help="crisp-bench evaluation seeds (default: 1000000)")

@@ -106,7 +106,7 @@ PRESETS: dict[str, WorldModelConfig] = {
     # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
     # Sized for <= 15 minutes on 2 CPU cores (BENCHMARKS.md): a narrow VAE, short pretraining, batch 8.
     "demo": WorldModelConfig(image_size=64, vae_base_ch=16, vae_steps=600, vae_batch=48, dec_ch=32, seq_len=32,
-                             batch_size=8, steps=500),
+                             batch_size=8, steps=800),
     # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training).
     "paper": WorldModelConfig(image_size=128, vae_base_ch=64, vae_steps=50_000, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
                               d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,

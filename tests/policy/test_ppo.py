@@ -130,3 +130,18 @@ def test_expert_action_term_pulls_the_actor_towards_the_expert():
     with torch.no_grad():
         after = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
     assert after > before + 0.5 and "bc_nll" in stats
+
+
+def test_dreamer_return_scale_never_amplifies_small_returns():
+    from crispdrive.policy.ppo import return_scale
+
+    assert float(return_scale(torch.linspace(0, 0.1, 100))) == 1.0
+    assert abs(float(return_scale(torch.linspace(0, 20, 1001))) - 18.0) < 0.1
+
+
+def test_expert_steps_leave_out_standstill(wm_run):
+    model = load_world_model(wm_run / "world_model")
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    moving = st.expert_steps(0.5)
+    assert len(moving) <= len(st.valid) and bool((st.speed[moving] >= 0.5).all())
+    assert torch.equal(st.expert_steps(0.0), st.valid)
