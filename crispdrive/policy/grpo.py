@@ -32,6 +32,7 @@ from ..sim.config import SimConfig
 from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from ..utils.stage_log import StageLog
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .distributions import BetaAction
@@ -221,14 +222,7 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     sim = sim or _sim_of_run(run_dir)
     d_feature = int(ppo_meta["d_feature"])
     meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"]}
-    from torch.utils.tensorboard import SummaryWriter
-
-    tb = SummaryWriter(str(out_dir / "tb"))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.grpo_updates, initial=start, desc="GRPO (closed loop)", unit="update")
+    slog = StageLog(out_dir / "tb", "grpo", cfg.grpo_updates, start, "GRPO (closed loop)", "update", progress)
     pool = RolloutPool(cfg.workers)
     history, t0, step, n_rollouts = [], time.time(), start, 0
     try:
@@ -243,20 +237,14 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
             n_rollouts += stats["rollouts"]
             step += 1
             history.append(stats)
-            for k, v in stats.items():
-                tb.add_scalar(f"grpo/{k}", v, step)
-            if bar:
-                bar.update(1)
-                bar.set_postfix(DS=f"{stats['driving_score']:.1f}", ret=f"{stats['mean_return']:.1f}")
+            slog.log(stats, step, DS=f"{stats['driving_score']:.1f}", ret=f"{stats['mean_return']:.1f}")
             if step % max(1, cfg.checkpoint_every // 10) == 0 or step == cfg.grpo_updates:
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
     finally:
         pool.close()
-        if bar:
-            bar.close()
-        tb.close()
+        slog.close()
     elapsed = time.time() - t0
     metrics = {"updates": step, "new_updates": len(history), "seconds": elapsed,
                "rollouts_per_s": n_rollouts / elapsed if elapsed > 0 and n_rollouts else None,

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from ..utils.stage_log import StageLog
 from ..world_model.model import WorldModel
 from ..world_model.train import load_world_model
 from .actor_critic import ActorCritic, style_tensor
@@ -125,15 +126,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     model.to(device)
     ac.to(device)
     space = StyleSpace()
-    from torch.utils.tensorboard import SummaryWriter
-
-    tb = SummaryWriter(str(out_dir / "tb"))
     total = cfg.ppo_updates
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=start, desc="PPO (imagination)", unit="update")
+    slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress)
     meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature}
     history, t0, step = [], time.time(), start
     bc_pool = starts.expert_steps(cfg.bc_min_speed).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
@@ -154,19 +148,13 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
             step += 1
             history.append(stats)
-            for k, v in stats.items():
-                tb.add_scalar(f"ppo/{k}", v, step)
-            if bar:
-                bar.update(1)
-                bar.set_postfix(reward=f"{stats['imagined_reward']:.3f}", ent=f"{stats['entropy']:.2f}")
+            slog.log(stats, step, reward=f"{stats['imagined_reward']:.3f}", ent=f"{stats['entropy']:.2f}")
             if step % cfg.checkpoint_every == 0 or step == total:
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
     finally:
-        if bar:
-            bar.close()
-        tb.close()
+        slog.close()
     elapsed = time.time() - t0
     n = len(history)
     metrics = {"updates": step, "new_updates": n, "seconds": elapsed,
