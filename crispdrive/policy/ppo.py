@@ -114,6 +114,11 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     for p in model.parameters():
         p.requires_grad_(False)
     latents = wm_dir / "latents"
+    if not latents.is_dir():
+        raise ValueError(f"{latents}: no latent cache. PPO's start states are read from the latent cache the world "
+                         "model was trained on; a pixel-path world model (recon_target=pixels) has none yet — build "
+                         "one with crispdrive.world_model.latent_cache.build_latent_cache and the VAE of "
+                         "load_world_model_vae (not automated yet)")
     out_dir = run_dir / "policy"
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
