@@ -103,6 +103,8 @@ class TemporalRefiner(nn.Module):
         if history.shape[1] == 0:
             gate = z_ego.new_ones(z_ego.shape[0], self.d_state) if self.has_gate else None
             return TemporalOutput(z_ego, z_env, gate)
+        if bool(history_mask.all()):  # the usual case once m steps have passed: nothing to hide or fall back from
+            return self._refine(z_ego, z_env, history, history_mask)
         has = history_mask.any(1)  # (B,)
         history = history.masked_fill(~history_mask[..., None], 0.0)
         safe_mask = history_mask | ~has[:, None]  # rows without history attend over zeroed padding (no NaN)
