@@ -32,7 +32,7 @@ from ..sim.reward import RAW_NAMES
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder, check_shape
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
-from .losses import LossOutput, batch_measurements, continuation_nll, kl_with_free_nats, mse
+from .losses import LossOutput, batch_measurements, head_terms, kl_with_free_nats, weighted_heads
 from .measurements import D_MEAS
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -208,16 +208,9 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
         if weight <= 0:
             continue
         feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
-        recon = model.decoder(feats.flatten(0, 1), e_ext).view(t, b, *recon_target.shape[2:])
-        l_rec = mse(recon, recon_target)
-        l_rew = ((model.reward(feats, c_alpha) - r_target) ** 2).mean()
-        l_con = continuation_nll(model.cont(feats), cont_target)
-        terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con
-        total = total + weight * (cfg.alpha_o * l_rec + cfg.alpha_r * l_rew + l_con)
-        if meas is not None:
-            l_meas = mse(model.meas_head(feats), meas.transpose(0, 1))
-            terms[f"{path}/meas"] = l_meas
-            total = total + weight * cfg.alpha_m * l_meas
+        heads = head_terms(model, feats, e_ext, lambda x: x, recon_target, c_alpha, r_target, cont_target, meas)
+        terms.update({f"{path}/{k}": v for k, v in heads.items()})
+        total = total + weight * weighted_heads(cfg, heads)
     kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats)
     terms["kl"] = kl
     total = total + cfg.beta_1 * kl

@@ -100,6 +100,26 @@ class LatentRecon:
         return lat_hat
 
 
+def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
+               cont_target: Tensor, meas: Tensor | None) -> dict[str, Tensor]:
+    """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
+    continuation and, with measurements, their reconstruction. Shared by every world model with these heads."""
+    t, b = feats.shape[:2]
+    lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
+    out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target),
+           "reward": ((model.reward(feats, c_alpha) - r_target) ** 2).mean(),
+           "cont": continuation_nll(model.cont(feats), cont_target)}
+    if meas is not None:
+        out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1))
+    return out
+
+
+def weighted_heads(cfg, heads: dict[str, Tensor]) -> Tensor:
+    """alpha_o * recon + alpha_r * reward + continuation (+ alpha_m * measurements)."""
+    total = cfg.alpha_o * heads["recon"] + cfg.alpha_r * heads["reward"] + heads["cont"]
+    return total + cfg.alpha_m * heads["meas"] if "meas" in heads else total
+
+
 @dataclass
 class LossOutput:
     total: Tensor
@@ -138,16 +158,9 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         z_ego, z_env = (traj.z_ego, traj.z_env) if path == "post" else (traj.zr_ego, traj.zr_env)
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
-        lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
-        l_rec = mse(recon.render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target)
-        l_rew = ((model.reward(feats, c_alpha) - r_target) ** 2).mean()
-        l_con = continuation_nll(model.cont(feats), cont_target)
-        terms[f"{path}/recon"], terms[f"{path}/reward"], terms[f"{path}/cont"] = l_rec, l_rew, l_con
-        total = total + weight * (cfg.alpha_o * l_rec + cfg.alpha_r * l_rew + l_con)
-        if meas is not None:
-            l_meas = mse(model.meas_head(feats), meas.transpose(0, 1))
-            terms[f"{path}/meas"] = l_meas
-            total = total + weight * cfg.alpha_m * l_meas
+        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas)
+        terms.update({f"{path}/{k}": v for k, v in heads.items()})
+        total = total + weight * weighted_heads(cfg, heads)
         if y is not None and dec.rho is not None:
             l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1))
             terms[f"{path}/relevance"] = l_rel
