@@ -27,12 +27,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..policy.style import StyleEncoder, StyleSpace, reward_from_raw
-from ..sim.reward import RAW_NAMES
+from ..policy.style import StyleEncoder, StyleSpace
 from .config import WorldModelConfig
-from .encoder import MultiCameraEncoder, check_shape
+from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
-from .losses import LossOutput, batch_measurements, head_terms, kl_with_free_nats, weighted_heads
+from .losses import LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets, weighted_heads
 from .measurements import D_MEAS
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -111,17 +110,7 @@ class SingleBranchWorldModel(nn.Module):
                 meas: Tensor | None = None) -> SingleTrajectory:
         """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4) or (N, 3, 4), prev_action (B, T, 2), is_first (B, T)
         bool, meas (B, T, 9) ego measurements (when cfg.use_measurements)."""
-        cfg = self.cfg
-        hw = self.latent_hw
-        check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, hw, hw))
-        b, t = latents.shape[:2]
-        check_shape("prev_action", prev_action, (b, t, cfg.d_action))
-        check_shape("is_first", is_first.float(), (b, t))
-        ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
-        if meas is not None:
-            check_shape("measurements", meas, (b, t, D_MEAS))
-            meas = meas.flatten(0, 1)
-        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0), meas).view(b, t, -1)
+        v = self.encoder.encode_window(latents, extrinsics, prev_action, is_first, meas)
         return self.filter(v, prev_action, is_first)
 
     def observe_batch(self, batch: dict) -> SingleTrajectory:
@@ -192,13 +181,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
-    # Style configuration sampled per sequence; reward targets rescored from the raw quantities (as world_model_loss).
-    s = torch.rand(b, generator=generator)
-    alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
-    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32)
-    raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
-    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)  # (T, B)
-    cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
+    alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     recon_target = lat.transpose(0, 1)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)

@@ -77,3 +77,19 @@ class MultiCameraEncoder(nn.Module):
             check_shape("measurements", meas, (b, D_MEAS))
             f = torch.cat([f, self.meas(meas)], -1)
         return self.w_v(f)
+
+    def encode_window(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor,
+                      meas: Tensor | None = None) -> Tensor:
+        """Windows (B, T, ...) -> v (B, T, d_v), with the shape checks every world model's `observe` needs.
+        latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4) or (N, 3, 4), prev_action (B, T, 2), is_first (B, T),
+        meas (B, T, 9) or None."""
+        cfg, hw = self.cfg, self.latent_hw
+        check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, hw, hw))
+        b, t = latents.shape[:2]
+        check_shape("prev_action", prev_action, (b, t, cfg.d_action))
+        check_shape("is_first", is_first.float(), (b, t))
+        ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
+        if meas is not None:
+            check_shape("measurements", meas, (b, t, D_MEAS))
+            meas = meas.flatten(0, 1)
+        return self(latents.flatten(0, 1), ext.repeat_interleave(t, 0), meas).view(b, t, -1)

@@ -100,6 +100,20 @@ class LatentRecon:
         return lat_hat
 
 
+def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
+                   generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+    """A style configuration sampled per sequence and the targets of the reward and continuation heads:
+    (normalised alpha (B, 5), reward rescored from the raw quantities (T, B), continuation (T, B))."""
+    s = torch.rand(b, generator=generator)
+    alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
+    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32).to(device)
+    alpha = alpha.to(device)  # drawn on the CPU (the generator's device), used where the batch is
+    raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
+    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)
+    cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
+    return alpha_norm, r_target, cont_target
+
+
 def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
                cont_target: Tensor, meas: Tensor | None) -> dict[str, Tensor]:
     """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
@@ -139,14 +153,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
-    # Style configuration sampled per sequence; reward targets rescored from the raw quantities.
-    s = torch.rand(b, generator=generator)
-    alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
-    alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32).to(lat.device)
-    alpha = alpha.to(lat.device)  # drawn on the CPU (the generator's device), used where the batch is
-    raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
-    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)  # (T, B)
-    cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
+    alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
     y = relevance_targets(batch, cfg.relevance_labels, cfg.n_reg, generator) if cfg.relevance == "decomposed" else None

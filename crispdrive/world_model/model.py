@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from ..policy.style import StyleEncoder
 from .config import WorldModelConfig
-from .encoder import MultiCameraEncoder, check_shape
+from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .measurements import D_MEAS
 from .relevance import RelevanceOutput, decision_representation, make_relevance
@@ -87,16 +87,7 @@ class WorldModel(nn.Module):
                 meas: Tensor | None = None) -> Trajectory:
         """latents (B, T, N, C, h, w), extrinsics (B, N, 3, 4), prev_action (B, T, 2), is_first (B, T) bool,
         meas (B, T, 9) ego measurements (when cfg.use_measurements)."""
-        cfg = self.cfg
-        check_shape("latents", latents, (None, None, cfg.num_cameras, cfg.vae_latent_ch, self.latent_hw, self.latent_hw))
-        b, t = latents.shape[:2]
-        check_shape("prev_action", prev_action, (b, t, cfg.d_action))
-        check_shape("is_first", is_first.float(), (b, t))
-        ext = extrinsics if extrinsics.dim() == 4 else extrinsics.unsqueeze(0).expand(b, -1, -1, -1)
-        if meas is not None:
-            check_shape("measurements", meas, (b, t, D_MEAS))
-            meas = meas.flatten(0, 1)
-        v = self.encoder(latents.flatten(0, 1), ext.repeat_interleave(t, 0), meas).view(b, t, -1)
+        v = self.encoder.encode_window(latents, extrinsics, prev_action, is_first, meas)
         return self.filter(v, prev_action, is_first)
 
     def observe_batch(self, batch: dict) -> Trajectory:

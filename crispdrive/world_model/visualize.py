@@ -31,9 +31,7 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
                                                       if model.cfg.use_measurements else [])
     w = read_window(rec.path, 0, length, keys)
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
-    lat = torch.as_tensor(w["lat_mean"]).float()[None]
     prev = torch.as_tensor(w["prev_action"]).float()[None]
-    first = torch.as_tensor(w["is_first"])[None]
     model.eval()
     ctx = {k: torch.as_tensor(np.asarray(v))[None, :context] for k, v in w.items()}
     traj = model.observe_batch({**ctx, "extrinsics": ext})
