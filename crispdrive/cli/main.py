@@ -308,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-steps", type=int, default=None, help="cut episodes and evaluation routes (smoke tests)")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
+
+    from . import experiment
+
+    experiment.register(sub)
     return p
 
 

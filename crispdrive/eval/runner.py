@@ -58,6 +58,9 @@ def _junction_completion(world) -> float | None:
     return float(route.percentages[first_in + after[0]])
 
 
+TRAJECTORY_EVERY = 5  # 2 Hz at the 10 Hz control rate
+
+
 def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | None = None,
               video: Path | None = None, max_steps: int | None = None, on_step=None) -> RouteLog:
     """Drive `agent` on `route`; `on_step(info)` (optional) sees every step's info dict (GRPO reads its rewards)."""
@@ -73,7 +76,7 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
         agent.reset(route.route_id, route.seed)
         rows: dict[str, list] = {k: [] for k in ("completion", "distance", "speed", "acceleration",
                                                  "angular_velocity", "forward", "right", "outside_lane",
-                                                 "step_length", "background_speed", "clearance")}
+                                                 "step_length", "background_speed", "clearance", "xy")}
         events: list[dict] = []
         prev_xy = np.array([info["ego"]["x"], info["ego"]["y"]])
         end_reason = "max_steps"
@@ -100,6 +103,7 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
             rows["step_length"].append(float(np.linalg.norm(xy - prev_xy)))
             rows["background_speed"].append(_background_speed(info))
             rows["clearance"].append(_clearance(info))
+            rows["xy"].append(xy)
             prev_xy = xy
             for ev in info["events"]:
                 events.append({"step": t, **{kk: (float(v) if isinstance(v, np.floating) else v)
@@ -128,7 +132,11 @@ def run_route(agent: Agent, route: RouteSpec, sim: SimConfig, style: float | Non
             step_length=np.asarray(rows["step_length"], float),
             background_speed=np.asarray(rows["background_speed"], float), events=events, end_reason=end_reason,
             junction_completion=_junction_completion(world),
-            meta={"duration_s": world.time, "style": style, "agent": agent.name, **_style_quantities(rows, sim)},
+            meta={"duration_s": world.time, "style": style, "agent": agent.name, **_style_quantities(rows, sim),
+                  # world-frame ego positions every TRAJECTORY_EVERY control steps (cm precision), starting at the
+                  # first step: style diversity (eval/diversity.py) and BEV trajectory plots
+                  "trajectory": np.round(np.asarray(rows["xy"], float).reshape(-1, 2)[::TRAJECTORY_EVERY], 2).tolist(),
+                  "trajectory_dt": TRAJECTORY_EVERY / sim.control_hz},
         )
     finally:
         env.close()

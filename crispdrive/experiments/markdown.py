@@ -1,0 +1,57 @@
+"""Markdown of an experiment table: our mean ± std (n) beside the paper's number, best of ours in bold."""
+
+from __future__ import annotations
+
+
+def _fmt(x: float | None, digits: int) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def _digits(col: str) -> int:
+    return 3 if col in ("Diversity", "NTA_IoU") else 1
+
+
+def cell(v: dict, col: str) -> str:
+    if v.get("mean") is None:
+        return "–"
+    d = _digits(col)
+    s = _fmt(v["mean"], d)
+    if v.get("std") is not None:
+        s += f" ± {_fmt(v['std'], d)}"
+    return s
+
+
+def best_rows(doc: dict, col: str) -> set[str]:
+    vals = [(r["name"], r["values"][col]["mean"]) for r in doc["rows"] if r["values"][col]["mean"] is not None]
+    if len(vals) < 2 or len({v for _, v in vals}) == 1:
+        return set()  # nothing to single out
+    pick = max if doc["higher_is_better"][col] else min
+    b = pick(v for _, v in vals)
+    return {n for n, v in vals if v == b}
+
+
+def table_markdown(doc: dict) -> str:
+    cols = doc["columns"]
+    heads = doc["column_headers"]
+    arrows = {c: "↑" if doc["higher_is_better"][c] else "↓" for c in cols}
+    lines = [f"# {doc['paper_label']}: {doc['title']} (crisp-bench)", ""]
+    if not doc.get("complete"):
+        lines += ["**Incomplete:** some rows have not been run yet.", ""]
+    lines.append("| Setting | " + " | ".join(f"{heads[c]} {arrows[c]} (ours / paper)" for c in cols) + " |")
+    lines.append("|---|" + "---|" * len(cols))
+    best = {c: best_rows(doc, c) for c in cols}
+    for r in doc["rows"]:
+        cells = []
+        for c in cols:
+            ours = cell(r["values"][c], c)
+            if r["name"] in best[c]:
+                ours = f"**{ours}**"
+            cells.append(f"{ours} / {_fmt(r['paper'].get(c), _digits(c))}")
+        lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    n = sorted({r["values"][c]["n"] for r in doc["rows"] for c in cols if r["values"][c]["n"]})
+    lines += ["", f"n (training seeds measured per cell): {', '.join(map(str, n)) or '0'}", ""]
+    lines += [f"- {note}" for note in doc.get("notes", [])]
+    if doc.get("command"):
+        lines += ["", "Made by:", "", "```", doc["command"], "```"]
+    lines += ["", f"Written {doc.get('written', '')}.", ""]
+    return "\n".join(lines)

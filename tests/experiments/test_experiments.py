@@ -1,0 +1,130 @@
+import json
+
+import pytest
+
+from crispdrive.experiments import runner as runner_mod
+from crispdrive.experiments.config import ExperimentConfig, get_preset
+from crispdrive.experiments.markdown import table_markdown
+from crispdrive.experiments.runner import Workspace, run_table
+from crispdrive.experiments.tables import COLUMNS, TABLES, get_table
+from crispdrive.policy.config import get_preset as policy_preset
+from crispdrive.world_model.config import get_preset as wm_preset
+
+
+def test_tables_are_consistent_with_the_configs():
+    assert set(TABLES) == {f"table{k}" for k in range(3, 10)}
+    for t in TABLES.values():
+        assert set(t.columns) <= set(COLUMNS)
+        names = [r.name for r in t.rows]
+        assert len(set(names)) == len(names)
+        for r in t.rows:
+            assert set(r.paper) <= set(t.columns), (t.key, r.name)
+            wm_preset("debug").override(**r.wm)  # every switch names a real config field and value
+            policy_preset("debug").override(**r.policy)
+
+
+def test_get_table_and_config_errors():
+    assert get_table("7").key == "table7" and get_table("Table 5").key == "table5"
+    with pytest.raises(ValueError, match="unknown table 'table42'"):
+        get_table("table42")
+    with pytest.raises(ValueError, match="unknown experiment preset"):
+        get_preset("huge")
+    with pytest.raises(ValueError, match="unknown experiment options"):
+        ExperimentConfig().override(episods=3)
+    with pytest.raises(ValueError, match="styles"):
+        ExperimentConfig(styles=("moderate",))
+    with pytest.raises(ValueError, match="seeds"):
+        ExperimentConfig(seeds=())
+    assert ExperimentConfig().override(seeds=[1, 2]).seeds == (1, 2)
+    with pytest.raises(ValueError, match="no row"):
+        TABLES["table6"].row("PPO-shorter")
+
+
+def test_markdown_marks_the_best_and_shows_the_paper():
+    doc = {"paper_label": "Table 6", "title": "t", "columns": ["DS", "Lat_step_ms"],
+           "column_headers": {"DS": "DS", "Lat_step_ms": "Lat"}, "higher_is_better": {"DS": True, "Lat_step_ms": False},
+           "complete": True, "notes": ["a note"], "command": "crispdrive experiment table6",
+           "rows": [{"name": "A", "values": {"DS": {"mean": 50.0, "std": 2.0, "n": 2},
+                                             "Lat_step_ms": {"mean": 9.0, "std": None, "n": 1}},
+                     "paper": {"DS": 65.07, "Lat_step_ms": None}},
+                    {"name": "B", "values": {"DS": {"mean": 40.0, "std": None, "n": 1},
+                                             "Lat_step_ms": {"mean": 5.0, "std": None, "n": 1}},
+                     "paper": {"DS": 84.12, "Lat_step_ms": 14.61}}]}
+    md = table_markdown(doc)
+    assert "| A | **50.0 ± 2.0** / 65.1 | 9.0 / – |" in md
+    assert "| B | 40.0 / 84.1 | **5.0** / 14.6 |" in md
+    assert "a note" in md and "crispdrive experiment table6" in md
+
+
+@pytest.fixture(scope="module")
+def debug_experiment(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    cfg = get_preset("debug").override(eval_scenarios=("HighwayMerge",))
+    ws = Workspace(out, cfg, device="cpu", progress=False)
+    doc = run_table(ws, TABLES["table6"], rows=["PPO", "Full GRPO"], command="test", scale="debug")
+    return out, cfg, doc
+
+
+def test_debug_table_runs_and_writes_json_and_markdown(debug_experiment):
+    out, _, doc = debug_experiment
+    assert doc["table"] == "table6" and not doc["complete"]
+    assert [r["name"] for r in doc["rows"]] == ["PPO", "Full GRPO"]
+    for r in doc["rows"]:
+        for c in ("DS", "SR", "Comf", "Diversity"):
+            v = r["values"][c]
+            assert v["n"] == 1 and v["mean"] is not None and v["std"] is None
+        assert 0.0 <= r["values"]["Diversity"]["mean"] <= 1.0
+        assert r["paper"]["DS"] in (65.07, 84.12)
+    on_disk = json.loads((out / "table6.json").read_text())
+    assert on_disk["rows"] == json.loads(json.dumps(doc["rows"]))
+    assert "| PPO |" in (out / "table6.md").read_text()
+    # the GRPO row builds on the PPO row's run: one world model, one PPO run, one GRPO run
+    assert len(list((out / "wm").iterdir())) == 1
+    assert sorted(p.name.split("-")[0] for p in (out / "runs").iterdir()) == ["grpo", "ppo"]
+    grpo = next(p for p in (out / "runs").iterdir() if p.name.startswith("grpo"))
+    assert (grpo / "policy").is_symlink() and (grpo / "world_model").is_symlink()
+
+
+def test_rerun_and_shared_rows_train_nothing(debug_experiment, monkeypatch):
+    out, cfg, _ = debug_experiment
+
+    def boom(*a, **k):
+        raise AssertionError("a cached stage was run again")
+
+    import crispdrive.eval.runner
+    import crispdrive.policy.grpo
+    import crispdrive.policy.ppo
+    import crispdrive.world_model.train
+
+    monkeypatch.setattr(crispdrive.policy.ppo, "train_policy", boom)
+    monkeypatch.setattr(crispdrive.policy.grpo, "finetune", boom)
+    monkeypatch.setattr(crispdrive.world_model.train, "train_dynamics", boom)
+    monkeypatch.setattr(crispdrive.eval.runner, "evaluate", boom)
+    ws = Workspace(out, cfg, device="cpu", progress=False)
+    doc = run_table(ws, TABLES["table6"], rows=["PPO"], command="test", scale="debug")
+    assert [r["name"] for r in doc["rows"]] == ["PPO", "Full GRPO"]  # the earlier row is kept
+    # Table 9's tau = 6 and Table 8 are the Full GRPO run of Table 6: nothing new is trained or driven
+    t8 = run_table(ws, TABLES["table8"], command="test", scale="debug")
+    assert t8["complete"] and t8["rows"][0]["values"]["merging"]["n"] == 1
+
+
+def test_another_budget_in_the_same_directory_is_refused(debug_experiment):
+    out, cfg, _ = debug_experiment
+    with pytest.raises(ValueError, match="another experiment budget.*episodes"):
+        Workspace(out, cfg.override(episodes=99), device="cpu", progress=False)
+
+
+def test_bad_paths_are_named(tmp_path):
+    with pytest.raises(ValueError, match="--data"):
+        Workspace(tmp_path / "a", get_preset("debug"), device="cpu", progress=False, data=tmp_path / "nope")
+    with pytest.raises(ValueError, match="--vae-from"):
+        Workspace(tmp_path / "b", get_preset("debug"), device="cpu", progress=False, vae_from=tmp_path)
+
+
+def test_openloop_values_are_read_by_horizon():
+    ol = {"horizons": {"1.0": {"fid": 3.0, "fvd": 30.0}, "10.0": {"fid": 9.0, "fvd": 90.0, "nta_iou": 0.2,
+                                                                     "ntl_iou": 40.0}}}
+    assert runner_mod._openloop_value(ol, "FID_10s") == 9.0
+    assert runner_mod._openloop_value(ol, "FVD_1s") == 30.0
+    assert runner_mod._openloop_value(ol, "FID_5s") is None
+    assert runner_mod._openloop_value(ol, "NTL_IoU") == 40.0
