@@ -25,7 +25,7 @@ from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.ppo import build_actor_critic, ppo_update
 from crispdrive.policy.style import StyleSpace
 from crispdrive.world_model.config import get_preset as wm_preset
-from crispdrive.world_model.model import WorldModel
+from crispdrive.world_model.model import ObservedStates, WorldModel
 from crispdrive.world_model.vae import ImageVAE
 
 
@@ -44,7 +44,7 @@ def synthetic_starts(model: WorldModel, n: int = 4096, context: int = 8) -> Star
     def r(d):
         return torch.randn(n, d, generator=g)
 
-    return StartStates(r(c.d_h_ego), r(c.d_h_env), r(c.d_ego), r(c.d_env), r(c.d_ego), r(c.d_env),
+    return StartStates(ObservedStates(r(c.d_h_ego), r(c.d_h_env), r(c.d_ego), r(c.d_env), r(c.d_ego), r(c.d_env)),
                        torch.arange(context - 1, n), context)
 
 

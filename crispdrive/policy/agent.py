@@ -6,6 +6,10 @@ At each control step it encodes the 6 camera images with the frozen image VAE, u
 states — the prefix length imagination trained on — and acts on [feature; c_alpha]. The style is set per episode
 (`setup(style)`), any s in [0, 1]. Deterministic by default (the mode of the Beta policy); `sample=True` draws
 actions (GRPO rollouts) and `record=True` keeps what GRPO needs to recompute log-probabilities.
+
+The world model is either architecture: the agent calls only the policy interface (`filter_step`,
+`decision_features`, `policy_input`; crispdrive.world_model.model). On the single-branch model the feature of a step
+is its own state [h; z], so the window changes nothing there but is kept the same way.
 """
 
 from __future__ import annotations
@@ -21,7 +25,6 @@ from ..world_model.train import load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
-from .imagination import select_input
 from .style import NAMED_STYLES, StyleSpace
 
 
@@ -49,12 +52,13 @@ class PolicyAgent(Agent):
                  seed: int = 0, ac: ActorCritic | None = None, cfg: PolicyConfig | None = None,
                  parts: tuple | None = None):
         """`ac`/`cfg` give a policy in memory (GRPO workers); `parts` = (world model, VAE) already loaded."""
-        from .ppo import load_policy
+        from .ppo import check_world_model, load_policy
 
         run_dir = Path(run_dir)
         self.model, self.vae = parts if parts is not None else load_parts(run_dir)
         if ac is None:
             ac, cfg, meta = load_policy(run_dir, stage)
+            check_world_model(meta, self.model.cfg, f"the {meta.get('stage', stage)} policy of {run_dir}")
             self.stage = meta.get("stage", stage)
         else:
             self.stage = stage
@@ -73,7 +77,7 @@ class PolicyAgent(Agent):
 
     def reset(self, route_id: str, seed: int) -> None:
         self.first = True
-        self.window: list[tuple[torch.Tensor, ...]] = []
+        self.window: list = []  # the model's ObservedStates / SingleObservedStates of the last `context` steps
         self.trace: dict[str, list] = {"inputs": [], "actions": [], "logp": []}
         if self.sample:
             self.generator.manual_seed(self.sample_seed * 1_000_003 + int(seed))
@@ -94,17 +98,11 @@ class PolicyAgent(Agent):
                                       torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None])
         v = m.encoder(lat, ext, meas)
         if self.first:
-            st = m.rssm.initial(1)
-            h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
-            a_prev = torch.zeros(1, cfg.d_action)
+            state = m.filter_step(None, v, None)
         else:
-            h_ego, h_env, z_ego, z_env = self.window[-1]
-            a_prev = self.prev_action
-        h_ego, h_env = m.rssm.deterministic(h_ego, h_env, z_ego, z_env, a_prev)
-        po_ego, po_env = m.rssm.posterior(h_ego, h_env, v)
-        self.window = (self.window + [(h_ego, h_env, po_ego.mean, po_env.mean)])[-self.cfg.context:]
-        he, hv, ze, zv = (torch.stack([w[i] for w in self.window]) for i in range(4))
-        feat = select_input(m, m.decide(ze, zv, he, hv).features[-1], self.cfg.policy_input)
+            state = m.filter_step(self.window[-1], v, self.prev_action)
+        self.window = (self.window + [state])[-self.cfg.context:]
+        feat = m.policy_input(m.decision_features(type(state).stack(self.window))[-1], self.cfg.policy_input)
         dist = self.ac.dist(self.ac.policy_feature(feat, self.alpha_norm[None]))
         if self.sample:
             a = _seeded_sample(dist, self.generator)

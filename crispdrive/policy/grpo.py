@@ -11,6 +11,9 @@ critic is not updated. Groups whose K returns are all equal carry no preference 
 
 Rollouts run in `workers` spawned processes; a worker that dies (segfault, OOM kill) is replaced and its whole group
 is run again — never dropped (`restarts` counts it).
+
+The agent runs on either world-model architecture (crispdrive.policy.agent); the PPO policy must have been trained
+on the architecture of the run's world model (refused otherwise).
 """
 
 from __future__ import annotations
@@ -35,9 +38,8 @@ from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
-from .distributions import BetaAction
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
-from .ppo import CODE_VERSION, load_policy
+from .ppo import CODE_VERSION, check_world_model, load_policy, policy_wm_architecture
 from .style import StyleSpace
 
 
@@ -203,8 +205,13 @@ def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes
 def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progress: bool = True,
              sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
     """GRPO from the PPO policy of RUN; writes RUN/grpo."""
+    from ..utils.checkpoint import latest_meta
+    from ..world_model.train import load_world_model_config
+
     run_dir = Path(run_dir)
     ref, _, ppo_meta = load_policy(run_dir, "ppo")
+    wm_cfg = load_world_model_config(run_dir / "world_model")
+    check_world_model(ppo_meta, wm_cfg, f"the PPO policy of {run_dir}")
     for p in ref.parameters():
         p.requires_grad_(False)
     ac = copy.deepcopy(ref)
@@ -216,12 +223,17 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     opt = torch.optim.Adam(params, lr=cfg.grpo_lr, eps=1e-5)
     out_dir = run_dir / "grpo"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     ckpt = out_dir / "ckpt"
+    if resume:
+        found = latest_meta(ckpt, CODE_VERSION)
+        if found is not None:
+            check_world_model(found[1], wm_cfg, f"the GRPO checkpoint {found[0]}")
     start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     sim = sim or _sim_of_run(run_dir)
     d_feature = int(ppo_meta["d_feature"])
-    meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"]}
+    meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"],
+            "wm_architecture": policy_wm_architecture(ppo_meta)}
     slog = StageLog(out_dir / "tb", "grpo", cfg.grpo_updates, start, "GRPO (closed loop)", "update", progress)
     pool = RolloutPool(cfg.workers)
     history, t0, step, n_rollouts = [], time.time(), start, 0

@@ -6,6 +6,11 @@ and style encoder together. Table 6 variants: "ppo"; "ppo_longer" (longer_factor
 "trajectory_return" (every step's advantage is its imagined trajectory's discounted return, normalised over the
 batch — trajectory-level returns without GRPO's per-group normalisation).
 
+Any world model with the policy interface runs here (the two-branch `WorldModel`, or the single-branch
+`SingleBranchWorldModel` of "Base WM + PPO", whose policy reads [h; z]); a policy checkpoint records the architecture
+of the world model it was trained on (`wm_architecture`; absent in older checkpoints: two_branch) and is refused by a
+world model of the other one.
+
 Run directory: RUN/policy/{config.json, ckpt/, tb/, metrics.json}. Exact resume as in the world-model stage: the
 randomness of update k is a function of (seed, k) only.
 """
@@ -21,8 +26,8 @@ import torch
 
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
-from ..world_model.model import WorldModel
-from ..world_model.train import load_world_model
+from ..world_model.config import WorldModelConfig
+from ..world_model.train import AnyWorldModel, load_world_model
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
@@ -32,9 +37,22 @@ from .style import StyleSpace
 CODE_VERSION = "crispdrive-policy-1"
 
 
-def build_actor_critic(model: WorldModel, cfg: PolicyConfig) -> ActorCritic:
-    d = model.d_e if cfg.policy_input == "features" else model.cfg.d_rel
-    return ActorCritic(d, cfg.hidden, cfg.layers, cfg.d_style)
+def build_actor_critic(model: AnyWorldModel, cfg: PolicyConfig) -> ActorCritic:
+    """An actor-critic whose input is the world model's `policy_input(features, cfg.policy_input)`."""
+    return ActorCritic(model.policy_input_dim(cfg.policy_input), cfg.hidden, cfg.layers, cfg.d_style)
+
+
+def policy_wm_architecture(meta: dict) -> str:
+    """The world-model architecture a policy checkpoint was trained on (two_branch before the field existed)."""
+    return str(meta.get("wm_architecture", "two_branch"))
+
+
+def check_world_model(meta: dict, wm_cfg: WorldModelConfig, what: str) -> None:
+    """Refuse a policy checkpoint (`meta`, described by `what`) trained on a world model of another architecture."""
+    trained = policy_wm_architecture(meta)
+    if trained != wm_cfg.architecture:
+        raise ValueError(f"{what} was trained on a world model with architecture={trained!r}; the run's world model "
+                         f"has architecture={wm_cfg.architecture!r} (train the policy again in a new run directory)")
 
 
 def advantages(ro: Rollout, cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -121,19 +139,26 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                          "load_world_model_vae (not automated yet)")
     out_dir = run_dir / "policy"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     torch.manual_seed(cfg.seed)
     ac = build_actor_critic(model, cfg).to(device)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr, eps=1e-5)
     ckpt = out_dir / "ckpt"
+    if resume:
+        from ..utils.checkpoint import latest_meta
+
+        found = latest_meta(ckpt, CODE_VERSION)
+        if found is not None:
+            check_world_model(found[1], model.cfg, f"the PPO checkpoint {found[0]}")
     start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, latents, cfg.context, progress=progress).to(device)
     model.to(device)
     ac.to(device)
     space = StyleSpace()
     total = cfg.ppo_updates
     slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress)
-    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature}
+    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature,
+            "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
     bc_pool = starts.expert_steps(cfg.bc_min_speed).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
     if bc_pool is not None and len(bc_pool) == 0:
@@ -195,5 +220,5 @@ def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic
     raise ValueError(f"{run_dir}: no policy checkpoint (run crispdrive train-policy --run {run_dir} first)")
 
 
-__all__ = ["CODE_VERSION", "build_actor_critic", "advantages", "ppo_update", "train_policy", "load_policy",
-           "select_input"]
+__all__ = ["CODE_VERSION", "build_actor_critic", "check_world_model", "policy_wm_architecture", "advantages",
+           "ppo_update", "train_policy", "load_policy", "select_input"]

@@ -18,6 +18,11 @@ reward rescored from the raw reward quantities under a style sampled per sequenc
 posterior path and on the prior path with the config's head weights — with one KL(q || p) under the free-nats floor
 (weight beta_1; beta_1 = beta_2 in every preset). There is no relevance term. Like the two-branch model (and unlike
 DreamerV3) there is no KL balancing, symlog or two-hot reward: the comparison isolates the dynamics.
+
+Trained by `crispdrive train-world-model --set architecture=single_branch` (world_model/train.py), on the latent
+path or the pixel path (`single_branch_loss(..., recon=PixelRecon(vae))`). It implements the policy interface of
+`model.WorldModel` (see model.py's docstring), so PPO, GRPO and the camera-only agent run on it ("Base WM + PPO",
+paper Table 3): the policy reads the model state [h; z] (there is no e~; docs/design.md, "Policy feature").
 """
 
 from __future__ import annotations
@@ -31,8 +36,10 @@ from ..policy.style import StyleEncoder, StyleSpace
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
-from .losses import LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets, weighted_heads
+from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
+                     weighted_heads)
 from .measurements import D_MEAS
+from .model import TensorFields
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
 
@@ -59,6 +66,22 @@ class SingleImagined:
     h: Tensor  # (H, B, d_h)
     z: Tensor  # (H, B, d_z) prior samples
     features: Tensor  # (H, B, d_h + d_z): [h; z], what the heads read
+
+
+@dataclass
+class SingleObservedStates(TensorFields):
+    """What the policy stage keeps of observed steps of the single-branch model, (..., d) each (the counterpart of
+    `model.ObservedStates`): the deterministic state, the posterior mean and the prior mean."""
+
+    h: Tensor
+    z: Tensor  # posterior means
+    prior: Tensor  # prior means
+
+    def trajectory(self) -> SingleTrajectory:
+        """A SingleTrajectory of these (time-major) states: posterior means as samples, prior means as prior samples,
+        unit stds."""
+        return SingleTrajectory(self.h, Gaussian(self.z, torch.ones_like(self.z)),
+                                Gaussian(self.prior, torch.ones_like(self.prior)), self.z, self.prior)
 
 
 class SingleBranchRSSM(nn.Module):
@@ -146,15 +169,54 @@ class SingleBranchWorldModel(nn.Module):
     def style_embedding(self, alpha_norm: Tensor) -> Tensor:
         return self.style(alpha_norm)
 
+    # ------------------------------------------------------------------------------------------ policy interface
+    def observed_states(self, traj: SingleTrajectory) -> SingleObservedStates:
+        """The compact states of an observed trajectory's steps (T, B, d): h, posterior means, prior means."""
+        return SingleObservedStates(traj.h, traj.post.mean, traj.prior.mean)
+
+    def filter_step(self, prev: SingleObservedStates | None, v: Tensor,
+                    prev_action: Tensor | None) -> SingleObservedStates:
+        """One posterior update from the previous step's states (B, d) (None: the first step of an episode, zero
+        state and zero action), the encoded observation v (B, d_v) and the previous action (B, 2); driven by
+        posterior means (deterministic driving)."""
+        if prev is None:
+            h, z = self.rssm.initial(v.shape[0], v.device)
+            prev_action = torch.zeros(v.shape[0], self.cfg.d_action, device=v.device)
+        else:
+            h, z = prev.h, prev.z
+        h = self.rssm.deterministic(h, z, prev_action)
+        return SingleObservedStates(h, self.rssm.posterior(h, v).mean, self.rssm.prior(h).mean)
+
+    def decision_features(self, traj: SingleTrajectory | SingleObservedStates) -> Tensor:
+        """(T, B, d_e): the features [h; z] of each observed step (posterior states). There is no causal-prefix
+        representation: a step's features are its own state."""
+        return self.features(traj.h, traj.z)
+
+    def policy_input_dim(self, kind: str) -> int:
+        """Width of `policy_input(features, kind)`: d_e."""
+        _check_policy_kind(kind)
+        return self.d_e
+
+    def policy_input(self, features: Tensor, kind: str) -> Tensor:
+        """The policy's world-model input: the model state [h; z]. The single-branch model has no e~, so
+        kind="e_tilde" is refused."""
+        _check_policy_kind(kind)
+        return features
+
     # ------------------------------------------------------------------------------------------ imagine
     def imagine(self, traj: SingleTrajectory, start: int, horizon: int, policy=None,
-                actions: Tensor | None = None) -> SingleImagined:
+                actions: Tensor | None = None, context: int = 1) -> SingleImagined:
         """Prior-only rollout from the posterior state at step `start` of an observed window.
 
         The action a_k is taken from the features of step k (`policy(features_k) -> (B, 2)`, the start state for
         k = 0) or from `actions[k]` ((horizon, B, 2), open loop), and only then is step k+1 generated. Returns the
         imagined steps 1..horizon.
+
+        `context` mirrors `WorldModel.imagine` (the observed steps start-context+1 .. start that open e~'s causal
+        prefix there); it is checked the same way but changes nothing here: a step's features are its own state.
         """
+        if not 1 <= context <= start + 1:
+            raise ValueError(f"imagine: context={context} must be in 1..start+1={start + 1}")
         if (policy is None) == (actions is None):
             raise ValueError("imagine needs exactly one of policy= or actions=")
         h, z = traj.h[start], traj.z[start]
@@ -168,30 +230,41 @@ class SingleBranchWorldModel(nn.Module):
         return SingleImagined(h_all, z_all, self.features(h_all, z_all))
 
 
+def _check_policy_kind(kind: str) -> None:
+    if kind == "e_tilde":
+        raise ValueError("policy_input='e_tilde': the single-branch world model (architecture=single_branch) has no "
+                         "decision representation e~; its policy reads the model state [h; z]: use "
+                         "policy_input=features")
+    if kind != "features":
+        raise ValueError(f"policy_input={kind!r}; allowed: features, e_tilde")
+
+
 def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleSpace,
-                       generator: torch.Generator | None = None) -> LossOutput:
-    """The single-branch counterpart of `world_model_loss` for one batch of windows (B, T, ...) of the latent cache:
+                       generator: torch.Generator | None = None, recon: LatentRecon | None = None) -> LossOutput:
+    """The single-branch counterpart of `world_model_loss` for one batch of windows (B, T, ...):
 
         L = sum over paths (posterior z_t, prior z^_t) of w_path [alpha_o ||D(h, z) - x||^2 + alpha_r (r^ - r)^2
             - log p(gamma | h, z) + alpha_m ||m^ - m||^2]  +  beta_1 max(KL[q || p], free_nats)
-    """
+
+    `recon` is the reconstruction path, as in `world_model_loss`: None or `LatentRecon()` for a batch of the latent
+    cache, a `pixels.PixelRecon` (holding the trainable VAE) for a batch of raw `images`."""
     cfg = model.cfg
-    lat = batch["lat_mean"].float()
+    recon = recon if recon is not None else LatentRecon()
+    lat, recon_target = recon.observations(batch)
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
-    recon_target = lat.transpose(0, 1)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
     terms: dict[str, Tensor] = {}
-    total = torch.zeros(())
+    total = torch.zeros((), device=lat.device)
     for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
         if weight <= 0:
             continue
         feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
-        heads = head_terms(model, feats, e_ext, lambda x: x, recon_target, c_alpha, r_target, cont_target, meas)
+        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
     kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats)

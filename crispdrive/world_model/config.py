@@ -8,10 +8,15 @@ from typing import Any
 TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
+# "two_branch": the Crisp-Drive world model (model.WorldModel); "single_branch": the DreamerV3-style single-branch
+# RSSM of the same width ("Base WM", baselines.SingleBranchWorldModel; paper Table 3, first row)
+ARCHITECTURES = ("two_branch", "single_branch")
 
 
 @dataclass(frozen=True)
 class WorldModelConfig:
+    # which world model (ARCHITECTURES); checkpoints written before this field existed are two-branch
+    architecture: str = "two_branch"
     # observation
     num_cameras: int = 6
     image_size: int = 64
@@ -71,9 +76,9 @@ class WorldModelConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name, allowed in (("temporal", TEMPORAL_KINDS), ("relevance", RELEVANCE_KINDS),
-                              ("relevance_labels", RELEVANCE_LABELS), ("recon_target", ("latent", "pixels")),
-                              ):
+        for name, allowed in (("architecture", ARCHITECTURES), ("temporal", TEMPORAL_KINDS),
+                              ("relevance", RELEVANCE_KINDS), ("relevance_labels", RELEVANCE_LABELS),
+                              ("recon_target", ("latent", "pixels"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("num_cameras", "image_size", "d_v", "d_h_ego", "d_h_env", "d_ego", "n_reg", "d_reg", "history",

@@ -6,11 +6,24 @@ Two paths through the same modules (docs/design.md, "which states the heads read
 - refined-prior path: z~_t = refine(z^_t, last m priors) — what the model predicts before seeing o_t; the path
   imagination runs on, and the one the paper's loss reads.
 The recurrence is driven by posterior samples while observing and by refined priors while imagining.
+
+The policy stage (crispdrive.policy) reads any world model through one small interface, which `WorldModel` and the
+single-branch baseline (`baselines.SingleBranchWorldModel`) both implement:
+
+    observe_batch(batch) -> trajectory           the posterior filter over dataset windows
+    observed_states(trajectory) -> states        posterior means (+ prior means) of every observed step, compact
+    filter_step(prev_states | None, v, a) -> states   one posterior update (the driving agent, per control step)
+    states.trajectory()                          a time-major trajectory to imagine from
+    decision_features(trajectory | states)       (T, B, d_e) the features of each step, from its causal prefix
+    imagine(trajectory, start, horizon, policy=|actions=, context=) -> object with .features (horizon, B, d_e)
+    policy_input(features, kind), policy_input_dim(kind)   the policy's world-model input
+    reward, cont, style_embedding, encoder, cfg, d_e
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
@@ -51,6 +64,48 @@ class Decision:
     features: Tensor  # (T, B, d_e): [e~; h_ego; z_ego; h_env; z_env], what the heads read
     attention: Tensor  # (T, B, N_reg)
     rho: Tensor | None  # (T, B, N_reg)
+
+
+class TensorFields:
+    """Mixin for dataclasses whose fields are all tensors with the same leading dimensions."""
+
+    def map(self, fn: Callable[[Tensor], Tensor]):
+        return type(self)(*(fn(getattr(self, f.name)) for f in fields(self)))
+
+    def to(self, device: torch.device | str):
+        return self.map(lambda x: x.to(device))
+
+    @classmethod
+    def stack(cls, items: list):
+        """Per-step states (B, d) -> time-major states (T, B, d)."""
+        return cls(*(torch.stack([getattr(it, f.name) for it in items]) for f in fields(cls)))
+
+    @classmethod
+    def cat(cls, items: list):
+        """Concatenation along the leading dimension."""
+        return cls(*(torch.cat([getattr(it, f.name) for it in items]) for f in fields(cls)))
+
+
+@dataclass
+class ObservedStates(TensorFields):
+    """What the policy stage keeps of observed steps of the two-branch model, (..., d) each: the deterministic states
+    and the posterior means (the agent acts on means: deterministic driving), and the raw prior means (imagination
+    seeds the temporal history with them)."""
+
+    h_ego: Tensor
+    h_env: Tensor
+    z_ego: Tensor  # posterior means
+    z_env: Tensor
+    prior_ego: Tensor  # prior means
+    prior_env: Tensor
+
+    def trajectory(self) -> Trajectory:
+        """A Trajectory of these (time-major) states: posterior means as samples and as refined priors, unit stds."""
+        def unit(x: Tensor) -> Gaussian:
+            return Gaussian(x, torch.ones_like(x))
+
+        return Trajectory(self.h_ego, self.h_env, unit(self.z_ego), unit(self.z_env), unit(self.prior_ego),
+                          unit(self.prior_env), self.z_ego, self.z_env, self.z_ego, self.z_env, None)
 
 
 def _stack_gauss(gs: list[Gaussian]) -> Gaussian:
@@ -131,6 +186,41 @@ class WorldModel(nn.Module):
             torch.stack(out["zr_env"]), gate,
         )
 
+    # ------------------------------------------------------------------------------------------ policy interface
+    def observed_states(self, traj: Trajectory) -> ObservedStates:
+        """The compact states of an observed trajectory's steps (T, B, d): h, posterior means, prior means."""
+        return ObservedStates(traj.h_ego, traj.h_env, traj.post_ego.mean, traj.post_env.mean, traj.prior_ego.mean,
+                              traj.prior_env.mean)
+
+    def filter_step(self, prev: ObservedStates | None, v: Tensor, prev_action: Tensor | None) -> ObservedStates:
+        """One posterior update: the state of the new step from the previous step's states (B, d) (None: the first
+        step of an episode, zero state and zero action), the encoded observation v (B, d_v) and the action taken
+        after the previous step (B, 2). The recurrence is driven by posterior means (deterministic driving)."""
+        if prev is None:
+            st = self.rssm.initial(v.shape[0], v.device)
+            h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
+            prev_action = torch.zeros(v.shape[0], self.cfg.d_action, device=v.device)
+        else:
+            h_ego, h_env, z_ego, z_env = prev.h_ego, prev.h_env, prev.z_ego, prev.z_env
+        h_ego, h_env = self.rssm.deterministic(h_ego, h_env, z_ego, z_env, prev_action)
+        po_ego, po_env = self.rssm.posterior(h_ego, h_env, v)
+        pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
+        return ObservedStates(h_ego, h_env, po_ego.mean, po_env.mean, pr_ego.mean, pr_env.mean)
+
+    def decision_features(self, traj: Trajectory | ObservedStates) -> Tensor:
+        """(T, B, d_e): the head features of each step of an observed prefix (its posterior states), e~ over the causal
+        prefix up to that step — what the policy reads there."""
+        return self.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env).features
+
+    def policy_input_dim(self, kind: str) -> int:
+        """Width of `policy_input(features, kind)`."""
+        return self.d_e if _policy_kind(kind) == "features" else self.cfg.d_rel
+
+    def policy_input(self, features: Tensor, kind: str) -> Tensor:
+        """The policy's world-model input: all head features ("features"), or e~ alone ("e_tilde", their first d_rel
+        numbers)."""
+        return features if _policy_kind(kind) == "features" else features[..., :self.cfg.d_rel]
+
     # ------------------------------------------------------------------------------------------ decision
     def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor,
                rel: RelevanceOutput | None = None) -> Decision:
@@ -199,3 +289,9 @@ class WorldModel(nn.Module):
                           _stack_rel(rels) if policy is not None else None)
         return Decision(dec.e_tilde[context:], dec.features[context:], dec.attention[context:],
                         None if dec.rho is None else dec.rho[context:])
+
+
+def _policy_kind(kind: str) -> str:
+    if kind not in ("features", "e_tilde"):
+        raise ValueError(f"policy_input={kind!r}; allowed: features, e_tilde")
+    return kind

@@ -113,8 +113,7 @@ def pixel_rollout_strip(model: WorldModel, vae: ImageVAE, data_dir: str | Path, 
         meas = batch_measurements(ctx) if cfg.use_measurements else None
         traj = model.observe(lat[:, :context], ext, ctx["prev_action"].float(), ctx["is_first"].bool(), meas)
         e_ext = model.encoder.ext(ext[0])
-        post = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
-        recon = model.decoder(post.features.flatten(0, 1), e_ext)  # (context, N, C, h, w)
+        recon = model.decoder(model.decision_features(traj).flatten(0, 1), e_ext)  # (context, N, C, h, w)
         actions = batch["prev_action"][0, context:context + horizon].float().unsqueeze(1)
         imag = model.imagine(traj, context - 1, horizon, actions=actions)
         pred = model.decoder(imag.features.flatten(0, 1), e_ext)  # (horizon, N, C, h, w)

@@ -15,6 +15,11 @@ Run directory layout (RUN is shared with the later stages):
     RUN/world_model/tb/                    TensorBoard scalars
     RUN/world_model/metrics.json           final metrics;  RUN/world_model/images/*.png  pictures
 
+`cfg.architecture` picks the world model: "two_branch" (`model.WorldModel`, loss `world_model_loss`) or
+"single_branch" (the Base WM baseline, `baselines.SingleBranchWorldModel`, loss `single_branch_loss`); both paths,
+checkpoints, resume, TensorBoard and metrics.json are the same for both. A checkpoint records its architecture in its
+config (checkpoints written before the field existed are two-branch); resuming with the other one is refused.
+
 Exact resume: the batch of step k and every random draw of step k are functions of (seed, k) only, so a run killed
 after checkpoint k and resumed computes the same step k+1 as an uninterrupted run.
 """
@@ -34,10 +39,13 @@ from ..data.dataset import WindowDataset
 from ..policy.style import StyleSpace
 from ..sim.reward import RAW_NAMES
 from ..utils.atomic import atomic_write_bytes as _atomic_bytes
+from .baselines import SingleBranchWorldModel, single_branch_loss
 from .config import WorldModelConfig
 from .losses import world_model_loss
 from .measurements import MEAS_KEYS
 from .model import WorldModel
+
+AnyWorldModel = WorldModel | SingleBranchWorldModel
 
 CODE_VERSION = "crispdrive-wm-2"
 STEP_KEYS = ["lat_mean", "prev_action", "is_first", "is_terminal", "rel_grid_dist", "rel_grid_ttc"] + \
@@ -52,6 +60,18 @@ def step_keys(cfg: WorldModelConfig) -> list[str]:
     return keys + (list(MEAS_KEYS) if cfg.use_measurements else [])
 
 
+def make_world_model(cfg: WorldModelConfig, latent_hw: int) -> AnyWorldModel:
+    """The world model class `cfg.architecture` names."""
+    if cfg.architecture == "single_branch":
+        return SingleBranchWorldModel(cfg, latent_hw)
+    return WorldModel(cfg, latent_hw)
+
+
+def _loss_fn(cfg: WorldModelConfig):
+    """The loss of `cfg.architecture` (looked up at call time, so tests can patch the module's names)."""
+    return single_branch_loss if cfg.architecture == "single_branch" else world_model_loss
+
+
 def resolve_device(spec: str) -> torch.device:
     if spec == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -62,7 +82,7 @@ def resolve_device(spec: str) -> torch.device:
     return torch.device(spec)
 
 
-def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
+def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
                     vae=None) -> Path:
     """Write checkpoint `step`; `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -87,7 +107,7 @@ def save_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimize
     return stem
 
 
-def load_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimizer | None = None,
+def load_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer | None = None,
                     vae=None) -> int:
     """Load the newest complete checkpoint; returns its step (0 when there is none). With `vae` (pixel path), also
     load the checkpoint's fine-tuned VAE into it."""
@@ -100,10 +120,11 @@ def load_checkpoint(ckpt_dir: Path, model: WorldModel, opt: torch.optim.Optimize
     if meta.get("code_version") != CODE_VERSION:
         raise ValueError(f"checkpoint {stem} is from model version {meta.get('code_version')!r}; this code reads "
                          f"{CODE_VERSION!r} (start a new run directory)")
-    saved = meta.get("config", {}).get("recon_target", "latent")
-    if saved != model.cfg.recon_target:
-        raise ValueError(f"checkpoint {stem} was trained with recon_target={saved!r}, this run has "
-                         f"recon_target={model.cfg.recon_target!r} (start a new run directory)")
+    for name, default in (("architecture", "two_branch"), ("recon_target", "latent")):
+        saved = meta.get("config", {}).get(name, default)
+        if saved != getattr(model.cfg, name):
+            raise ValueError(f"checkpoint {stem} was trained with {name}={saved!r}, this run has "
+                             f"{name}={getattr(model.cfg, name)!r} (start a new run directory)")
     model.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))))
     if vae is not None:
         vae.load_state_dict(_read_checkpoint_vae(stem, meta)[0])
@@ -164,7 +185,6 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=step_keys(cfg), static_keys=["extrinsics"])
     if len(ds) == 0:
         raise ValueError(f"{latent_dir}: no window of {cfg.seq_len} steps (episodes too short or no episodes)")
@@ -182,11 +202,13 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
                              f"channels; the config expects {cfg.num_cameras} x {cfg.vae_latent_ch}")
         recon, latent_hw = LatentRecon(), lat_shape[-1]
     torch.manual_seed(cfg.seed)
-    model = WorldModel(cfg, latent_hw=latent_hw).to(device)
+    model = make_world_model(cfg, latent_hw=latent_hw).to(device)
     params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_dir = out_dir / "ckpt"
     start = load_checkpoint(ckpt_dir, model, opt, vae=vae) if resume else 0
+    # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
+    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     meta_extra = {}
     if vae is not None:
         from .vae import read_vae_info
@@ -207,7 +229,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
         while step < cfg.steps:
             rng, gen = _seeded(cfg.seed, step)
             batch = _batch(ds, rng.integers(0, len(ds), cfg.batch_size), device)
-            out = world_model_loss(model, batch, style, gen, recon=recon)
+            out = _loss_fn(cfg)(model, batch, style, gen, recon=recon)
             if not torch.isfinite(out.total):
                 skipped += 1  # NaN/Inf guard: skip and report, never apply
                 tb.add_scalar("train/skipped_steps", skipped, step)
@@ -281,17 +303,27 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     return metrics
 
 
-def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> WorldModel:
-    """The newest checkpoint of RUN/world_model as a WorldModel (config read from the checkpoint)."""
-    wm_dir = Path(wm_dir)
+def _newest_checkpoint(wm_dir: Path) -> tuple[Path, dict]:
     latest = wm_dir / "ckpt" / "latest.json"
     if not latest.exists():
         raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
     stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
-    meta = json.loads(stem.with_suffix(".json").read_text())
+    return stem, json.loads(stem.with_suffix(".json").read_text())
+
+
+def load_world_model_config(wm_dir: str | Path) -> WorldModelConfig:
+    """The config of the newest checkpoint of RUN/world_model (without loading the weights)."""
+    return WorldModelConfig(**_newest_checkpoint(Path(wm_dir))[1]["config"])
+
+
+def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> AnyWorldModel:
+    """The newest checkpoint of RUN/world_model as the model class its config's `architecture` names: a WorldModel
+    (two_branch) or a SingleBranchWorldModel (single_branch)."""
+    wm_dir = Path(wm_dir)
+    stem, meta = _newest_checkpoint(wm_dir)
     cfg = WorldModelConfig(**meta["config"])
     weights = load_file(str(stem.with_suffix(".safetensors")))
-    model = WorldModel(cfg, latent_hw=_latent_hw(weights, cfg))
+    model = make_world_model(cfg, latent_hw=_latent_hw(weights, cfg))
     load_checkpoint(wm_dir / "ckpt", model)
     return model.to(device)
 
@@ -303,11 +335,7 @@ def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu")
     from .vae import ImageVAE, load_vae
 
     wm_dir = Path(wm_dir)
-    latest = wm_dir / "ckpt" / "latest.json"
-    if not latest.exists():
-        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
-    stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
-    meta = json.loads(stem.with_suffix(".json").read_text())
+    stem, meta = _newest_checkpoint(wm_dir)
     if meta.get("config", {}).get("recon_target", "latent") != "pixels":
         return load_vae(wm_dir / "vae" / "vae.safetensors", device)
     tensors, info = _read_checkpoint_vae(stem, meta)

@@ -36,8 +36,7 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     ctx = {k: torch.as_tensor(np.asarray(v))[None, :context] for k, v in w.items()}
     traj = model.observe_batch({**ctx, "extrinsics": ext})
     e_ext = model.encoder.ext(ext[0])
-    post = model.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env)
-    recon = model.decoder(post.features.flatten(0, 1), e_ext)  # (context, N, C, h, w)
+    recon = model.decoder(model.decision_features(traj).flatten(0, 1), e_ext)  # (context, N, C, h, w)
     actions = prev[0, context:context + horizon].unsqueeze(1)  # action leading into step context + k
     imag = model.imagine(traj, context - 1, horizon, actions=actions)
     pred = model.decoder(imag.features.flatten(0, 1), e_ext)  # (horizon, N, C, h, w)
