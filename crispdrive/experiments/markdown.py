@@ -8,7 +8,7 @@ def _fmt(x: float | None, digits: int) -> str:
 
 
 def _digits(col: str) -> int:
-    return 3 if col in ("Diversity", "NTA_IoU") else 1
+    return 3 if col in ("Diversity", "NTA_IoU") else 2 if col in ("Dist", "Jerk") else 1
 
 
 def cell(v: dict, col: str) -> str:

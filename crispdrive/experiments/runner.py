@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ExperimentConfig
-from .tables import ABILITY_COLUMNS, COLUMNS, OPENLOOP_COLUMNS, Row, Table
+from .tables import ABILITY_COLUMNS, COLUMNS, OPENLOOP_COLUMNS, SAFETY_COLUMNS, Row, Table
 
 FORMAT = "crispdrive-experiment"
 VERSION = 1
@@ -394,6 +394,10 @@ def measure_row(ws: Workspace, table: Table, row: Row, seed: int) -> dict[str, f
     values: dict[str, float | None] = {}
     cols = set(table.columns)
     closed = cols & {"DS", "SR", "DE", "Comf", "Diversity", *ABILITY_COLUMNS}
+    if cols & set(SAFETY_COLUMNS):
+        st = ws.closed_loop(row, seed)["per_style"][row.style]
+        values.update({"Success": st["success_rate"], "Coll": st["collision_rate"], "Dist": st["min_clearance_m"],
+                       "Jerk": st["mean_abs_jerk"]})
     if closed and row.closed_loop:
         cl = ws.closed_loop(row, seed)
         styles = [row.style] if row.style else list(cl["styles"])

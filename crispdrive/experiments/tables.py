@@ -17,11 +17,14 @@ COLUMNS: dict[str, tuple[str, bool]] = {
     **{f"FID_{h}s": (f"FID {h}s", False) for h in (1, 3, 5, 10)},
     **{f"FVD_{h}s": (f"FVD {h}s", False) for h in (1, 3, 5, 10)},
     "NTA_IoU": ("NTA-IoU", True), "NTL_IoU": ("NTL-IoU", True),
+    "Success": ("Success %", True), "Coll": ("Coll. %", False), "Dist": ("Min. clearance m", True),
+    "Jerk": ("Jerk m/s³", False),
     **{a: (h, True) for a, h in (("merging", "Merging"), ("overtaking", "Overtaking"),
                                  ("emergency_brake", "Emergency Brake"), ("give_way", "Give Way"),
                                  ("traffic_sign", "Traffic Sign"), ("mean", "Mean"))},
 }
 OPENLOOP_COLUMNS = {c for c in COLUMNS if c.startswith(("FID", "FVD", "NT"))}
+SAFETY_COLUMNS = ("Success", "Coll", "Dist", "Jerk")  # per style: eval/diversity.per_style_table
 ABILITY_COLUMNS = ("merging", "overtaking", "emergency_brake", "give_way", "traffic_sign", "mean")
 
 
@@ -124,6 +127,15 @@ TABLES: dict[str, Table] = {t.key: t for t in (
         Row("M (moderate)", style="moderate", paper=_p(ABILITY_COLUMNS, 45.22, 65.00, 80.00, 65.00, 70.00, 65.04)),
         Row("A (aggressive)", style="aggressive", paper=_p(ABILITY_COLUMNS, 50.80, 75.00, 70.00, 45.00, 65.00, 61.16)),
     )),
+    Table("table10", "Table 10", "Per-style safety: the analog of the paper's real-world table", SAFETY_COLUMNS, (
+        Row("C (conservative)", style="conservative", paper=_p(SAFETY_COLUMNS, 93.33, 1.67, 1.41, 0.543)),
+        Row("M (moderate)", style="moderate", paper=_p(SAFETY_COLUMNS, 95.00, 1.67, 1.18, 0.667)),
+        Row("A (aggressive)", style="aggressive", paper=_p(SAFETY_COLUMNS, 88.33, 8.33, 0.94, 0.817)),
+    ), notes=("Ours: every crisp-bench route of the experiment per style — success as Bench2Drive counts it, routes "
+              "with any collision, mean over routes of the minimum centre distance to another road user, mean "
+              "absolute longitudinal jerk. The paper's: 60 real-world trials per style (Dynamic, Static, Turning "
+              "pooled; clearance and jerk averaged over the three) on an AGV — a different vehicle, scale and "
+              "clearance definition.",)),
     Table("table9", "Table 9", "Imagination horizon tau", _T9, (
         Row("tau = 3", policy={"horizon": 3}, paper=_p(_T9, 77.12, 60.17, 172.11, 115)),
         Row("tau = 6", paper=_p(_T9, 84.12, 63.21, 192.27, 231)),

@@ -12,7 +12,7 @@ from crispdrive.world_model.config import get_preset as wm_preset
 
 
 def test_tables_are_consistent_with_the_configs():
-    assert set(TABLES) == {f"table{k}" for k in range(3, 10)}
+    assert set(TABLES) == {f"table{k}" for k in range(3, 11)}
     for t in TABLES.values():
         assert set(t.columns) <= set(COLUMNS)
         names = [r.name for r in t.rows]
@@ -106,6 +106,8 @@ def test_rerun_and_shared_rows_train_nothing(debug_experiment, monkeypatch):
     # Table 9's tau = 6 and Table 8 are the Full GRPO run of Table 6: nothing new is trained or driven
     t8 = run_table(ws, TABLES["table8"], command="test", scale="debug")
     assert t8["complete"] and t8["rows"][0]["values"]["merging"]["n"] == 1
+    t10 = run_table(ws, TABLES["table10"], command="test", scale="debug")
+    assert t10["complete"] and 0.0 <= t10["rows"][2]["values"]["Coll"]["mean"] <= 100.0
 
 
 def test_another_budget_in_the_same_directory_is_refused(debug_experiment):
