@@ -9,7 +9,7 @@ PIP    := $(VENV)/bin/pip
 DEMO_OUT ?= demo_out
 STAMP  := $(VENV)/.stamp-install
 
-.PHONY: demo test setup clean bench
+.PHONY: demo test setup clean bench browser
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -26,8 +26,22 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/crispdrive demo --out $(DEMO_OUT)
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m pytest -q -n 2 tests
+
+# Debian's Chromium, for the test that renders `crispdrive report`'s HTML headless (tests/report). Installed only when
+# missing; never fatal: without apt (or without the rights to use it) that one test is skipped and the rest run.
+CHROMIUM ?= /usr/bin/chromium
+browser:
+	@test -x $(CHROMIUM) || { \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    echo "make: installing Debian's chromium for the report's rendering test (apt-get install -y chromium)"; \
+	    SUDO=; [ "$$(id -u)" = 0 ] || SUDO="sudo -n"; \
+	    $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+	    { $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -q >/dev/null 2>&1 && \
+	      $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; } || \
+	    echo "make: could not install chromium; tests/report skips its browser test"; \
+	  else echo "make: no apt-get here; tests/report skips its browser test"; fi; }
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_env.py

@@ -309,9 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    from . import experiment
+    from . import experiment, report
 
     experiment.register(sub)
+    report.register(sub)
     return p
 
 
