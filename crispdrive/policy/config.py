@@ -6,13 +6,15 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
-POLICY_INPUTS = ("features", "e_tilde")
+POLICY_INPUTS = ("features", "features_meas", "e_tilde")
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     # networks: actor pi(a | h) and critic V(h), h = [world-model feature; c_alpha]
-    policy_input: str = "features"  # "features" = [e~; h_ego; z_ego; h_env; z_env] (what the heads read) or "e_tilde"
+    # "features" = [e~; h_ego; z_ego; h_env; z_env] (what the heads read), "features_meas" = those and the measurement
+    # head's decoding of them (speed, target point, command; docs/design.md), or "e_tilde" alone
+    policy_input: str = "features"
     hidden: int = 256
     layers: int = 2
     d_style: int = 16

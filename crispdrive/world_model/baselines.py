@@ -38,7 +38,7 @@ from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
                      weighted_heads)
-from .measurements import D_MEAS
+from .measurements import D_MEAS, with_decoded_measurements
 from .model import TensorFields
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -194,13 +194,17 @@ class SingleBranchWorldModel(nn.Module):
 
     def policy_input_dim(self, kind: str) -> int:
         """Width of `policy_input(features, kind)`: d_e."""
-        _check_policy_kind(kind)
+        if _check_policy_kind(kind) == "features_meas":
+            if self.meas_head is None:
+                with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
+            return self.d_e + D_MEAS
         return self.d_e
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
         """The policy's world-model input: the model state [h; z]. The single-branch model has no e~, so
         kind="e_tilde" is refused."""
-        _check_policy_kind(kind)
+        if _check_policy_kind(kind) == "features_meas":
+            return with_decoded_measurements(features, self.meas_head)
         return features
 
     # ------------------------------------------------------------------------------------------ imagine
@@ -230,13 +234,14 @@ class SingleBranchWorldModel(nn.Module):
         return SingleImagined(h_all, z_all, self.features(h_all, z_all))
 
 
-def _check_policy_kind(kind: str) -> None:
+def _check_policy_kind(kind: str) -> str:
     if kind == "e_tilde":
         raise ValueError("policy_input='e_tilde': the single-branch world model (architecture=single_branch) has no "
                          "decision representation e~; its policy reads the model state [h; z]: use "
                          "policy_input=features")
-    if kind != "features":
-        raise ValueError(f"policy_input={kind!r}; allowed: features, e_tilde")
+    if kind not in ("features", "features_meas"):
+        raise ValueError(f"policy_input={kind!r}; allowed: features, features_meas, e_tilde")
+    return kind
 
 
 def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleSpace,

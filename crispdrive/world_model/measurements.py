@@ -47,3 +47,13 @@ class MeasurementEncoder(nn.Module):
 
     def forward(self, m: Tensor) -> Tensor:
         return self.net(m)
+
+
+def with_decoded_measurements(features: Tensor, head: nn.Module | None) -> Tensor:
+    """policy_input="features_meas": the head features followed by the measurement head's decoding of them
+    (speed, target point, command as m_t encodes them). The same readout in imagination (where no measurement is
+    observed) and in closed loop, so the policy reads the route goal explicitly (docs/design.md)."""
+    if head is None:
+        raise ValueError("policy_input='features_meas' needs a world model trained with use_measurements=true "
+                         "(it decodes the ego measurements from the model state)")
+    return torch.cat([features, head(features)], -1)

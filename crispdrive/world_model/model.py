@@ -32,7 +32,7 @@ from ..policy.style import StyleEncoder
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
-from .measurements import D_MEAS
+from .measurements import D_MEAS, with_decoded_measurements
 from .relevance import RelevanceOutput, decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
@@ -214,12 +214,18 @@ class WorldModel(nn.Module):
 
     def policy_input_dim(self, kind: str) -> int:
         """Width of `policy_input(features, kind)`."""
-        return self.d_e if _policy_kind(kind) == "features" else self.cfg.d_rel
+        kind = _policy_kind(kind)
+        if kind == "features_meas" and self.meas_head is None:
+            with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
+        return {"features": self.d_e, "features_meas": self.d_e + D_MEAS, "e_tilde": self.cfg.d_rel}[kind]
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
         """The policy's world-model input: all head features ("features"), or e~ alone ("e_tilde", their first d_rel
         numbers)."""
-        return features if _policy_kind(kind) == "features" else features[..., :self.cfg.d_rel]
+        kind = _policy_kind(kind)
+        if kind == "features_meas":
+            return with_decoded_measurements(features, self.meas_head)
+        return features if kind == "features" else features[..., :self.cfg.d_rel]
 
     # ------------------------------------------------------------------------------------------ decision
     def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor,
@@ -292,6 +298,6 @@ class WorldModel(nn.Module):
 
 
 def _policy_kind(kind: str) -> str:
-    if kind not in ("features", "e_tilde"):
-        raise ValueError(f"policy_input={kind!r}; allowed: features, e_tilde")
+    if kind not in ("features", "features_meas", "e_tilde"):
+        raise ValueError(f"policy_input={kind!r}; allowed: features, features_meas, e_tilde")
     return kind

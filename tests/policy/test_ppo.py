@@ -145,3 +145,30 @@ def test_expert_steps_leave_out_standstill(wm_run):
     moving = st.expert_steps(0.5)
     assert len(moving) <= len(st.valid) and bool((st.speed[moving] >= 0.5).all())
     assert torch.equal(st.expert_steps(0.0), st.valid)
+
+
+def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path):
+    """policy_input=features_meas: the actor reads the head features and the measurement head's decoding of them,
+    in imagination and in closed loop."""
+    import numpy as np
+
+    from crispdrive.eval.agents import make_agent
+    from crispdrive.eval.bench import RouteSpec
+    from crispdrive.eval.runner import run_route
+    from crispdrive.sim.config import SimConfig
+
+    run = tmp_path / "fm"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    cfg = get_preset("debug").override(updates=2, policy_input="features_meas", bc_coef=1.0)
+    m = train_policy(run, cfg, CPU, progress=False)
+    assert m["updates"] == 2
+    model = load_world_model(run / "world_model")
+    ac, pcfg, _ = load_policy(run)
+    assert pcfg.policy_input == "features_meas" and ac.d_feature == model.d_e + 9
+    agent = make_agent(str(run))
+    agent.setup(0.5)
+    log = run_route(agent, RouteSpec("t/HardBrake/1000000", "HardBrake", 1_000_000),
+                    SimConfig(image_width=32, image_height=32), 0.5, max_steps=4)
+    assert len(log.speed) == 4 and np.isfinite(log.speed).all()
+    with pytest.raises(ValueError, match="policy_input"):
+        PolicyConfig(policy_input="measurements")
