@@ -127,14 +127,25 @@ BUILTIN_AGENTS = {"expert": ExpertAgent, "random": RandomAgent, "constant": Cons
 
 
 def make_agent(spec: str) -> Agent:
-    """`expert`, `random`, `constant`, `lane-keep`, or a run directory with a policy checkpoint (its newest policy:
-    GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage)."""
+    """`expert`, `random`, `constant`, `lane-keep`, a run directory with a policy checkpoint (its newest policy:
+    GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage), or `sb3:PATH` — the model-free PPO
+    baseline (crispdrive.baselines.model_free) of a train-model-free run directory or one of its .zip files."""
     if spec in BUILTIN_AGENTS:
         return BUILTIN_AGENTS[spec]()
+    if spec.startswith("sb3:"):
+        path = spec[len("sb3:"):]
+        if not path:
+            raise ValueError(f"agent {spec!r}: give a path after 'sb3:' (a train-model-free run directory or a .zip)")
+        from ..baselines import require_sb3
+
+        require_sb3()
+        from ..baselines.model_free import SB3Agent
+
+        return SB3Agent(path)
     path, _, stage = spec.partition("#")
     if not Path(path).exists():
-        raise ValueError(f"unknown agent {spec!r}: use one of {', '.join(BUILTIN_AGENTS)} or a path to a run "
-                         "directory holding a policy checkpoint")
+        raise ValueError(f"unknown agent {spec!r}: use one of {', '.join(BUILTIN_AGENTS)}, a path to a run "
+                         "directory holding a policy checkpoint, or sb3:PATH (a model-free baseline run)")
     if stage not in ("", "ppo", "grpo"):
         raise ValueError(f"agent {spec!r}: the stage after '#' must be ppo or grpo")
     from ..policy.agent import PolicyAgent

@@ -284,8 +284,9 @@ class Workspace:
         def measure() -> dict:
             _, eval_dir, seg = self.openloop_sets()
             self.stage(f"open-loop metrics {wm_dir.parent.name}")
-            return openloop_metrics(wm_dir, eval_dir, load_segmenter(seg), horizons_s=self.cfg.horizons_s,
-                                    episodes=self.cfg.openloop_episodes, seed=0)
+            return openloop_metrics(wm_dir, eval_dir, load_segmenter(seg, device=self.device),
+                                    horizons_s=self.cfg.horizons_s, episodes=self.cfg.openloop_episodes, seed=0,
+                                    device=self.device, progress=self.progress)
 
         return self._unit(f"openloop-{wm_dir.parent.name}", measure)
 
@@ -419,19 +420,25 @@ def measure_row(ws: Workspace, table: Table, row: Row, seed: int) -> dict[str, f
 
 
 def _openloop_value(ol: dict, col: str) -> float | None:
-    """FID_10s -> ol['horizons']['10']['fid'] (crispdrive/eval/openloop.py); NTA/NTL at the longest horizon."""
+    """FID_10s -> ol['horizons']['10s']['fid']['value'] (crispdrive/eval/openloop.py); NTA/NTL at 10 s (the paper's
+    horizon for them), else at the longest horizon measured."""
     hz = ol.get("horizons", {})
     if col.startswith(("FID", "FVD")):
         name, h = col.split("_")
         entry = _horizon(hz, float(h.rstrip("s")))
-        return None if entry is None else entry.get(name.lower())
-    entry = _horizon(hz, max((float(k) for k in hz), default=0.0))
+        v = None if entry is None else entry.get(name.lower())
+        return v.get("value") if isinstance(v, dict) else v
+    entry = _horizon(hz, 10.0) or _horizon(hz, max((_seconds(k) for k in hz), default=0.0))
     return None if entry is None else entry.get({"NTA_IoU": "nta_iou", "NTL_IoU": "ntl_iou"}[col])
+
+
+def _seconds(key: str) -> float:
+    return float(str(key).rstrip("s"))
 
 
 def _horizon(hz: dict, h: float) -> dict | None:
     for k, v in hz.items():
-        if abs(float(k) - h) < 1e-6:
+        if abs(_seconds(k) - h) < 1e-6:
             return v
     return None
 

@@ -124,9 +124,25 @@ def test_bad_paths_are_named(tmp_path):
 
 
 def test_openloop_values_are_read_by_horizon():
-    ol = {"horizons": {"1.0": {"fid": 3.0, "fvd": 30.0}, "10.0": {"fid": 9.0, "fvd": 90.0, "nta_iou": 0.2,
-                                                                     "ntl_iou": 40.0}}}
+    ol = {"horizons": {"1s": {"fid": {"value": 3.0}, "fvd": {"value": 30.0}},
+                       "10s": {"fid": {"value": 9.0}, "fvd": {"value": 90.0}, "nta_iou": 0.2, "ntl_iou": 40.0}}}
     assert runner_mod._openloop_value(ol, "FID_10s") == 9.0
     assert runner_mod._openloop_value(ol, "FVD_1s") == 30.0
     assert runner_mod._openloop_value(ol, "FID_5s") is None
     assert runner_mod._openloop_value(ol, "NTL_IoU") == 40.0
+
+
+def test_openloop_and_latency_columns_at_debug_scale(debug_experiment):
+    """Table 5's row of the full model: FID / FVD from the open-loop sets the experiment collects itself (semantic
+    masks, a segmenter trained on them) and the agent's per-step latency."""
+    out, cfg, _ = debug_experiment
+    ws = Workspace(out, cfg, device="cpu", progress=False)
+    doc = run_table(ws, TABLES["table5"], rows=["Gated cross-attention (ours)"], command="test", scale="debug")
+    v = doc["rows"][0]["values"]
+    assert v["Lat_step_ms"]["mean"] > 0
+    # debug horizons are 0.5 and 1 s: the 10 s columns stay empty, and say so by being None
+    assert v["FID_10s"]["mean"] is None
+    ol = json.loads(next((out / "units").glob("openloop-*.json")).read_text())
+    assert ol["horizons"]["1s"]["fid"]["value"] >= 0 and "not Inception" in ol["extractor"]
+    assert any("FID/FVD features" in n for n in doc["notes"])
+    assert (out / "shared" / "segmenter.safetensors").exists()
