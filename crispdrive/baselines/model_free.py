@@ -46,7 +46,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 from torch import nn
 
 from ..eval.agents import Agent, CameraObservation
-from ..policy.style import NAMED_STYLES, StyleSpace
+from ..policy.style import StyleSpace
 from ..sim.config import RewardWeights, SimConfig
 from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES, parse_scenarios
@@ -62,17 +62,10 @@ MIN_NATURE_SIZE = 36  # NatureCNN's 8/4, 4/2, 3/1 convolutions need at least 36 
 
 # ------------------------------------------------------------------------------------------------------- style
 def resolve_style(spec: str | float) -> float:
-    """'conservative' | 'moderate' | 'aggressive' | a number in [0, 1] -> s."""
-    key = str(spec).strip().lower()
-    if key in NAMED_STYLES:
-        return float(NAMED_STYLES[key])
-    try:
-        s = float(key)
-    except ValueError:
-        raise ValueError(f"--style {spec!r}: use conservative, moderate, aggressive or a number in [0, 1]") from None
-    if not (math.isfinite(s) and 0.0 <= s <= 1.0):
-        raise ValueError(f"--style {spec!r}: a style value must be a finite number in [0, 1]")
-    return s
+    """'conservative' | 'moderate' | 'aggressive' | a number in [0, 1] -> s (the evaluation runner's parser)."""
+    from ..eval.runner import parse_style
+
+    return float(parse_style(str(spec))[1])
 
 
 def style_weights(style: str | float) -> RewardWeights:
