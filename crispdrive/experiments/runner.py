@@ -304,7 +304,7 @@ class Workspace:
 
 
 # Fields that change the PPO stage; a GRPO row shares the PPO run of every row that agrees on these.
-PPO_FIELDS = {"policy_input", "hidden", "layers", "d_style", "horizon", "context", "batch", "gamma", "lam", "clip_eps",
+PPO_FIELDS = {"policy_input", "start_states", "hidden", "layers", "d_style", "horizon", "context", "batch", "gamma", "lam", "clip_eps",
               "epochs", "minibatches", "lr", "entropy_coef", "value_coef", "grad_clip", "updates", "adv_norm",
               "bc_coef", "bc_final", "bc_min_speed", "variant", "longer_factor", "checkpoint_every"}
 

@@ -22,6 +22,9 @@ class PolicyConfig:
     horizon: int = 6  # tau, imagined steps per rollout (Table 9: 3, 6, 9, 12)
     context: int = 8  # observed steps opening the causal prefix of e~ (the agent keeps as many)
     batch: int = 1024  # imagined rollouts per update
+    # how the observed start states are filtered: "samples" = the world model's training filter (recurrence driven by
+    # posterior samples), "means" = the driving agent's filter (posterior means), docs/design.md
+    start_states: str = "samples"
     gamma: float = 0.99
     lam: float = 0.95
     clip_eps: float = 0.2
@@ -59,7 +62,8 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
-                              ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer"))):
+                              ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer")),
+                              ("start_states", ("samples", "means"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",

@@ -30,6 +30,22 @@ from .actor_critic import ActorCritic, style_tensor
 from .style import StyleSpace
 
 
+def _agent_filter(model: AnyWorldModel, batch: dict):
+    """The states of one episode (batch of 1, from its first step) as the driving agent computes them: one
+    `filter_step` per step, the recurrence driven by posterior means and the logged previous actions."""
+    from ..world_model.losses import batch_measurements
+
+    meas = batch_measurements(batch) if model.cfg.use_measurements else None
+    prev_action, is_first = batch["prev_action"].float(), batch["is_first"].bool()
+    v = model.encoder.encode_window(batch["lat_mean"].float(), batch["extrinsics"].float(), prev_action, is_first,
+                                    meas)
+    st, out = None, []
+    for k in range(v.shape[1]):
+        st = model.filter_step(None if k == 0 or bool(is_first[0, k]) else st, v[:, k], prev_action[:, k])
+        out.append(st)
+    return type(st).stack(out).map(lambda x: x[:, 0])
+
+
 @dataclass
 class StartStates:
     """The observed states of dataset steps — the world model's own compact states (`ObservedStates` of the
@@ -55,7 +71,13 @@ class StartStates:
     @classmethod
     @torch.no_grad()
     def build(cls, model: AnyWorldModel, latent_dir: str | Path, context: int, max_steps: int = 100_000,
-              progress: bool = False) -> "StartStates":
+              progress: bool = False, recurrence: str = "samples") -> "StartStates":
+        """The observed states of every cached step. `recurrence="samples"`: the training-time filter
+        (`observe_batch`, the recurrence driven by posterior samples), keeping the posterior means; "means": the
+        driving agent's filter (`filter_step`, the recurrence driven by posterior means), so the policy is trained
+        on exactly the states it meets in closed loop (docs/design.md)."""
+        if recurrence not in ("samples", "means"):
+            raise ValueError(f"start_states={recurrence!r}; allowed: samples, means")
         recs = [r for r in scan_episodes(latent_dir) if r.length >= context]
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
@@ -78,7 +100,10 @@ class StartStates:
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
             batch["extrinsics"] = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
             # The agent acts on posterior means (crispdrive.policy.agent); imagination starts from the same.
-            states.append(model.observed_states(model.observe_batch(batch)).map(lambda x: x[:, 0]))
+            if recurrence == "means":
+                states.append(_agent_filter(model, batch))
+            else:
+                states.append(model.observed_states(model.observe_batch(batch)).map(lambda x: x[:, 0]))
             valid.append(torch.arange(offset + context - 1, offset + rec.length))
             offset += rec.length
         return cls(type(states[0]).cat(states), torch.cat(valid), context=context, actions=torch.cat(actions),

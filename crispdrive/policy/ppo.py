@@ -151,7 +151,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             check_world_model(found[1], model.cfg, f"the PPO checkpoint {found[0]}")
     start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    starts = StartStates.build(model, latents, cfg.context, progress=progress).to(device)
+    starts = StartStates.build(model, latents, cfg.context, progress=progress,
+                               recurrence=cfg.start_states).to(device)
     model.to(device)
     ac.to(device)
     space = StyleSpace()

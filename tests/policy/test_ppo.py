@@ -172,3 +172,35 @@ def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path)
     assert len(log.speed) == 4 and np.isfinite(log.speed).all()
     with pytest.raises(ValueError, match="policy_input"):
         PolicyConfig(policy_input="measurements")
+
+
+def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run):
+    """recurrence="means": the start states are what the driving agent computes step by step (encoder per step,
+    filter_step on posterior means), not the sample-driven training filter."""
+    import numpy as np
+
+    from crispdrive.data.format import read_static, read_window, scan_episodes
+    from crispdrive.world_model.measurements import measurement_vector
+
+    model = load_world_model(wm_run / "world_model").eval()
+    lat_dir = wm_run / "world_model" / "latents"
+    means = StartStates.build(model, lat_dir, context=4, recurrence="means")
+    samples = StartStates.build(model, lat_dir, context=4)
+    rec = sorted(scan_episodes(lat_dir), key=lambda r: r.path.name)[0]
+    w = read_window(rec.path, 0, rec.length, ["lat_mean", "prev_action", "speed", "command", "target_point"])
+    ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
+    st = None
+    with torch.no_grad():
+        for k in range(3):
+            meas = measurement_vector(torch.as_tensor(np.asarray(w["speed"][k])).reshape(1).float(),
+                                      torch.as_tensor(np.asarray(w["command"][k])).reshape(1).long(),
+                                      torch.as_tensor(np.asarray(w["target_point"][k])).float()[None])
+            v = model.encoder(torch.as_tensor(np.asarray(w["lat_mean"][k])).float()[None], ext, meas)
+            st = model.filter_step(st, v, torch.as_tensor(np.asarray(w["prev_action"][k])).float()[None])
+    first = [r for r in sorted(scan_episodes(lat_dir), key=lambda r: r.path.name)]
+    assert first[0].path.name == rec.path.name
+    assert torch.allclose(means.h_env[2], st.h_env[0], atol=1e-5)
+    assert torch.allclose(means.z_env[2], st.z_env[0], atol=1e-5)
+    assert not torch.allclose(samples.h_env[2], st.h_env[0], atol=1e-5)  # the sample-driven filter differs
+    with pytest.raises(ValueError, match="start_states"):
+        StartStates.build(model, lat_dir, context=4, recurrence="mode")
