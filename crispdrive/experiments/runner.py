@@ -17,6 +17,8 @@ front-end, so the rows differ only in what the table varies (docs/experiments.md
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -50,6 +52,20 @@ def _link(target: Path, link: Path) -> None:
     elif link.exists():
         raise ValueError(f"{link} exists and is not a link to {target}; move it away")
     os.symlink(rel, link)
+
+
+@contextlib.contextmanager
+def _locked(out: Path, name: str):
+    """An exclusive advisory lock OUT/locks/<name>.lock: experiment processes run side by side into one directory
+    (e.g. two tables at once) wait for each other instead of training the same artefact twice."""
+    path = out / "locks" / f"{name}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -125,9 +141,10 @@ class Workspace:
         from ..data.collect import CollectConfig, collect
 
         d = self.shared / "data"
-        self.stage(f"collect {self.cfg.episodes} expert episodes")
-        collect(d, CollectConfig(episodes=self.cfg.episodes, workers=self.cfg.workers, sim=self.sim(),
-                                 max_steps=self.cfg.collect_max_steps), progress=self.progress)
+        with _locked(self.out, "data"):
+            self.stage(f"collect {self.cfg.episodes} expert episodes")
+            collect(d, CollectConfig(episodes=self.cfg.episodes, workers=self.cfg.workers, sim=self.sim(),
+                                     max_steps=self.cfg.collect_max_steps), progress=self.progress)
         self._data = d
         return d
 
@@ -138,6 +155,15 @@ class Workspace:
 
         if self._vae is not None:
             return self._vae
+        data = self.data()
+        with _locked(self.out, "vae"):
+            self._vae = self._vae_and_latents(data)
+        return self._vae
+
+    def _vae_and_latents(self, data: Path) -> tuple[Path, Path]:
+        from ..world_model.latent_cache import build_latent_cache, check_cache
+        from ..world_model.vae import pretrain_vae
+
         base = self.wm_config(Row("base"), 0)
         vae_dir = self.shared / "vae"
         vae_path = vae_dir / "vae.safetensors"
@@ -155,14 +181,13 @@ class Workspace:
                                  f"world model's ({', '.join(f'{k} {a} != {b}' for k, (a, b) in bad.items())})")
         else:  # pretrains, resumes an interrupted pretraining, or finds it finished
             self.stage("camera VAE (shared by every row)")
-            pretrain_vae(self.data(), vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
+            pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
                          image_size=base.image_size, seed=0, device=self.device, progress=self.progress,
                          base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch)
         latents = self.shared / "latents"
-        build_latent_cache(self.data(), vae_path, latents, device=self.device, progress=self.progress)
+        build_latent_cache(data, vae_path, latents, device=self.device, progress=self.progress)
         check_cache(latents, vae_path)
-        self._vae = (vae_dir, latents)
-        return self._vae
+        return vae_dir, latents
 
     # ------------------------------------------------------------------------------------------------ stages
     def world_model(self, row: Row, seed: int) -> Path:
@@ -177,11 +202,13 @@ class Workspace:
         if (wm_dir / "metrics.json").exists():
             return wm_dir
         vae_dir, latents = self.vae_and_latents()
-        _link(vae_dir, wm_dir / "vae")
-        _link(latents, wm_dir / "latents")
-        self.stage(f"world model {key} ({_describe(row.wm) or 'full'}, seed {seed})")
-        metrics = train_dynamics(latents, wm_dir, cfg, self.device, progress=self.progress)
-        _write_json(wm_dir / "metrics.json", metrics)
+        with _locked(self.out, key):
+            if not (wm_dir / "metrics.json").exists():
+                _link(vae_dir, wm_dir / "vae")
+                _link(latents, wm_dir / "latents")
+                self.stage(f"world model {key} ({_describe(row.wm) or 'full'}, seed {seed})")
+                metrics = train_dynamics(latents, wm_dir, cfg, self.device, progress=self.progress)
+                _write_json(wm_dir / "metrics.json", metrics)
         return wm_dir
 
     def ppo(self, row: Row, seed: int) -> Path:
@@ -192,10 +219,11 @@ class Workspace:
         ppo_cfg = cfg.to_dict()
         key = _key("ppo", {"wm": str(wm_dir), "policy": ppo_cfg})
         run = self.out / "runs" / key
-        _link(wm_dir, run / "world_model")
-        if not (run / "policy" / "metrics.json").exists() or _updates(run / "policy") < cfg.ppo_updates:
-            self.stage(f"PPO {key} ({_describe(row.policy) or 'default'}, seed {seed})")
-            train_policy(run, cfg, self.device, progress=self.progress)
+        with _locked(self.out, key):
+            _link(wm_dir, run / "world_model")
+            if not (run / "policy" / "metrics.json").exists() or _updates(run / "policy") < cfg.ppo_updates:
+                self.stage(f"PPO {key} ({_describe(row.policy) or 'default'}, seed {seed})")
+                train_policy(run, cfg, self.device, progress=self.progress)
         return run
 
     def grpo(self, row: Row, seed: int) -> Path:
@@ -206,11 +234,12 @@ class Workspace:
         cfg = self.policy_config(row, seed)
         key = _key("grpo", {"ppo": str(ppo_run), "policy": cfg.to_dict()})
         run = self.out / "runs" / key
-        _link(ppo_run / "world_model", run / "world_model")
-        _link(ppo_run / "policy", run / "policy")
-        if not (run / "grpo" / "metrics.json").exists() or _updates(run / "grpo") < cfg.grpo_updates:
-            self.stage(f"GRPO {key} ({_describe(row.policy) or 'default'}, seed {seed})")
-            finetune(run, cfg, progress=self.progress, sim=self.sim())
+        with _locked(self.out, key):
+            _link(ppo_run / "world_model", run / "world_model")
+            _link(ppo_run / "policy", run / "policy")
+            if not (run / "grpo" / "metrics.json").exists() or _updates(run / "grpo") < cfg.grpo_updates:
+                self.stage(f"GRPO {key} ({_describe(row.policy) or 'default'}, seed {seed})")
+                finetune(run, cfg, progress=self.progress, sim=self.sim())
         return run
 
     def policy_run(self, row: Row, seed: int) -> tuple[Path, str]:
@@ -218,11 +247,11 @@ class Workspace:
 
     def _unit(self, key: str, fn):
         path = self.out / "units" / f"{key}.json"
-        if path.exists():
-            return json.loads(path.read_text())
-        value = fn()
-        _write_json(path, value)
-        return value
+        if not path.exists():
+            with _locked(self.out, f"unit-{key}"):
+                if not path.exists():
+                    _write_json(path, fn())
+        return json.loads(path.read_text())
 
     def closed_loop(self, row: Row, seed: int) -> dict:
         from ..eval.bench import Bench, get_bench
@@ -253,13 +282,18 @@ class Workspace:
 
     def openloop_sets(self) -> tuple[Path, Path, Path]:
         """Held-out expert episodes with semantic masks, and the segmenter trained on another such set."""
+        if self._openloop is not None:
+            return self._openloop
+        train_dir, eval_dir = self.shared / "openloop_train", self.shared / "openloop_eval"
+        with _locked(self.out, "openloop"):
+            self._openloop = self._openloop_sets(train_dir, eval_dir)
+        return self._openloop
+
+    def _openloop_sets(self, train_dir: Path, eval_dir: Path) -> tuple[Path, Path, Path]:
         from ..data.collect import CollectConfig, collect
         from ..eval.segmentation import train_segmenter
 
-        if self._openloop is not None:
-            return self._openloop
         c = self.cfg
-        train_dir, eval_dir = self.shared / "openloop_train", self.shared / "openloop_eval"
         self.stage("open-loop sets (expert episodes with semantic masks)")
         collect(train_dir, CollectConfig(episodes=c.openloop_train_episodes, workers=c.workers, sim=self.sim(),
                                          record_semantic=True, seed_start=c.openloop_seed_start,
@@ -272,8 +306,7 @@ class Workspace:
             self.stage("segmenter / frame feature extractor")
             train_segmenter(train_dir, seg, steps=c.segmenter_steps, seed=0, device=self.device,
                             progress=self.progress)
-        self._openloop = (train_dir, eval_dir, seg)
-        return self._openloop
+        return train_dir, eval_dir, seg
 
     def openloop(self, row: Row, seed: int) -> dict:
         from ..eval.openloop import openloop_metrics

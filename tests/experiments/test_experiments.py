@@ -146,3 +146,27 @@ def test_openloop_and_latency_columns_at_debug_scale(debug_experiment):
     assert ol["horizons"]["1s"]["fid"]["value"] >= 0 and "not Inception" in ol["extractor"]
     assert any("FID/FVD features" in n for n in doc["notes"])
     assert (out / "shared" / "segmenter.safetensors").exists()
+
+
+def test_processes_side_by_side_measure_a_unit_once(tmp_path):
+    """Two experiment processes (here: threads with their own Workspace) asking for the same measurement: one
+    computes it, the other waits for the lock and reads it."""
+    import threading
+    import time
+
+    calls = []
+
+    def slow():
+        calls.append(1)
+        time.sleep(0.3)
+        return {"value": 7}
+
+    cfg = get_preset("debug")
+    a, b = (Workspace(tmp_path, cfg, device="cpu", progress=False) for _ in range(2))
+    got = []
+    threads = [threading.Thread(target=lambda ws=ws: got.append(ws._unit("closed-x", slow))) for ws in (a, b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [1] and got == [{"value": 7}, {"value": 7}]
