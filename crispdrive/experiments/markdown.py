@@ -8,7 +8,9 @@ def _fmt(x: float | None, digits: int) -> str:
 
 
 def _digits(col: str) -> int:
-    return 3 if col in ("Diversity", "NTA_IoU") else 2 if col in ("Dist", "Jerk") else 1
+    # FID / FVD of the project's extractor are O(0.1-1) (docs/openloop.md), not Inception's O(10-100)
+    return 3 if col in ("Diversity", "NTA_IoU") or col.startswith(("FID", "FVD")) else \
+        2 if col in ("Dist", "Jerk") else 1
 
 
 def cell(v: dict, col: str) -> str:
