@@ -48,7 +48,8 @@ def table_markdown(doc: dict) -> str:
             ours = cell(r["values"][c], c)
             if r["name"] in best[c]:
                 ours = f"**{ours}**"
-            cells.append(f"{ours} / {_fmt(r['paper'].get(c), _digits(c))}")
+            paper_digits = 1 if c.startswith(("FID", "FVD")) else _digits(c)  # the paper's Inception/I3D scale
+            cells.append(f"{ours} / {_fmt(r['paper'].get(c), paper_digits)}")
         lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
     n = sorted({r["values"][c]["n"] for r in doc["rows"] for c in cols if r["values"][c]["n"]})
     lines += ["", f"n (training seeds measured per cell): {', '.join(map(str, n)) or '0'}", ""]

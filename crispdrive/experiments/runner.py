@@ -216,8 +216,7 @@ class Workspace:
 
         wm_dir = self.world_model(row, seed)
         cfg = self.policy_config(row, seed)
-        ppo_cfg = cfg.to_dict()
-        key = _key("ppo", {"wm": str(wm_dir), "policy": ppo_cfg})
+        key = _key("ppo", {"wm": str(wm_dir), "policy": _key_dict(cfg)})
         run = self.out / "runs" / key
         with _locked(self.out, key):
             _link(wm_dir, run / "world_model")
@@ -232,7 +231,7 @@ class Workspace:
         ppo_row = Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS})
         ppo_run = self.ppo(ppo_row, seed)
         cfg = self.policy_config(row, seed)
-        key = _key("grpo", {"ppo": str(ppo_run), "policy": cfg.to_dict()})
+        key = _key("grpo", {"ppo": str(ppo_run), "policy": _key_dict(cfg)})
         run = self.out / "runs" / key
         with _locked(self.out, key):
             _link(ppo_run / "world_model", run / "world_model")
@@ -340,6 +339,16 @@ class Workspace:
 PPO_FIELDS = {"policy_input", "start_states", "hidden", "layers", "d_style", "horizon", "context", "batch", "gamma", "lam", "clip_eps",
               "epochs", "minibatches", "lr", "entropy_coef", "value_coef", "grad_clip", "updates", "adv_norm",
               "bc_coef", "bc_final", "bc_min_speed", "variant", "longer_factor", "checkpoint_every"}
+
+
+# Config fields added after experiment directories existed, with the value they behave as when absent: left out of
+# run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
+ADDED_FIELDS = {"start_states": "samples"}
+
+
+def _key_dict(cfg) -> dict:
+    d = cfg.to_dict()
+    return {k: v for k, v in d.items() if not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
 
 
 def _describe(overrides: dict) -> str:

@@ -170,3 +170,12 @@ def test_processes_side_by_side_measure_a_unit_once(tmp_path):
     for t in threads:
         t.join()
     assert calls == [1] and got == [{"value": 7}, {"value": 7}]
+
+
+def test_run_keys_ignore_later_switches_at_their_default():
+    from crispdrive.experiments.runner import ADDED_FIELDS, _key_dict
+
+    cfg = policy_preset("debug")
+    assert set(ADDED_FIELDS) <= set(cfg.to_dict())
+    assert "start_states" not in _key_dict(cfg)
+    assert _key_dict(cfg.override(start_states="means"))["start_states"] == "means"
