@@ -42,6 +42,9 @@ class PolicyConfig:
     # -bc_coef * (1 - k/updates) * log pi(a_expert | h) on observed dataset steps, styles drawn at random. 0 = the paper.
     bc_coef: float = 0.0
     bc_final: float = 0.0  # the expert-action weight decays linearly from bc_coef to this over the PPO updates
+    # expert steps of the expert-action term are drawn with probability ~ 1 + bc_turn_weight * |expert steer|, so the
+    # rare turning steps (junctions, exits) weigh more; 0 = uniform (docs/design.md)
+    bc_turn_weight: float = 0.0
     bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
@@ -76,8 +79,9 @@ class PolicyConfig:
         for name in ("gamma", "lam"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)} must be in [0, 1]")
-        if self.bc_coef < 0 or self.bc_final < 0:
-            raise ValueError(f"PolicyConfig.bc_coef={self.bc_coef} and bc_final={self.bc_final} must be >= 0")
+        if self.bc_coef < 0 or self.bc_final < 0 or self.bc_turn_weight < 0:
+            raise ValueError(f"PolicyConfig.bc_coef={self.bc_coef}, bc_final={self.bc_final} and "
+                             f"bc_turn_weight={self.bc_turn_weight} must be >= 0")
         if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
             raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
         if self.batch % self.minibatches:

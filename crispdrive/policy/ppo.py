@@ -162,6 +162,10 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
     bc_pool = starts.expert_steps(cfg.bc_min_speed).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
+    bc_probs = None
+    if bc_pool is not None and cfg.bc_turn_weight > 0:  # turning steps drawn more often (docs/design.md)
+        steer = starts.actions[bc_pool.to(starts.actions.device), 0].abs().clamp(0, 1).cpu()
+        bc_probs = 1.0 + cfg.bc_turn_weight * steer
     if bc_pool is not None and len(bc_pool) == 0:
         raise ValueError(f"bc_min_speed={cfg.bc_min_speed}: no dataset step is that fast; lower it")
     try:
@@ -172,7 +176,10 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid
-                idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
+                if bc_probs is not None:
+                    idx = pool[torch.multinomial(bc_probs, cfg.batch, replacement=True, generator=gen)]
+                else:
+                    idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
                 feats = starts.decision_features(model, idx.to(device), cfg.policy_input)
                 _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
                 bc = (feats, starts.actions[idx.to(device)].clamp(-1, 1), an.to(device))

@@ -204,3 +204,13 @@ def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run
     assert not torch.allclose(samples.h_env[2], st.h_env[0], atol=1e-5)  # the sample-driven filter differs
     with pytest.raises(ValueError, match="start_states"):
         StartStates.build(model, lat_dir, context=4, recurrence="mode")
+
+
+def test_turn_weighted_expert_steps(wm_run, tmp_path):
+    run = tmp_path / "tw"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    cfg = get_preset("debug").override(updates=2, bc_coef=1.0, bc_turn_weight=4.0)
+    m = train_policy(run, cfg, CPU, progress=False)
+    assert m["updates"] == 2 and m["last"]["bc_nll"] == m["last"]["bc_nll"]  # finite, the term ran
+    with pytest.raises(ValueError, match="bc_turn_weight"):
+        PolicyConfig(bc_turn_weight=-1.0)
