@@ -196,7 +196,7 @@ def _replay_bev(rec, step: int, actions: np.ndarray, ego_rows: np.ndarray, exten
     from ..sim import make_env
     from ..sim.config import SimConfig
     from ..sim.render_bev import render_bev
-    from ..sim.visualize import DIST_RGB, TTC_RGB
+    from ..sim.visualize import relevance_highlight
 
     meta = rec.meta
     cfg = SimConfig.from_dict(meta["sim_config"]) if meta.get("sim_config") else SimConfig()
@@ -211,15 +211,7 @@ def _replay_bev(rec, step: int, actions: np.ndarray, ego_rows: np.ndarray, exten
         e = u.ego_vector(info)
         err = float(np.hypot(*(e[:2] - ego_rows[min(step, len(ego_rows) - 1), :2])))
         boxes = u._boxes(include_ego=False)
-        ids = np.where(info["agents_mask"], info["agents"][:, 0], -2).astype(int)
-        rel = info["relevance"]
-        by_id = {}
-        for k, aid in enumerate(ids):
-            if rel["ttc"][k]:
-                by_id[aid] = TTC_RGB
-            elif rel["distance"][k]:
-                by_id[aid] = DIST_RGB
-        highlight = {i: by_id[o] for i, o in enumerate(u.box_owners) if o in by_id}
+        highlight = relevance_highlight(env, info)
         bev = render_bev(u._static, boxes, u._ego_pose(), extent_m=extent, pixels=pixels,
                          route=u.world.route.points, highlight=highlight)
     finally:

@@ -28,16 +28,7 @@ def composite(env, obs: dict, info: dict, scale: int | None = None, bev_pixels: 
                            for i, p in enumerate(panels)], axis=0)
     world = env.unwrapped.world
     boxes = env.unwrapped._boxes(include_ego=False)
-    owners = env.unwrapped.box_owners
-    agent_ids = np.where(info["agents_mask"], info["agents"][:, 0], -2).astype(int)
-    rel = info["relevance"]
-    by_id = {}
-    for k, aid in enumerate(agent_ids):
-        if rel["ttc"][k]:
-            by_id[aid] = TTC_RGB
-        elif rel["distance"][k]:
-            by_id[aid] = DIST_RGB
-    highlight = {i: by_id[o] for i, o in enumerate(owners) if o in by_id}
+    highlight = relevance_highlight(env, info)
     px = bev_pixels or left.shape[0]
     bev = render_bev(env.unwrapped._static, boxes, env.unwrapped._ego_pose(), extent_m=40.0, pixels=px,
                      route=world.route.points, highlight=highlight)
@@ -46,3 +37,17 @@ def composite(env, obs: dict, info: dict, scale: int | None = None, bev_pixels: 
         pad = np.full((left.shape[0] - bev.shape[0], bev.shape[1], 3), 255, np.uint8)
         bev = np.concatenate([bev, pad])
     return np.concatenate([left, gap, bev], axis=1)
+
+
+def relevance_highlight(env, info: dict) -> dict[int, tuple]:
+    """BEV box index -> outline colour for the road users the relevance labels of this step mark (TTC first, then
+    distance), for render_bev(..., highlight=)."""
+    agent_ids = np.where(info["agents_mask"], info["agents"][:, 0], -2).astype(int)
+    rel = info["relevance"]
+    by_id = {}
+    for k, aid in enumerate(agent_ids):
+        if rel["ttc"][k]:
+            by_id[aid] = TTC_RGB
+        elif rel["distance"][k]:
+            by_id[aid] = DIST_RGB
+    return {i: by_id[o] for i, o in enumerate(env.unwrapped.box_owners) if o in by_id}
