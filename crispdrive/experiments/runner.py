@@ -336,14 +336,14 @@ class Workspace:
 
 
 # Fields that change the PPO stage; a GRPO row shares the PPO run of every row that agrees on these.
-PPO_FIELDS = {"policy_input", "start_states", "hidden", "layers", "d_style", "horizon", "context", "batch", "gamma", "lam", "clip_eps",
+PPO_FIELDS = {"policy_input", "obs_measurements", "start_states", "hidden", "layers", "d_style", "horizon", "context", "batch", "gamma", "lam", "clip_eps",
               "epochs", "minibatches", "lr", "entropy_coef", "value_coef", "grad_clip", "updates", "adv_norm",
               "bc_coef", "bc_final", "bc_turn_weight", "bc_min_speed", "variant", "longer_factor", "checkpoint_every"}
 
 
 # Config fields added after experiment directories existed, with the value they behave as when absent: left out of
 # run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
-ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0}
+ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measurements": False}
 
 
 def _key_dict(cfg) -> dict:
@@ -426,7 +426,7 @@ def imagination_latency(run: Path, cfg, repeats: int) -> dict:
     space = StyleSpace()
     with torch.no_grad():
         ms = _median_ms(lambda: imagine_batch(model, ac, starts, space, pcfg.batch, pcfg.horizon, pcfg.policy_input,
-                                              gen), max(3, repeats // 5), warmup=1)
+                                              gen, pcfg.obs_measurements), max(3, repeats // 5), warmup=1)
     return {"ms": ms, "batch": pcfg.batch, "horizon": pcfg.horizon, "threads": torch.get_num_threads(),
             "what": "imagine one PPO batch of tau-step rollouts"}
 

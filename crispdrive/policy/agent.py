@@ -4,7 +4,8 @@ never from ground truth.
 At each control step it encodes the 6 camera images with the frozen image VAE, updates the world model's posterior
 (one recurrent step with the previous action), computes e~ over the causal prefix of its last `context` posterior
 states — the prefix length imagination trained on — and acts on [feature; c_alpha]. The style is set per episode
-(`setup(style)`), any s in [0, 1]. Deterministic by default (the mode of the Beta policy); `sample=True` draws
+(`setup(style)`), any s in [0, 1]. With `obs_measurements` the policy also reads the step's speed, command and
+target point directly (crispdrive.policy.inputs). Deterministic by default (the mode of the Beta policy); `sample=True` draws
 actions (GRPO rollouts) and `record=True` keeps what GRPO needs to recompute log-probabilities.
 
 The world model is either architecture: the agent calls only the policy interface (`filter_step`,
@@ -25,6 +26,7 @@ from ..world_model.train import load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
+from .inputs import observed_measurements, with_observed
 from .style import NAMED_STYLES, StyleSpace
 
 
@@ -103,6 +105,10 @@ class PolicyAgent(Agent):
             state = m.filter_step(self.window[-1], v, self.prev_action)
         self.window = (self.window + [state])[-self.cfg.context:]
         feat = m.policy_input(m.decision_features(type(state).stack(self.window))[-1], self.cfg.policy_input)
+        if self.cfg.obs_measurements:
+            feat = with_observed(feat, observed_measurements(
+                torch.tensor([float(obs.speed)]), torch.tensor([int(obs.command)]),
+                torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None]))
         dist = self.ac.dist(self.ac.policy_feature(feat, self.alpha_norm[None]))
         if self.sample:
             a = _seeded_sample(dist, self.generator)

@@ -15,6 +15,9 @@ class PolicyConfig:
     # "features" = [e~; h_ego; z_ego; h_env; z_env] (what the heads read), "features_meas" = those and the measurement
     # head's decoding of them (speed, target point, command; docs/design.md), or "e_tilde" alone
     policy_input: str = "features"
+    # append the observed ego measurements m_t (speed, target point, command: what every Bench2Drive agent gets) to
+    # the policy input; in imagination the start step's m_t is held over the horizon (crispdrive.policy.inputs)
+    obs_measurements: bool = False
     hidden: int = 256
     layers: int = 2
     d_style: int = 16

@@ -27,6 +27,7 @@ from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
 from ..world_model.train import AnyWorldModel, step_keys
 from .actor_critic import ActorCritic, style_tensor
+from .inputs import observed_measurements, with_observed
 from .style import StyleSpace
 
 
@@ -57,6 +58,7 @@ class StartStates:
     context: int
     actions: Tensor | None = None  # (S, 2) the logged (expert) action taken after observing each step
     speed: Tensor | None = None  # (S,) the ego speed at each step (m/s)
+    meas: Tensor | None = None  # (S, 9) the observed measurements m_t of each step (crispdrive.policy.inputs)
 
     def __getattr__(self, name: str):
         if name == "states":  # not set yet (copy / unpickling): no recursion
@@ -64,9 +66,11 @@ class StartStates:
         return getattr(self.states, name)
 
     def to(self, device: torch.device | str) -> "StartStates":
+        def move(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.to(device)
+
         return StartStates(self.states.to(device), self.valid.to(device), context=self.context,
-                           actions=None if self.actions is None else self.actions.to(device),
-                           speed=None if self.speed is None else self.speed.to(device))
+                           actions=move(self.actions), speed=move(self.speed), meas=move(self.meas))
 
     @classmethod
     @torch.no_grad()
@@ -81,10 +85,9 @@ class StartStates:
         recs = [r for r in scan_episodes(latent_dir) if r.length >= context]
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
-        keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first", "speed",
-                                                                  "command", "target_point"))] + ["action"] + \
-            ([] if model.cfg.use_measurements else ["speed"])
-        states, actions, speed = [], [], []
+        keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first"))] + \
+            ["action", "speed", "command", "target_point"]
+        states, actions, speed, meas = [], [], [], []
         valid, offset = [], 0
         it = recs
         if progress:
@@ -94,9 +97,18 @@ class StartStates:
         for rec in it:
             if offset >= max_steps:
                 break
+            missing = [k for k in keys if k not in rec.steps]
+            if missing:
+                raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive collect); "
+                                 "the policy's start states need them")
             w = read_window(rec.path, 0, rec.length, keys)
             actions.append(torch.as_tensor(np.asarray(w.pop("action")), dtype=torch.float32))
             speed.append(torch.as_tensor(np.asarray(w["speed"]), dtype=torch.float32).reshape(-1))
+            meas.append(observed_measurements(speed[-1], torch.as_tensor(np.asarray(w["command"])).reshape(-1),
+                                              torch.as_tensor(np.asarray(w["target_point"]),
+                                                              dtype=torch.float32).reshape(-1, 2)))
+            if not model.cfg.use_measurements:
+                w = {k: v for k, v in w.items() if k not in ("speed", "command", "target_point")}
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
             batch["extrinsics"] = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
             # The agent acts on posterior means (crispdrive.policy.agent); imagination starts from the same.
@@ -107,13 +119,21 @@ class StartStates:
             valid.append(torch.arange(offset + context - 1, offset + rec.length))
             offset += rec.length
         return cls(type(states[0]).cat(states), torch.cat(valid), context=context, actions=torch.cat(actions),
-                   speed=torch.cat(speed))
+                   speed=torch.cat(speed), meas=torch.cat(meas))
 
     @torch.no_grad()
-    def decision_features(self, model: AnyWorldModel, idx: Tensor, policy_input: str) -> Tensor:
-        """The policy's world-model input at the observed steps `idx` (B,), from their causal context — what the
-        driving agent computes there."""
-        return model.policy_input(model.decision_features(self.gather(idx))[-1], policy_input)
+    def decision_features(self, model: AnyWorldModel, idx: Tensor, policy_input: str,
+                          obs_measurements: bool = False) -> Tensor:
+        """The policy's input at the observed steps `idx` (B,): the world-model input from their causal context —
+        what the driving agent computes there — and, with `obs_measurements`, the steps' observed m_t."""
+        x = model.policy_input(model.decision_features(self.gather(idx))[-1], policy_input)
+        return with_observed(x, self.observed(idx) if obs_measurements else None)
+
+    def observed(self, idx: Tensor) -> Tensor:
+        """(B, 9) the observed measurements m_t of the steps `idx`."""
+        if self.meas is None:
+            raise ValueError("these start states hold no observed measurements (build them with StartStates.build)")
+        return self.meas[idx]
 
     def expert_steps(self, min_speed: float) -> Tensor:
         """Valid start indices where the logged ego speed is at least `min_speed` (all when min_speed <= 0)."""
@@ -151,24 +171,28 @@ def select_input(model: AnyWorldModel, features: Tensor, kind: str) -> Tensor:
 
 @torch.no_grad()
 def imagine_batch(model: AnyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
-                  horizon: int, policy_input: str, generator: torch.Generator) -> Rollout:
+                  horizon: int, policy_input: str, generator: torch.Generator,
+                  obs_measurements: bool = False) -> Rollout:
+    """`obs_measurements`: the policy also reads the start step's observed m_t, held over the horizon
+    (crispdrive.policy.inputs)."""
     dev = starts.valid.device
     idx = starts.valid[torch.randint(len(starts), (batch,), generator=generator)]
     traj = starts.gather(idx.to(dev))
+    held = starts.observed(idx.to(dev)) if obs_measurements else None
     s = torch.rand(batch, generator=generator)
     _, alpha_norm = style_tensor(space, s)
     alpha_norm = alpha_norm.to(dev)
     inputs, actions, logps = [], [], []
 
     def policy(features: Tensor) -> Tensor:
-        x = select_input(model, features, policy_input)
+        x = with_observed(select_input(model, features, policy_input), held)
         d = ac.dist(ac.policy_feature(x, alpha_norm))
         a = d.sample()
         inputs.append(x), actions.append(a), logps.append(d.log_prob(a))
         return a
 
     dec = model.imagine(traj, starts.context - 1, horizon, policy=policy, context=starts.context)
-    inputs.append(select_input(model, dec.features[-1], policy_input))
+    inputs.append(with_observed(select_input(model, dec.features[-1], policy_input), held))
     c_wm = model.style_embedding(alpha_norm)[None].expand(horizon, -1, -1)
     rewards = model.reward(dec.features, c_wm)
     continues = torch.sigmoid(model.cont(dec.features))

@@ -31,6 +31,7 @@ from ..world_model.train import AnyWorldModel, load_world_model
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
+from .inputs import D_MEAS
 from .losses import gae, normalise_advantages, ppo_policy_loss, value_loss
 from .style import StyleSpace
 
@@ -38,8 +39,10 @@ CODE_VERSION = "crispdrive-policy-1"
 
 
 def build_actor_critic(model: AnyWorldModel, cfg: PolicyConfig) -> ActorCritic:
-    """An actor-critic whose input is the world model's `policy_input(features, cfg.policy_input)`."""
-    return ActorCritic(model.policy_input_dim(cfg.policy_input), cfg.hidden, cfg.layers, cfg.d_style)
+    """An actor-critic whose input is the world model's `policy_input(features, cfg.policy_input)`, followed by the
+    observed measurements m_t when `cfg.obs_measurements` (crispdrive.policy.inputs)."""
+    d_in = model.policy_input_dim(cfg.policy_input) + (D_MEAS if cfg.obs_measurements else 0)
+    return ActorCritic(d_in, cfg.hidden, cfg.layers, cfg.d_style)
 
 
 def policy_wm_architecture(meta: dict) -> str:
@@ -172,7 +175,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         while step < total:
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             torch.manual_seed(cfg.seed * 7_919 + step)
-            ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen)
+            ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen,
+                               cfg.obs_measurements)
             bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid
@@ -180,7 +184,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                     idx = pool[torch.multinomial(bc_probs, cfg.batch, replacement=True, generator=gen)]
                 else:
                     idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
-                feats = starts.decision_features(model, idx.to(device), cfg.policy_input)
+                feats = starts.decision_features(model, idx.to(device), cfg.policy_input, cfg.obs_measurements)
                 _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
                 bc = (feats, starts.actions[idx.to(device)].clamp(-1, 1), an.to(device))
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)

@@ -1,0 +1,92 @@
+"""Observed measurements in the policy input (PolicyConfig.obs_measurements): the vector, the expert steps, the
+imagined rollouts (start observation held), the driving agent and GRPO all read the same m_t."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from crispdrive.data.format import read_window, scan_episodes
+from crispdrive.policy.config import get_preset
+from crispdrive.policy.imagination import StartStates, imagine_batch
+from crispdrive.policy.inputs import D_MEAS, observed_measurements, with_observed
+from crispdrive.policy.ppo import build_actor_critic, load_policy, train_policy
+from crispdrive.policy.style import StyleSpace
+from crispdrive.world_model.train import load_world_model
+
+CPU = torch.device("cpu")
+
+
+def test_observed_vector_scales_the_target_point_to_metres_over_five():
+    m = observed_measurements(torch.tensor([5.0]), torch.tensor([3]), torch.tensor([[10.0, -2.5]]))
+    assert m.shape == (1, D_MEAS)
+    assert torch.allclose(m[0, :3], torch.tensor([0.5, 2.0, -0.5]))
+    assert m[0, 3:].tolist() == [0, 0, 0, 1, 0, 0]
+    with pytest.raises(ValueError, match="command"):
+        observed_measurements(torch.tensor([5.0]), torch.tensor([6]), torch.tensor([[1.0, 0.0]]))
+    with pytest.raises(ValueError, match="target_point"):
+        observed_measurements(torch.tensor([5.0]), torch.tensor([1]), torch.tensor([[float("nan"), 0.0]]))
+
+
+def test_with_observed_appends_and_broadcasts_over_time():
+    x = torch.zeros(3, 2, 5)
+    m = torch.arange(2 * D_MEAS, dtype=torch.float32).reshape(2, D_MEAS)
+    y = with_observed(x, m)
+    assert y.shape == (3, 2, 5 + D_MEAS) and torch.equal(y[2, 1, 5:], m[1])
+    assert with_observed(x, None) is x
+    with pytest.raises(ValueError, match="expected 9"):
+        with_observed(x, torch.zeros(2, 4))
+
+
+def test_start_states_hold_the_logged_measurements(wm_run):
+    model = load_world_model(wm_run / "world_model")
+    lat = wm_run / "world_model" / "latents"
+    st = StartStates.build(model, lat, context=4)
+    rec = scan_episodes(lat)[0]
+    w = read_window(rec.path, 0, rec.length, ["speed", "command", "target_point"])
+    k = 3
+    expect = observed_measurements(torch.tensor(np.asarray(w["speed"][k], np.float32)).reshape(1),
+                                   torch.tensor(np.asarray(w["command"][k])).reshape(1),
+                                   torch.tensor(np.asarray(w["target_point"][k], np.float32))[None])
+    assert torch.allclose(st.observed(torch.tensor([k])), expect)
+    x = st.decision_features(model, st.valid[:5], "features", obs_measurements=True)
+    assert x.shape == (5, model.d_e + D_MEAS) and torch.allclose(x[:, -D_MEAS:], st.meas[st.valid[:5]])
+
+
+def test_imagination_holds_the_start_observation(wm_run):
+    model = load_world_model(wm_run / "world_model").eval()
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    cfg = get_preset("debug").override(obs_measurements=True)
+    ac = build_actor_critic(model, cfg)
+    assert ac.d_feature == model.d_e + D_MEAS
+    ro = imagine_batch(model, ac, st, StyleSpace(), 6, 3, "features", torch.Generator().manual_seed(0), True)
+    tail = ro.inputs[..., -D_MEAS:]
+    assert ro.inputs.shape == (4, 6, model.d_e + D_MEAS)
+    assert torch.equal(tail, tail[:1].expand_as(tail))  # held over the horizon
+    rows = [i for i in range(len(st.meas)) if torch.equal(st.meas[i], tail[0, 0])]
+    assert rows, "the held vector is some start step's observation"
+
+
+def test_policy_with_observed_measurements_trains_and_drives_on_its_observation(wm_run, tmp_path):
+    from crispdrive.eval.agents import CameraObservation
+    from crispdrive.policy.agent import PolicyAgent
+
+    run = tmp_path / "obs"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    cfg = get_preset("debug").override(updates=2, obs_measurements=True, bc_coef=1.0)
+    assert train_policy(run, cfg, CPU, progress=False)["updates"] == 2
+    ac, pcfg, meta = load_policy(run)
+    assert pcfg.obs_measurements and meta["d_feature"] == load_world_model(run / "world_model").d_e + D_MEAS
+    agent = PolicyAgent(run, record=True)
+    mcfg = agent.model.cfg
+    imgs = np.zeros((mcfg.num_cameras, 32, 32, 3), np.uint8)
+    ext = np.tile(np.eye(4)[:3], (mcfg.num_cameras, 1, 1))
+    obs = CameraObservation(imgs, ext, np.tile(np.eye(3), (mcfg.num_cameras, 1, 1)), 4.0, 2,
+                            np.array([12.0, 3.0], np.float32), 0.0)
+    agent.act(obs)
+    recorded = torch.as_tensor(agent.trace["inputs"][0][-D_MEAS:])
+    expect = observed_measurements(torch.tensor([4.0]), torch.tensor([2]), torch.tensor([[12.0, 3.0]]))[0]
+    assert torch.allclose(recorded, expect)
