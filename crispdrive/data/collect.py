@@ -68,7 +68,7 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
         while not (terminated or truncated):
             action = expert.act(world)
             obs, reward, terminated, truncated, info = env.step(action)
-            rec.step(action, obs, reward, info)
+            rec.step(action, obs, reward, info, expert_action=expert.clean_action)
             steps += 1
             if cfg.max_steps is not None and steps >= cfg.max_steps:
                 break

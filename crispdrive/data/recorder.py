@@ -27,8 +27,12 @@ class EpisodeRecorder:
         self.events = []
         self._add(obs, info, prev_action=np.zeros(2, np.float32), reward=0.0)
 
-    def step(self, action: np.ndarray, obs: dict, reward: float, info: dict) -> None:
+    def step(self, action: np.ndarray, obs: dict, reward: float, info: dict,
+             expert_action: np.ndarray | None = None) -> None:
+        """`action` is the executed action a_t; `expert_action` the expert's decision before the collection noise
+        (stored as `expert_action`, the imitation label; the executed action when not given)."""
         self.rows[-1]["action"] = np.asarray(action, np.float32)
+        self.rows[-1]["expert_action"] = np.asarray(action if expert_action is None else expert_action, np.float32)
         self._add(obs, info, prev_action=np.asarray(action, np.float32), reward=float(reward))
 
     def _add(self, obs: dict, info: dict, prev_action: np.ndarray, reward: float) -> None:
@@ -40,6 +44,7 @@ class EpisodeRecorder:
             "command": np.int64(obs["command"]),
             "target_point": obs["target_point"].astype(np.float32),
             "action": np.zeros(2, np.float32),
+            "expert_action": np.zeros(2, np.float32),
             "prev_action": prev_action,
             "reward": np.float32(reward),
             "ego": self.env.ego_vector(info),

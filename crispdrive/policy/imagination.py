@@ -56,7 +56,7 @@ class StartStates:
     states: ObservedStates | SingleObservedStates
     valid: Tensor  # (V,) step indices usable as starts
     context: int
-    actions: Tensor | None = None  # (S, 2) the logged (expert) action taken after observing each step
+    actions: Tensor | None = None  # (S, 2) the expert's decision at each step (`expert_action`; older data: `action`)
     speed: Tensor | None = None  # (S,) the ego speed at each step (m/s)
     meas: Tensor | None = None  # (S, 9) the observed measurements m_t of each step (crispdrive.policy.inputs)
 
@@ -86,7 +86,7 @@ class StartStates:
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
         keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first"))] + \
-            ["action", "speed", "command", "target_point"]
+            ["speed", "command", "target_point"]
         states, actions, speed, meas = [], [], [], []
         valid, offset = [], 0
         it = recs
@@ -101,8 +101,10 @@ class StartStates:
             if missing:
                 raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive collect); "
                                  "the policy's start states need them")
-            w = read_window(rec.path, 0, rec.length, keys)
-            actions.append(torch.as_tensor(np.asarray(w.pop("action")), dtype=torch.float32))
+            # the imitation label: the expert's decision before the collection noise (older data: the executed one)
+            label = "expert_action" if "expert_action" in rec.steps else "action"
+            w = read_window(rec.path, 0, rec.length, keys + [label])
+            actions.append(torch.as_tensor(np.asarray(w.pop(label)), dtype=torch.float32))
             speed.append(torch.as_tensor(np.asarray(w["speed"]), dtype=torch.float32).reshape(-1))
             meas.append(observed_measurements(speed[-1], torch.as_tensor(np.asarray(w["command"])).reshape(-1),
                                               torch.as_tensor(np.asarray(w["target_point"]),

@@ -46,6 +46,7 @@ class Expert:
         self.stop_served: dict[int, float] = {}
         self.burst_left = 0
         self.burst_steer = 0.0
+        self.clean_action = np.zeros(2, np.float32)  # the last decision before the collection noise
         self.hold_lane = None  # lane index to keep while a route lane change waits for a gap
         self.hold_blocker = None  # (vehicle) the target-lane vehicle we are waiting for
         self.dt = 1.0 / world.road.sim_hz * round(world.road.sim_hz / 10.0)
@@ -63,6 +64,9 @@ class Expert:
         steer = self._pursuit_lane(world) if self.hold_lane else self._pursuit(world, path, self.shift)
         accel = self._longitudinal(world, path, cruise)
         a = np.array([steer, accel / (ego.max_accel if accel >= 0 else ego.max_brake)])
+        # The expert's own decision, before the collection noise: the label an imitation term should learn (the
+        # executed, perturbed action is what the world model's dynamics see; docs/design.md, "Expert").
+        self.clean_action = np.clip(a, -1.0, 1.0).astype(np.float32)
         a = self._perturb(a)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 

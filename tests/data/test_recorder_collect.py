@@ -10,6 +10,7 @@ from crispdrive.data.collect import CollectConfig, collect, job_list, run_episod
 from crispdrive.data.dataset import WindowDataset
 from crispdrive.data.format import read_episode, scan_episodes
 from crispdrive.sim.config import RewardWeights, SimConfig
+from crispdrive.sim.expert import ExpertConfig
 from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
 from crispdrive.sim.seeds import EVAL_SEEDS
 
@@ -88,3 +89,18 @@ def test_job_list_round_robin_and_training_seeds_only():
 def test_run_episode_without_writing():
     r = run_episode("CutIn", 2, CollectConfig(sim=SMALL, max_steps=15))
     assert r["path"] is None and r["steps"] == 15 and r["end_reason"] == "max_steps"
+
+
+def test_expert_action_is_the_decision_before_the_collection_noise(dataset, tmp_path):
+    """`action` is what was executed (noise and steering bursts included); `expert_action` the expert's own decision
+    — the imitation label. With the default collection noise they differ on most steps, by a burst on some."""
+    out, _ = dataset
+    ep = read_episode(scan_episodes(out)[0].path)
+    a, e = ep.steps["action"][:-1], ep.steps["expert_action"][:-1]
+    assert e.shape == a.shape and np.all(np.abs(e) <= 1.0)
+    gap = np.abs(a - e)
+    assert (gap[:, 1] > 1e-6).mean() > 0.5  # Gaussian noise on the pedal at (almost) every step
+    quiet_cfg = CollectConfig(episodes=1, sim=SMALL, max_steps=30, expert=ExpertConfig(noise_std=0.0, perturb_prob=0.0))
+    collect(tmp_path, quiet_cfg, progress=False)
+    quiet = read_episode(scan_episodes(tmp_path)[0].path)
+    np.testing.assert_array_equal(quiet.steps["expert_action"], quiet.steps["action"])

@@ -214,3 +214,20 @@ def test_turn_weighted_expert_steps(wm_run, tmp_path):
     assert m["updates"] == 2 and m["last"]["bc_nll"] == m["last"]["bc_nll"]  # finite, the term ran
     with pytest.raises(ValueError, match="bc_turn_weight"):
         PolicyConfig(bc_turn_weight=-1.0)
+
+
+def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
+    """StartStates.actions (the expert-action term's labels) are the logged `expert_action`, not the executed, noisy
+    `action`."""
+    import numpy as np
+
+    from crispdrive.data.format import read_window, scan_episodes
+
+    model = load_world_model(wm_run / "world_model")
+    lat = wm_run / "world_model" / "latents"
+    st = StartStates.build(model, lat, context=4)
+    rec = scan_episodes(lat)[0]
+    w = read_window(rec.path, 0, rec.length, ["action", "expert_action"])
+    n = rec.length - 1
+    assert torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["expert_action"][:n])))
+    assert not torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["action"][:n])))
