@@ -48,6 +48,7 @@ class PolicyConfig:
     # expert steps of the expert-action term are drawn with probability ~ 1 + bc_turn_weight * |expert steer|, so the
     # rare turning steps (junctions, exits) weigh more; 0 = uniform (docs/design.md)
     bc_turn_weight: float = 0.0
+    bc_dims: str = "both"  # "steer": the expert-action term imitates the steering only (speed from the rewards)
     bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
@@ -69,7 +70,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
                               ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer")),
-                              ("start_states", ("samples", "means"))):
+                              ("start_states", ("samples", "means")), ("bc_dims", ("both", "steer"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",

@@ -71,10 +71,14 @@ class BetaAction:
 
     def log_prob(self, action: Tensor) -> Tensor:
         """(...): log-density of a in [-1, 1]^2 (see the module docstring for the formula)."""
+        return self.log_prob_dims(action).sum(-1)
+
+    def log_prob_dims(self, action: Tensor) -> Tensor:
+        """(..., 2): the log-density of each action dimension (steer, throttle/brake); they sum to log_prob."""
         if action.ndim < 1 or action.shape[-1] != ACTION_DIM:
             raise ValueError(f"BetaAction.log_prob: action must have shape (..., {ACTION_DIM}), got {tuple(action.shape)}")
         x = ((action + 1.0) * 0.5).clamp(X_EPS, 1.0 - X_EPS)
-        return self.base.log_prob(x).sum(-1) - ACTION_DIM * _LOG2
+        return self.base.log_prob(x) - _LOG2
 
     def entropy(self) -> Tensor:
         """(...): differential entropy of a, sum_d H_Beta + 2 log 2."""

@@ -237,3 +237,20 @@ def kl_estimator_k3(logp_new: Tensor, logp_ref: Tensor) -> Tensor:
     _check_same(fn, "logp_new", logp_new, logp_ref=logp_ref)
     log_rho = logp_ref - logp_new
     return (torch.expm1(log_rho) - log_rho).clamp_min(0.0)
+
+
+BC_DIMS = ("both", "steer")
+
+
+def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
+    """The expert-action term's negative log-likelihood from per-dimension log-densities (..., 2) of the expert's
+    actions: both dimensions (steer and throttle/brake), or the steering alone ("steer": the policy imitates where
+    the expert goes and learns its speed from the rewards only; docs/design.md)."""
+    logp_dims = _check_tensor("expert_action_nll", "logp_dims", logp_dims)
+    if logp_dims.ndim < 1 or logp_dims.shape[-1] != 2:
+        raise ValueError(f"expert_action_nll: logp_dims must have shape (..., 2), got {_shape(logp_dims)}")
+    if dims not in BC_DIMS:
+        raise ValueError(f"expert_action_nll: dims={dims!r}; allowed: {', '.join(BC_DIMS)}")
+    lp = logp_dims[..., 0] if dims == "steer" else logp_dims.sum(-1)
+    return -lp.mean()
+

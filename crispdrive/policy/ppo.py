@@ -32,7 +32,7 @@ from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .inputs import D_MEAS
-from .losses import gae, normalise_advantages, ppo_policy_loss, value_loss
+from .losses import expert_action_nll, gae, normalise_advantages, ppo_policy_loss, value_loss
 from .style import StyleSpace
 
 CODE_VERSION = "crispdrive-policy-1"
@@ -104,7 +104,8 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
             if bc is not None and bc_weight > 0:
                 k = torch.randint(bc[0].shape[0], (mb,), generator=generator)
-                nll = -ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob(bc[1][k]).mean()
+                nll = expert_action_nll(ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob_dims(bc[1][k]),
+                                        cfg.bc_dims)
                 loss = loss + bc_weight * nll
                 stats.setdefault("bc_nll", []).append(float(nll.detach()))
             opt.zero_grad(set_to_none=True)

@@ -264,3 +264,23 @@ def test_beta_gradient_flows_to_raw_and_shape_checks():
         BetaAction.from_raw(torch.zeros(5, 3))
     with pytest.raises(ValueError, match="action"):
         d.log_prob(torch.zeros(5, 3))
+
+
+def test_expert_action_nll_both_or_steering_only():
+    from crispdrive.policy.losses import expert_action_nll
+
+    lp = torch.tensor([[-1.0, -3.0], [-2.0, -5.0]])
+    assert float(expert_action_nll(lp)) == pytest.approx(5.5)
+    assert float(expert_action_nll(lp, "steer")) == pytest.approx(1.5)  # the throttle's density plays no part
+    with pytest.raises(ValueError, match="dims='speed'"):
+        expert_action_nll(lp, "speed")
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
+        expert_action_nll(torch.zeros(3))
+
+
+def test_beta_log_prob_dims_sum_to_log_prob():
+    from crispdrive.policy.distributions import BetaAction
+
+    d = BetaAction.from_raw(torch.randn(4, 4))
+    a = torch.rand(4, 2) * 2 - 1
+    assert torch.allclose(d.log_prob_dims(a).sum(-1), d.log_prob(a))

@@ -231,3 +231,30 @@ def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
     n = rec.length - 1
     assert torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["expert_action"][:n])))
     assert not torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["action"][:n])))
+
+
+def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
+    """bc_dims="steer": the expert term raises the steering's likelihood of the expert's action and leaves the
+    throttle to the (here zero) advantages; "both" raises both."""
+    gains = {}
+    for dims in ("steer", "both"):
+        torch.manual_seed(0)
+        ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
+        ro = _rollout()
+        ro.rewards.zero_()
+        g = torch.Generator().manual_seed(3)
+        feats, an = torch.randn(128, 6, generator=g), torch.rand(128, 5, generator=g)
+        expert = torch.tensor([[0.5, -0.6]]).expand(128, -1)
+        with torch.no_grad():
+            ro.logp = ac.dist(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])).log_prob(ro.actions)
+            before = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0)
+        cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, bc_dims=dims, entropy_coef=0.0)
+        opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
+        for k in range(5):
+            ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), (feats, expert, an), bc_weight=1.0)
+        with torch.no_grad():
+            gains[dims] = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0) - before
+    assert gains["steer"][0] > 0.5 and gains["both"][0] > 0.5 and gains["both"][1] > 0.5
+    assert gains["steer"][1] < 0.5 * gains["both"][1]
+    with pytest.raises(ValueError, match="bc_dims"):
+        PolicyConfig(bc_dims="pedal")
