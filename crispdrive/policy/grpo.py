@@ -187,6 +187,9 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     return out
 
 
+INHERITED_FIELDS = ("policy_input", "obs_measurements", "context", "hidden", "layers", "d_style")
+
+
 def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes, d_feature: int, sim: SimConfig,
                   crash_marker: str | None = None) -> tuple[list[list[RolloutTask]], list[float]]:
     rng = np.random.default_rng([cfg.seed, update, 11])
@@ -204,12 +207,14 @@ def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes
 
 def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progress: bool = True,
              sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
-    """GRPO from the PPO policy of RUN; writes RUN/grpo."""
+    """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
+    (`INHERITED_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
     from ..utils.checkpoint import latest_meta
     from ..world_model.train import load_world_model_config
 
     run_dir = Path(run_dir)
-    ref, _, ppo_meta = load_policy(run_dir, "ppo")
+    ref, ppo_cfg, ppo_meta = load_policy(run_dir, "ppo")
+    cfg = cfg.override(**{k: getattr(ppo_cfg, k) for k in INHERITED_FIELDS})
     wm_cfg = load_world_model_config(run_dir / "world_model")
     check_world_model(ppo_meta, wm_cfg, f"the PPO policy of {run_dir}")
     for p in ref.parameters():

@@ -90,3 +90,17 @@ def test_policy_with_observed_measurements_trains_and_drives_on_its_observation(
     recorded = torch.as_tensor(agent.trace["inputs"][0][-D_MEAS:])
     expect = observed_measurements(torch.tensor([4.0]), torch.tensor([2]), torch.tensor([[12.0, 3.0]]))[0]
     assert torch.allclose(recorded, expect)
+
+
+def test_finetune_inherits_the_input_of_the_ppo_policy(wm_run, tmp_path):
+    """GRPO fine-tunes the PPO network: a preset without obs_measurements still rolls out with the PPO policy's
+    input (else every rollout would fail on the input width)."""
+    from crispdrive.policy.grpo import finetune
+
+    run = tmp_path / "obs_grpo"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    train_policy(run, get_preset("debug").override(updates=1, obs_measurements=True), CPU, progress=False)
+    m = finetune(run, get_preset("debug").override(grpo_updates=1, grpo_max_steps=6), progress=False)
+    assert m["updates"] == 1 and m["last"]["rollouts"] == 2
+    _, cfg, meta = load_policy(run)
+    assert meta["stage"] == "grpo" and cfg.obs_measurements
