@@ -110,8 +110,9 @@ PRESETS: dict[str, PolicyConfig] = {
     "debug": PolicyConfig(hidden=32, d_style=8, context=4, batch=32, minibatches=2, epochs=2, updates=3,
                           grpo_updates=1, groups_per_update=1, group_size=2, grpo_epochs=1, grpo_max_steps=15,
                           workers=1, checkpoint_every=2),
-    "demo": PolicyConfig(batch=512, updates=100, bc_coef=1.0, bc_final=1.0, grpo_updates=6, groups_per_update=3, group_size=4,
-                         grpo_max_steps=200, checkpoint_every=25),
+    # demo: the expert-action term and the observed measurements (not in the paper; docs/design.md, BENCHMARKS.md)
+    "demo": PolicyConfig(batch=512, updates=100, bc_coef=1.0, bc_final=1.0, obs_measurements=True, grpo_updates=6,
+                         groups_per_update=3, group_size=4, grpo_max_steps=200, checkpoint_every=25),
     # The paper: 100,000 imagined episodes at tau = 6 (~100 updates of 1024), K = 6 closed-loop rollouts per group.
     "paper": PolicyConfig(batch=1024, updates=100, grpo_updates=200, groups_per_update=8, group_size=6,
                           grpo_max_steps=1000, workers=8),
