@@ -49,7 +49,9 @@ class PolicyConfig:
     # rare turning steps (junctions, exits) weigh more; 0 = uniform (docs/design.md)
     bc_turn_weight: float = 0.0
     bc_dims: str = "both"  # "steer": the expert-action term imitates the steering only (speed from the rewards)
-    bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
+    bc_min_speed: float = 0.5
+    # keep the slow steps where the expert pulls away (throttle > 0): the only examples of starting from rest
+    bc_keep_starts: bool = False  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
     # GRPO (stage 2)

@@ -137,11 +137,15 @@ class StartStates:
             raise ValueError("these start states hold no observed measurements (build them with StartStates.build)")
         return self.meas[idx]
 
-    def expert_steps(self, min_speed: float) -> Tensor:
-        """Valid start indices where the logged ego speed is at least `min_speed` (all when min_speed <= 0)."""
+    def expert_steps(self, min_speed: float, keep_starts: bool = False) -> Tensor:
+        """Valid start indices where the logged ego speed is at least `min_speed` (all when min_speed <= 0), and with
+        `keep_starts` also the slower steps where the expert accelerates (pulls away from a stop)."""
         if min_speed <= 0 or self.speed is None:
             return self.valid
-        return self.valid[self.speed[self.valid] >= min_speed]
+        keep = self.speed[self.valid] >= min_speed
+        if keep_starts and self.actions is not None:
+            keep = keep | (self.actions[self.valid, 1] > 0)
+        return self.valid[keep]
 
     def __len__(self) -> int:
         return int(self.valid.numel())

@@ -165,7 +165,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature,
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
-    bc_pool = starts.expert_steps(cfg.bc_min_speed).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
+    bc_pool = starts.expert_steps(cfg.bc_min_speed, cfg.bc_keep_starts).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
     bc_probs = None
     if bc_pool is not None and cfg.bc_turn_weight > 0:  # turning steps drawn more often (docs/design.md)
         steer = starts.actions[bc_pool.to(starts.actions.device), 0].abs().clamp(0, 1).cpu()

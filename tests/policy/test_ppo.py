@@ -147,6 +147,15 @@ def test_expert_steps_leave_out_standstill(wm_run):
     assert torch.equal(st.expert_steps(0.0), st.valid)
 
 
+def test_expert_steps_can_keep_the_expert_pulling_away():
+    """keep_starts: slow steps stay in the pool when the expert accelerates there (throttle > 0), not when it waits."""
+    speed = torch.tensor([0.0, 0.0, 0.2, 3.0, 5.0])
+    actions = torch.tensor([[0.0, -1.0], [0.0, 0.6], [0.1, -0.2], [0.0, 0.3], [0.0, -0.5]])
+    st = StartStates(None, torch.arange(5), context=1, actions=actions, speed=speed)
+    assert st.expert_steps(0.5).tolist() == [3, 4]
+    assert st.expert_steps(0.5, keep_starts=True).tolist() == [1, 3, 4]
+
+
 def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path):
     """policy_input=features_meas: the actor reads the head features and the measurement head's decoding of them,
     in imagination and in closed loop."""
