@@ -112,7 +112,8 @@ def test_checkpoint_of_another_version_is_refused(wm_run, tmp_path):
         load_policy(tmp_path / "nothing")
 
 
-def test_expert_action_term_pulls_the_actor_towards_the_expert():
+def _expert_term_setup():
+    """A fresh actor-critic, a zero-reward imagined batch (its log-probs under that actor) and 128 expert steps."""
     torch.manual_seed(0)
     ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
     ro = _rollout()
@@ -122,6 +123,12 @@ def test_expert_action_term_pulls_the_actor_towards_the_expert():
     expert = torch.tensor([[0.5, -0.6]]).expand(128, -1)
     with torch.no_grad():
         ro.logp = ac.dist(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])).log_prob(ro.actions)
+    return ac, ro, feats, an, expert
+
+
+def test_expert_action_term_pulls_the_actor_towards_the_expert():
+    ac, ro, feats, an, expert = _expert_term_setup()
+    with torch.no_grad():
         before = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
     cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
@@ -247,15 +254,8 @@ def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
     throttle to the (here zero) advantages; "both" raises both."""
     gains = {}
     for dims in ("steer", "both"):
-        torch.manual_seed(0)
-        ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
-        ro = _rollout()
-        ro.rewards.zero_()
-        g = torch.Generator().manual_seed(3)
-        feats, an = torch.randn(128, 6, generator=g), torch.rand(128, 5, generator=g)
-        expert = torch.tensor([[0.5, -0.6]]).expand(128, -1)
+        ac, ro, feats, an, expert = _expert_term_setup()
         with torch.no_grad():
-            ro.logp = ac.dist(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])).log_prob(ro.actions)
             before = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0)
         cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, bc_dims=dims, entropy_coef=0.0)
         opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
