@@ -94,10 +94,9 @@ class PolicyAgent(Agent):
         x = prepare_images(imgs, self.vae.config.image_size, name="observation images")
         lat = self.vae.encode(x).mean.half().float()[None]  # as the latent cache stores it (float16)
         ext = torch.as_tensor(np.asarray(obs.extrinsics), dtype=torch.float32)[None]
-        meas = None
-        if cfg.use_measurements:
-            meas = measurement_vector(torch.tensor([obs.speed]), torch.tensor([int(obs.command)]),
-                                      torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None])
+        speed, command = torch.tensor([float(obs.speed)]), torch.tensor([int(obs.command)])
+        target = torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None]
+        meas = measurement_vector(speed, command, target) if cfg.use_measurements else None
         v = m.encoder(lat, ext, meas)
         if self.first:
             state = m.filter_step(None, v, None)
@@ -106,9 +105,7 @@ class PolicyAgent(Agent):
         self.window = (self.window + [state])[-self.cfg.context:]
         feat = m.policy_input(m.decision_features(type(state).stack(self.window))[-1], self.cfg.policy_input)
         if self.cfg.obs_measurements:
-            feat = with_observed(feat, observed_measurements(
-                torch.tensor([float(obs.speed)]), torch.tensor([int(obs.command)]),
-                torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None]))
+            feat = with_observed(feat, observed_measurements(speed, command, target))
         dist = self.ac.dist(self.ac.policy_feature(feat, self.alpha_norm[None]))
         if self.sample:
             a = _seeded_sample(dist, self.generator)

@@ -7,6 +7,8 @@ from typing import Any
 
 PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
 POLICY_INPUTS = ("features", "features_meas", "e_tilde")
+START_STATES = ("samples", "means")  # how PPO's start states are filtered (StartStates.build)
+BC_DIMS = ("both", "steer")  # the action dimensions the expert-action term imitates (losses.expert_action_nll)
 
 
 @dataclass(frozen=True)
@@ -49,9 +51,9 @@ class PolicyConfig:
     # rare turning steps (junctions, exits) weigh more; 0 = uniform (docs/design.md)
     bc_turn_weight: float = 0.0
     bc_dims: str = "both"  # "steer": the expert-action term imitates the steering only (speed from the rewards)
-    bc_min_speed: float = 0.5
+    bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     # keep the slow steps where the expert pulls away (throttle > 0): the only examples of starting from rest
-    bc_keep_starts: bool = False  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
+    bc_keep_starts: bool = False
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
     # GRPO (stage 2)
@@ -72,7 +74,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
                               ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer")),
-                              ("start_states", ("samples", "means")), ("bc_dims", ("both", "steer"))):
+                              ("start_states", START_STATES), ("bc_dims", BC_DIMS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",

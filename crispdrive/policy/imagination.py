@@ -27,6 +27,7 @@ from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
 from ..world_model.train import AnyWorldModel, step_keys
 from .actor_critic import ActorCritic, style_tensor
+from .config import START_STATES
 from .inputs import observed_measurements, with_observed
 from .style import StyleSpace
 
@@ -80,8 +81,8 @@ class StartStates:
         (`observe_batch`, the recurrence driven by posterior samples), keeping the posterior means; "means": the
         driving agent's filter (`filter_step`, the recurrence driven by posterior means), so the policy is trained
         on exactly the states it meets in closed loop (docs/design.md)."""
-        if recurrence not in ("samples", "means"):
-            raise ValueError(f"start_states={recurrence!r}; allowed: samples, means")
+        if recurrence not in START_STATES:
+            raise ValueError(f"start_states={recurrence!r}; allowed: {', '.join(START_STATES)}")
         recs = [r for r in scan_episodes(latent_dir) if r.length >= context]
         if not recs:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")

@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor
 
+from .config import BC_DIMS
+
 
 def _shape(x: Tensor) -> tuple[int, ...]:
     return tuple(x.shape)
@@ -239,8 +241,6 @@ def kl_estimator_k3(logp_new: Tensor, logp_ref: Tensor) -> Tensor:
     return (torch.expm1(log_rho) - log_rho).clamp_min(0.0)
 
 
-BC_DIMS = ("both", "steer")
-
 
 def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
     """The expert-action term's negative log-likelihood from per-dimension log-densities (..., 2) of the expert's
@@ -253,4 +253,3 @@ def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
         raise ValueError(f"expert_action_nll: dims={dims!r}; allowed: {', '.join(BC_DIMS)}")
     lp = logp_dims[..., 0] if dims == "steer" else logp_dims.sum(-1)
     return -lp.mean()
-
