@@ -22,7 +22,7 @@ import torch
 
 from ..eval.agents import Agent, CameraObservation
 from ..world_model.measurements import measurement_vector
-from ..world_model.train import load_world_model, load_world_model_vae
+from ..world_model.train import check_world_model_styles, load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
@@ -44,6 +44,7 @@ def check_style(style: float | None) -> float:
 def load_parts(run_dir: Path) -> tuple:
     """The frozen world model and image VAE of RUN (eval mode)."""
     wm_dir = Path(run_dir) / "world_model"
+    check_world_model_styles(wm_dir)
     return load_world_model(wm_dir).eval(), load_world_model_vae(wm_dir)
 
 

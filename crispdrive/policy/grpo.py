@@ -210,9 +210,10 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
     (`INHERITED_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
     from ..utils.checkpoint import latest_meta
-    from ..world_model.train import load_world_model_config
+    from ..world_model.train import check_world_model_styles, load_world_model_config
 
     run_dir = Path(run_dir)
+    check_world_model_styles(run_dir / "world_model")
     ref, ppo_cfg, ppo_meta = load_policy(run_dir, "ppo")
     cfg = cfg.override(**{k: getattr(ppo_cfg, k) for k in INHERITED_FIELDS})
     wm_cfg = load_world_model_config(run_dir / "world_model")

@@ -27,7 +27,7 @@ import torch
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
-from ..world_model.train import AnyWorldModel, load_world_model
+from ..world_model.train import AnyWorldModel, check_world_model_styles, load_world_model
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
@@ -132,6 +132,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     """PPO in imagination on the world model of RUN; writes RUN/policy."""
     run_dir = Path(run_dir)
     wm_dir = run_dir / "world_model"
+    check_world_model_styles(wm_dir)
     model = load_world_model(wm_dir, device="cpu").eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -6,7 +6,9 @@ points s = 0, 0.5, 1 of one continuous space, not separate policies.
 
 Choices the paper leaves open (docs/design.md):
 - g_style interpolates each coefficient log-linearly between a calibrated conservative and aggressive anchor, so the
-  moderate point is their geometric mean and the space is smooth in s.
+  moderate point is their geometric mean and the space is smooth in s. Calibrated (`driving_margin`): at every s
+  driving the expert's routes earns more per step than standing still, and only the aggressive end gains from speed
+  above v_tgt (docs/design.md, BENCHMARKS.md "Style calibration").
 - Normalisation: v_tgt is min-max normalised linearly over its training bounds; the coefficients spanning orders of
   magnitude (J_rw = {col, dev}) are log-transformed and min-max normalised, as the equation writes; alpha_dest and
   alpha_wpt, which the equation does not place in J_rw, are min-max normalised linearly.
@@ -15,7 +17,7 @@ Choices the paper leaves open (docs/design.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from torch import Tensor, nn
@@ -24,15 +26,23 @@ from ..sim.config import RewardWeights
 
 STYLE_KEYS = ("alpha_col", "alpha_dev", "alpha_dest", "alpha_wpt")
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
+# The anchors of world models trained before their checkpoints recorded the style space (crispdrive-wm-2 and older):
+# under their conservative end, standing still out-earned driving the expert's routes (BENCHMARKS.md).
+LEGACY_ANCHORS = {"conservative": [5.0, 2.0, 5.0, 0.3], "aggressive": [0.2, 0.2, 20.0, 1.0]}
 
 
 @dataclass(frozen=True)
 class StyleSpace:
-    conservative: tuple[float, float, float, float] = (5.0, 2.0, 5.0, 0.3)
-    aggressive: tuple[float, float, float, float] = (0.2, 0.2, 20.0, 1.0)
+    conservative: tuple[float, float, float, float] = (5.0, 0.5, 5.0, 0.3)
+    aggressive: tuple[float, float, float, float] = (0.2, 0.1, 20.0, 2.0)
     shared: RewardWeights = RewardWeights()
     v_tgt_bounds: tuple[float, float] = (4.0, 14.0)
     eps_alpha: float = 1e-6
+
+    def record(self) -> dict:
+        """What a world-model checkpoint stores of the space its reward head was trained on (`check_style_space`)."""
+        return {"conservative": [float(x) for x in self.conservative], "aggressive": [float(x) for x in self.aggressive],
+                "v_tgt_bounds": [float(x) for x in self.v_tgt_bounds], "shared": asdict(self.shared)}
 
     def alpha(self, s: float | np.ndarray) -> np.ndarray:
         """g_style(s): (..., 4) = [alpha_col, alpha_dev, alpha_dest, alpha_wpt]."""
@@ -60,6 +70,42 @@ class StyleSpace:
         for j in (2, 3):  # dest, wpt: linear min-max
             out[..., 1 + j] = (alpha[..., j] - lo[j]) / (hi[j] - lo[j])
         return out
+
+
+def check_style_space(recorded: dict | None, what: str) -> None:
+    """Refuse a world model (`what`) whose reward head learned another style space than this code's `StyleSpace()`:
+    its predicted rewards would belong to other reward weights. `recorded` None = a checkpoint older than the record
+    (`LEGACY_ANCHORS`)."""
+    current = StyleSpace().record()
+    rec = {**current, **LEGACY_ANCHORS} if recorded is None else recorded
+    same = rec.keys() == current.keys() and all(
+        np.allclose(np.asarray(rec[k], float), np.asarray(current[k], float)) if k != "shared" else rec[k] == current[k]
+        for k in current)
+    if not same:
+        raise ValueError(f"{what} was trained with the style space conservative={rec.get('conservative')}, "
+                         f"aggressive={rec.get('aggressive')}; this code's is conservative={current['conservative']}, "
+                         f"aggressive={current['aggressive']} (its reward head scores other reward weights): train "
+                         "the world model again (crispdrive train-world-model) in a new run directory")
+
+
+def driving_margin(raw: dict, speed: np.ndarray, styles: np.ndarray, space: StyleSpace | None = None,
+                   min_speed: float = 3.0) -> np.ndarray:
+    """Calibration diagnostic, per style s: the mean reward R_t of the logged steps driven at >= `min_speed` minus the
+    reward of standing still in the lane (-alpha_time; r_smooth is 0 at v = 0 and nothing is passed). Positive at
+    every s = no style is better off not driving. `raw`: the logged raw quantities (crispdrive.sim.reward.RAW_NAMES),
+    each (N,); `speed` (N,) m/s."""
+    from ..sim.reward import total_reward
+
+    space = space or StyleSpace()
+    moving = np.asarray(speed, float) >= min_speed
+    if not moving.any():
+        raise ValueError(f"driving_margin: no step at speed >= min_speed={min_speed} m/s")
+    raw = {k: np.asarray(v, float)[moving] for k, v in raw.items()}
+    out = []
+    for s in np.atleast_1d(styles):
+        w = space.weights(float(s))
+        out.append(float(np.mean(total_reward(raw, w))) + w.alpha_time)
+    return np.array(out)
 
 
 class StyleEncoder(nn.Module):

@@ -36,7 +36,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ..data.dataset import WindowDataset
-from ..policy.style import StyleSpace
+from ..policy.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
 from ..utils.atomic import atomic_write_bytes as _atomic_bytes
 from .baselines import SingleBranchWorldModel, single_branch_loss
@@ -206,15 +206,17 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_dir = out_dir / "ckpt"
+    if resume and (ckpt_dir / "latest.json").exists():  # resuming on other reward weights would mix two targets
+        check_style_space(_newest_checkpoint(out_dir)[1].get("style_space"), f"the world-model checkpoint in {out_dir}")
     start = load_checkpoint(ckpt_dir, model, opt, vae=vae) if resume else 0
     # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    meta_extra = {}
+    style = StyleSpace()
+    meta_extra = {"style_space": style.record()}  # what the reward head learns; the policy stages check it
     if vae is not None:
         from .vae import read_vae_info
 
         meta_extra["vae_init"] = {"path": str(Path(vae_path).resolve()), "digest": read_vae_info(vae_path).digest}
-    style = StyleSpace()
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(out_dir / "tb"))
@@ -309,6 +311,11 @@ def _newest_checkpoint(wm_dir: Path) -> tuple[Path, dict]:
         raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
     stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
     return stem, json.loads(stem.with_suffix(".json").read_text())
+
+
+def check_world_model_styles(wm_dir: str | Path) -> None:
+    """Refuse RUN/world_model when its reward head learned another style space than this code's (policy stages)."""
+    check_style_space(_newest_checkpoint(Path(wm_dir))[1].get("style_space"), f"the world model in {wm_dir}")
 
 
 def load_world_model_config(wm_dir: str | Path) -> WorldModelConfig:

@@ -12,6 +12,7 @@ from crispdrive.policy.actor_critic import ActorCritic
 from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.imagination import Rollout, StartStates
 from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
+from crispdrive.policy.style import StyleSpace
 from crispdrive.world_model.train import load_world_model
 
 CPU = torch.device("cpu")
@@ -267,3 +268,24 @@ def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
     assert gains["steer"][1] < 0.5 * gains["both"][1]
     with pytest.raises(ValueError, match="bc_dims"):
         PolicyConfig(bc_dims="pedal")
+
+
+def test_world_model_trained_on_another_style_space_is_refused(wm_run, tmp_path):
+    """The reward head learned the rewards of the style space recorded in its checkpoint; PPO, GRPO and the agent
+    refuse a world model whose record differs from this code's StyleSpace (here: an older checkpoint, no record)."""
+    from crispdrive.policy.agent import load_parts
+    from crispdrive.policy.grpo import finetune
+
+    run = tmp_path / "r"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    latest = json.loads((run / "world_model" / "ckpt" / "latest.json").read_text())
+    meta_path = run / "world_model" / "ckpt" / f"{latest['stem']}.json"
+    meta = json.loads(meta_path.read_text())
+    assert meta["style_space"]["conservative"] == list(map(float, StyleSpace().conservative))
+    del meta["style_space"]
+    meta_path.write_text(json.dumps(meta))
+    for stage in (lambda: train_policy(run, get_preset("debug"), CPU, progress=False),
+                  lambda: finetune(run, get_preset("debug"), progress=False), lambda: load_parts(run)):
+        with pytest.raises(ValueError, match="style space.*train the world model again"):
+            stage()
+    assert not (run / "policy" / "ckpt").exists()

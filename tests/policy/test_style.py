@@ -56,3 +56,44 @@ def test_torch_rescoring_matches_simulator_terms():
 def test_style_encoder_shape():
     enc = StyleEncoder(8)
     assert enc(torch.zeros(3, 5)).shape == (3, 8)
+
+
+def _expert_like_raw(n: int = 300, speed: float = 8.0) -> dict:
+    """Steps driven at `speed` on a route with checkpoints every 5 m, a third of them > 0.5 m off the lane centre
+    (lane changes, junctions): the mean excess 0.2 m of the demo expert's moving steps (BENCHMARKS.md)."""
+    d_perp = np.where(np.arange(n) % 3 == 0, 1.1, 0.2)
+    return {"n_pass": np.full(n, speed * 0.1 / 5.0), "dest_reached": np.zeros(n), "v_parallel": np.full(n, speed),
+            "v_perp": np.zeros(n), "d_perp": d_perp, "collision": np.zeros(n), "collision_speed": np.zeros(n)}
+
+
+def test_every_style_earns_more_driving_than_standing_still():
+    from crispdrive.policy.style import LEGACY_ANCHORS, driving_margin
+
+    raw = _expert_like_raw()
+    speed = raw["v_parallel"]
+    styles = np.linspace(0, 1, 11)
+    assert np.all(driving_margin(raw, speed, styles) > 0.05)
+    # the anchors before the calibration fail it: their conservative end is better off standing still
+    legacy = StyleSpace(conservative=tuple(LEGACY_ANCHORS["conservative"]), aggressive=tuple(LEGACY_ANCHORS["aggressive"]))
+    assert driving_margin(raw, speed, np.array([0.0]), legacy)[0] < 0
+    with pytest.raises(ValueError, match="min_speed"):
+        driving_margin(raw, np.zeros_like(speed), styles)
+
+
+def test_only_the_aggressive_end_gains_from_speed_above_target():
+    sp = StyleSpace()
+    fast, at = _expert_like_raw(speed=sp.shared.v_tgt + 4.0), _expert_like_raw(speed=sp.shared.v_tgt)
+    gain = [float(np.mean(total_reward(fast, sp.weights(s))) - np.mean(total_reward(at, sp.weights(s))))
+            for s in (0.0, 0.5, 1.0)]
+    assert gain[0] < gain[1] < 0 < gain[2]
+
+
+def test_world_model_of_another_style_space_is_refused():
+    from crispdrive.policy.style import check_style_space
+
+    check_style_space(StyleSpace().record(), "w")  # its own record passes
+    with pytest.raises(ValueError, match="style space conservative=\\[5.0, 2.0, 5.0, 0.3\\].*train the world model"):
+        check_style_space(None, "the world model in X")  # older checkpoint: the legacy anchors
+    other = {**StyleSpace().record(), "aggressive": [0.2, 0.1, 20.0, 3.0]}
+    with pytest.raises(ValueError, match="the world model in Y"):
+        check_style_space(other, "the world model in Y")
