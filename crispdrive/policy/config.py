@@ -54,6 +54,10 @@ class PolicyConfig:
     bc_min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     # keep the slow steps where the expert pulls away (throttle > 0): the only examples of starting from rest
     bc_keep_starts: bool = False
+    # the expert's labels are clipped to [-bc_label_clip, bc_label_clip] before the term scores them: a saturated
+    # label (full brake, -1) has Beta log-density (alpha - 1) log 1e-4 and drags the fitted mode towards braking in
+    # every state the network cannot tell apart (losses.clip_expert_labels, docs/design.md). 1 = no clip
+    bc_label_clip: float = 0.95
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
     # GRPO (stage 2)
@@ -90,6 +94,8 @@ class PolicyConfig:
         if self.bc_coef < 0 or self.bc_final < 0 or self.bc_turn_weight < 0:
             raise ValueError(f"PolicyConfig.bc_coef={self.bc_coef}, bc_final={self.bc_final} and "
                              f"bc_turn_weight={self.bc_turn_weight} must be >= 0")
+        if not 0.0 < self.bc_label_clip <= 1.0:
+            raise ValueError(f"PolicyConfig.bc_label_clip={self.bc_label_clip} must be in (0, 1]")
         if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
             raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
         if self.batch % self.minibatches:

@@ -242,6 +242,15 @@ def kl_estimator_k3(logp_new: Tensor, logp_ref: Tensor) -> Tensor:
 
 
 
+def clip_expert_labels(actions: Tensor, clip: float) -> Tensor:
+    """The expert-action term's labels: actions (..., 2) clipped to [-clip, clip]. The Beta log-density of a label
+    at the bound grows without limit ((alpha - 1) log x, x clamped at 1e-4), so the 0.7 % of full-brake labels of the
+    demo data pull the maximum-likelihood fit towards braking (docs/design.md); clip = 1 leaves them as they are."""
+    actions = _check_tensor("clip_expert_labels", "actions", actions)
+    _check_scalar("clip_expert_labels", "clip", clip, 0.0, 1.0, lo_open=True)
+    return actions.clamp(-clip, clip)
+
+
 def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
     """The expert-action term's negative log-likelihood from per-dimension log-densities (..., 2) of the expert's
     actions: both dimensions (steer and throttle/brake), or the steering alone ("steer": the policy imitates where

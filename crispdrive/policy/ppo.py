@@ -32,7 +32,8 @@ from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .inputs import D_MEAS
-from .losses import expert_action_nll, gae, normalise_advantages, ppo_policy_loss, value_loss
+from .losses import (clip_expert_labels, expert_action_nll, gae, normalise_advantages, ppo_policy_loss,
+                     value_loss)
 from .style import StyleSpace
 
 CODE_VERSION = "crispdrive-policy-1"
@@ -188,7 +189,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                     idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
                 feats = starts.decision_features(model, idx.to(device), cfg.policy_input, cfg.obs_measurements)
                 _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
-                bc = (feats, starts.actions[idx.to(device)].clamp(-1, 1), an.to(device))
+                bc = (feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip), an.to(device))
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
             step += 1
             history.append(stats)

@@ -284,3 +284,38 @@ def test_beta_log_prob_dims_sum_to_log_prob():
     d = BetaAction.from_raw(torch.randn(4, 4))
     a = torch.rand(4, 2) * 2 - 1
     assert torch.allclose(d.log_prob_dims(a).sum(-1), d.log_prob(a))
+
+
+def _fitted_throttle_mode(labels: torch.Tensor, clip: float) -> float:
+    """The throttle mode of one Beta fitted to `labels` by minimising the expert-action term."""
+    from crispdrive.policy.distributions import BetaAction
+    from crispdrive.policy.losses import clip_expert_labels, expert_action_nll
+
+    raw = torch.zeros(4, requires_grad=True)
+    opt = torch.optim.Adam([raw], lr=0.05)
+    target = clip_expert_labels(labels, clip)
+    for _ in range(600):
+        loss = expert_action_nll(BetaAction.from_raw(raw.expand(len(labels), 4)).log_prob_dims(target))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(BetaAction.from_raw(raw.detach()[None]).mode()[0, 1])
+
+
+def test_clipped_labels_keep_rare_full_brakes_from_dragging_the_fit():
+    # 98 % cruising at +0.1 throttle, 2 % full brakes (-1): the label mean is +0.078
+    labels = torch.tensor([[0.0, 0.1]] * 98 + [[0.0, -1.0]] * 2)
+    raw_mode, clipped_mode = _fitted_throttle_mode(labels, 1.0), _fitted_throttle_mode(labels, 0.95)
+    assert raw_mode < 0.04 < clipped_mode  # unclipped: the brakes halve the fitted throttle or worse
+    assert abs(clipped_mode - 0.1) < abs(raw_mode - 0.1)
+
+
+def test_clip_expert_labels_bounds_and_bad_clip():
+    from crispdrive.policy.losses import clip_expert_labels
+
+    a = torch.tensor([[-1.0, 1.0], [0.3, -0.97]])
+    assert torch.equal(clip_expert_labels(a, 0.95), torch.tensor([[-0.95, 0.95], [0.3, -0.95]]))
+    assert torch.equal(clip_expert_labels(a, 1.0), a)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="clip"):
+            clip_expert_labels(a, bad)
