@@ -197,7 +197,7 @@ class Workspace:
         if cfg.recon_target != "latent":
             raise ValueError("crispdrive experiment trains latent-path world models (recon_target=latent): the "
                              "rows share one frozen VAE and its latent cache")
-        key = _key("wm", cfg.to_dict())
+        key = _key("wm", _wm_key_dict(cfg))
         wm_dir = self.out / "wm" / key / "world_model"
         if (wm_dir / "metrics.json").exists():
             return wm_dir
@@ -346,6 +346,16 @@ PPO_FIELDS = {"policy_input", "obs_measurements", "start_states", "hidden", "lay
 # run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
 ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measurements": False, "bc_dims": "both",
                 "bc_keep_starts": False, "bc_label_clip": 1.0}
+
+
+def _wm_key_dict(cfg) -> dict:
+    """A world model's run key: its config and, unless they are the first anchors (runs made before the record),
+    the style space its reward head learns — new anchors train new world models instead of reusing refused ones."""
+    from ..policy.style import LEGACY_ANCHORS, StyleSpace
+
+    rec = StyleSpace().record()
+    legacy = all(rec[k] == v for k, v in LEGACY_ANCHORS.items())
+    return cfg.to_dict() if legacy else {**cfg.to_dict(), "style_space": rec}
 
 
 def _key_dict(cfg) -> dict:

@@ -179,3 +179,19 @@ def test_run_keys_ignore_later_switches_at_their_default():
     assert set(ADDED_FIELDS) <= set(cfg.to_dict())
     assert "start_states" not in _key_dict(cfg)
     assert _key_dict(cfg.override(start_states="means"))["start_states"] == "means"
+
+
+def test_world_model_keys_change_with_the_style_anchors(monkeypatch):
+    """A world model trained on other style anchors is refused by the policy stages, so the runner must not reuse
+    it: the key holds the style space (except for the first anchors, whose runs had no record)."""
+    from crispdrive.experiments import runner
+    from crispdrive.policy import style
+    from crispdrive.world_model.config import get_preset as wm_preset
+
+    cfg = wm_preset("debug")
+    now = runner._wm_key_dict(cfg)
+    assert now["style_space"] == style.StyleSpace().record()
+    legacy = style.StyleSpace(conservative=tuple(style.LEGACY_ANCHORS["conservative"]),
+                              aggressive=tuple(style.LEGACY_ANCHORS["aggressive"]))
+    monkeypatch.setattr(style, "StyleSpace", lambda: legacy)
+    assert runner._wm_key_dict(cfg) == cfg.to_dict()  # the runs made before the record keep their keys
