@@ -241,7 +241,6 @@ def kl_estimator_k3(logp_new: Tensor, logp_ref: Tensor) -> Tensor:
     return (torch.expm1(log_rho) - log_rho).clamp_min(0.0)
 
 
-
 def clip_expert_labels(actions: Tensor, clip: float) -> Tensor:
     """The expert-action term's labels: actions (..., 2) clipped to [-clip, clip]. The Beta log-density of a label
     at the bound grows without limit ((alpha - 1) log x, x clamped at 1e-4), so the 0.7 % of full-brake labels of the
