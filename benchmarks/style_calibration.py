@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from crispdrive.data.format import read_window, scan_episodes
-from crispdrive.policy.style import LEGACY_ANCHORS, StyleSpace, driving_margin
+from crispdrive.policy.style import StyleSpace, driving_margin
 from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
 
 STYLES = np.linspace(0.0, 1.0, 5)
@@ -58,9 +58,7 @@ def main() -> None:
     print(f"{len(speed)} steps, {moving.sum()} at >= 3 m/s; |d_perp| median {np.median(d):.2f} m, P90 "
           f"{np.percentile(d, 90):.2f} m, {100 * (d > 0.5).mean():.0f} % > 0.5 m")
     out = {"steps": int(len(speed)), "moving": int(moving.sum())}
-    legacy = StyleSpace(conservative=tuple(LEGACY_ANCHORS["conservative"]),
-                        aggressive=tuple(LEGACY_ANCHORS["aggressive"]))
-    for name, space in (("current", StyleSpace()), ("legacy", legacy)):
+    for name, space in (("current", StyleSpace()), ("legacy", StyleSpace.legacy())):
         rows = table(raw, speed, space)
         out[name] = {"conservative": list(space.conservative), "aggressive": list(space.aggressive), "rows": rows}
         print(f"\n{name} anchors: conservative {space.conservative}, aggressive {space.aggressive}")

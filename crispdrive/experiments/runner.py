@@ -351,11 +351,10 @@ ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measureme
 def _wm_key_dict(cfg) -> dict:
     """A world model's run key: its config and, unless they are the first anchors (runs made before the record),
     the style space its reward head learns — new anchors train new world models instead of reusing refused ones."""
-    from ..policy.style import LEGACY_ANCHORS, StyleSpace
+    from ..policy.style import StyleSpace
 
-    rec = StyleSpace().record()
-    legacy = all(rec[k] == v for k, v in LEGACY_ANCHORS.items())
-    return cfg.to_dict() if legacy else {**cfg.to_dict(), "style_space": rec}
+    space = StyleSpace()
+    return cfg.to_dict() if space == StyleSpace.legacy() else {**cfg.to_dict(), "style_space": space.record()}
 
 
 def _key_dict(cfg) -> dict:

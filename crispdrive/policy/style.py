@@ -39,6 +39,11 @@ class StyleSpace:
     v_tgt_bounds: tuple[float, float] = (4.0, 14.0)
     eps_alpha: float = 1e-6
 
+    @classmethod
+    def legacy(cls) -> "StyleSpace":
+        """The space of the first anchors (`LEGACY_ANCHORS`): what a checkpoint without a record was trained on."""
+        return cls(conservative=tuple(LEGACY_ANCHORS["conservative"]), aggressive=tuple(LEGACY_ANCHORS["aggressive"]))
+
     def record(self) -> dict:
         """What a world-model checkpoint stores of the space its reward head was trained on (`check_style_space`)."""
         return {"conservative": [float(x) for x in self.conservative], "aggressive": [float(x) for x in self.aggressive],
@@ -77,11 +82,8 @@ def check_style_space(recorded: dict | None, what: str) -> None:
     its predicted rewards would belong to other reward weights. `recorded` None = a checkpoint older than the record
     (`LEGACY_ANCHORS`)."""
     current = StyleSpace().record()
-    rec = {**current, **LEGACY_ANCHORS} if recorded is None else recorded
-    same = rec.keys() == current.keys() and all(
-        np.allclose(np.asarray(rec[k], float), np.asarray(current[k], float)) if k != "shared" else rec[k] == current[k]
-        for k in current)
-    if not same:
+    rec = StyleSpace.legacy().record() if recorded is None else recorded
+    if rec != current:  # JSON keeps the floats exactly
         raise ValueError(f"{what} was trained with the style space conservative={rec.get('conservative')}, "
                          f"aggressive={rec.get('aggressive')}; this code's is conservative={current['conservative']}, "
                          f"aggressive={current['aggressive']} (its reward head scores other reward weights): train "

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -191,7 +192,10 @@ def test_world_model_keys_change_with_the_style_anchors(monkeypatch):
     cfg = wm_preset("debug")
     now = runner._wm_key_dict(cfg)
     assert now["style_space"] == style.StyleSpace().record()
-    legacy = style.StyleSpace(conservative=tuple(style.LEGACY_ANCHORS["conservative"]),
-                              aggressive=tuple(style.LEGACY_ANCHORS["aggressive"]))
-    monkeypatch.setattr(style, "StyleSpace", lambda: legacy)
+    @dataclasses.dataclass(frozen=True)
+    class Legacy(style.StyleSpace):  # this code's space with the first anchors as its defaults
+        conservative: tuple = tuple(style.LEGACY_ANCHORS["conservative"])
+        aggressive: tuple = tuple(style.LEGACY_ANCHORS["aggressive"])
+
+    monkeypatch.setattr(style, "StyleSpace", Legacy)
     assert runner._wm_key_dict(cfg) == cfg.to_dict()  # the runs made before the record keep their keys

@@ -67,14 +67,14 @@ def _expert_like_raw(n: int = 300, speed: float = 8.0) -> dict:
 
 
 def test_every_style_earns_more_driving_than_standing_still():
-    from crispdrive.policy.style import LEGACY_ANCHORS, driving_margin
+    from crispdrive.policy.style import driving_margin
 
     raw = _expert_like_raw()
     speed = raw["v_parallel"]
     styles = np.linspace(0, 1, 11)
     assert np.all(driving_margin(raw, speed, styles) > 0.05)
     # the anchors before the calibration fail it: their conservative end is better off standing still
-    legacy = StyleSpace(conservative=tuple(LEGACY_ANCHORS["conservative"]), aggressive=tuple(LEGACY_ANCHORS["aggressive"]))
+    legacy = StyleSpace.legacy()
     assert driving_margin(raw, speed, np.array([0.0]), legacy)[0] < 0
     with pytest.raises(ValueError, match="min_speed"):
         driving_margin(raw, np.zeros_like(speed), styles)
