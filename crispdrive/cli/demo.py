@@ -14,7 +14,7 @@ STYLES = ["conservative", "moderate", "aggressive"]
 def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_preset: str = "demo",
              policy_preset: str = "demo", wm_overrides: dict | None = None, policy_overrides: dict | None = None,
              pictures: bool = True, progress: bool = True, max_steps: int | None = None,
-             eval_scenarios: list[str] | None = None) -> dict:
+             eval_scenarios: list[str] | None = None, expert_styles: str = "uniform") -> dict:
     from ..data.collect import CollectConfig, collect
     from ..data.format import scan_episodes
     from ..eval.bench import get_bench
@@ -43,7 +43,8 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
         times[name] = time.time() - times[name]
 
     stage("collect")
-    collect(data, CollectConfig(episodes=episodes, workers=workers, sim=sim, max_steps=max_steps), progress=progress)
+    collect(data, CollectConfig(episodes=episodes, workers=workers, sim=sim, max_steps=max_steps,
+                                expert_styles=expert_styles), progress=progress)
     images = []
     if pictures:
         for ability, (scenario, seed, step) in ABILITY_EXAMPLES.items():

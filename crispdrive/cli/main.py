@@ -54,7 +54,8 @@ def cmd_collect(args) -> int:
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
-                        expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb))
+                        expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb),
+                        expert_styles=args.expert_styles)
     t0 = time.time()
     results = collect(args.out, cfg, progress=not args.quiet)
     steps = sum(r["steps"] for r in results)
@@ -111,7 +112,7 @@ def cmd_demo(args) -> int:
     summary = run_demo(out, args.episodes or 4 * len(SCENARIO_NAMES), args.workers,
                        parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
                        wm_overrides=_parse_overrides(args.set_wm), policy_overrides=_parse_overrides(args.set_policy),
-                       progress=not args.quiet, max_steps=args.max_steps,
+                       progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
                        eval_scenarios=args.eval_scenarios.split(",") if args.eval_scenarios else None)
     print("\n" + (out / "summary.md").read_text())
     print(f"demo done in {summary['total_seconds'] / 60:.1f} min")
@@ -245,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-steps", type=int, default=None, help="cut each episode after this many steps")
     c.add_argument("--noise", type=float, default=0.05, help="expert action noise (std)")
     c.add_argument("--perturb", type=float, default=0.02, help="chance per step of a recovery perturbation")
+    c.add_argument("--expert-styles", choices=("none", "uniform"), default="none",
+                   help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
+                        "episode; the policy's expert-action term imitates it in that style)")
     c.add_argument("--quiet", action="store_true")
     _add_sim_args(c)
     c.set_defaults(fn=cmd_collect)
@@ -307,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--set-policy", action="append", metavar="KEY=VALUE", help="policy config override")
     d.add_argument("--eval-scenarios", default=None, help="comma-separated scenario types to evaluate (default all)")
     d.add_argument("--max-steps", type=int, default=None, help="cut episodes and evaluation routes (smoke tests)")
+    d.add_argument("--expert-styles", choices=("none", "uniform"), default="uniform",
+                   help="the collection's expert styles (crispdrive collect --expert-styles); default uniform")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 

@@ -3,6 +3,10 @@
 Jobs are (scenario, seed) pairs on training seeds, spread round-robin over scenario types. A rerun into the same
 directory skips the pairs already on disk (resumable); Ctrl-C or a kill leaves only complete episode files (the
 format writes through a temporary file and renames it).
+
+`expert_styles="uniform"` has the expert drive each episode in its own style s ~ U[0, 1], drawn from the
+(scenario, seed) pair so a resumed or re-run collection draws the same; the episode's meta records it as
+`expert_style` (None: the unchanged expert) for the policy's style-conditioned expert-action term.
 """
 
 from __future__ import annotations
@@ -10,14 +14,19 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+import zlib
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+
+import numpy as np
 
 from ..sim.config import SimConfig
 from ..sim.expert import Expert, ExpertConfig
 from ..sim.scenarios import parse_scenarios
 from ..sim.seeds import check_train_seed
 from .format import cleanup_partial, open_dataset, scan_episodes, write_episode
+
+EXPERT_STYLES = ("none", "uniform")
 
 
 @dataclass(frozen=True)
@@ -30,8 +39,11 @@ class CollectConfig:
     max_steps: int | None = None  # cut episodes short (debug); None = run to the end
     sim: SimConfig = field(default_factory=SimConfig)
     expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(noise_std=0.05, perturb_prob=0.02))
+    expert_styles: str = "none"  # "uniform": each episode's expert drives in its own style s ~ U[0, 1]
 
     def __post_init__(self) -> None:
+        if self.expert_styles not in EXPERT_STYLES:
+            raise ValueError(f"expert_styles={self.expert_styles!r}; allowed: {', '.join(EXPERT_STYLES)}")
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
         if self.workers < 1:
@@ -49,6 +61,15 @@ def job_list(cfg: CollectConfig) -> list[tuple[str, int]]:
     return jobs
 
 
+def episode_style(scenario: str, seed: int, cfg: CollectConfig) -> float | None:
+    """The expert's style for one (scenario, seed) job: None (`expert_styles="none"`: ExpertConfig.style as given)
+    or a U[0, 1] draw fixed by the job, rounded to 3 decimals."""
+    if cfg.expert_styles == "none":
+        return cfg.expert.style
+    rng = np.random.default_rng([zlib.crc32(scenario.encode()), int(seed), 0x5717E])
+    return round(float(rng.uniform()), 3)
+
+
 def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = None) -> dict:
     """Drive one route with the expert; write it under `out` (if given) and return a summary."""
     from ..sim import make_env
@@ -58,7 +79,8 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
     try:
         obs, info = env.reset(seed=seed)
         world = env.unwrapped.world
-        expert = Expert(cfg.expert)
+        expert_cfg = replace(cfg.expert, style=episode_style(scenario, seed, cfg))
+        expert = Expert(expert_cfg)
         expert.reset(world, seed)
         rec = EpisodeRecorder(env, record_semantic=cfg.record_semantic)
         rec.start(obs, info)
@@ -78,7 +100,7 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                         "tick_cap")), "max_steps")
         meta = {"scenario": scenario, "seed": int(seed), "abilities": list(world.scenario.abilities),
                 "route_completion": float(info["route"]["completion"]), "end_reason": reason,
-                "expert": asdict(cfg.expert), "description": world.scenario.description}
+                "expert": asdict(expert_cfg), "expert_style": expert_cfg.style, "description": world.scenario.description}
         episode = rec.finish(terminated=terminated, meta=meta)
         path = write_episode(out, episode) if out is not None else None
         return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,

@@ -59,6 +59,8 @@ class PrivilegedAgent(Agent):
 
 
 class ExpertAgent(PrivilegedAgent):
+    """The privileged expert; `--style s` makes it drive in that style (`crispdrive.sim.expert.driving_style`)."""
+
     name = "expert"
     needs_images = False
 
@@ -68,6 +70,12 @@ class ExpertAgent(PrivilegedAgent):
         self.expert = Expert()
         self._world = None
         self._seed = 0
+
+    def setup(self, style: float | None = None) -> None:
+        from ..sim.expert import Expert, ExpertConfig
+
+        super().setup(style)
+        self.expert = Expert(ExpertConfig(style=style))
 
     def reset(self, route_id: str, seed: int) -> None:
         self._world = None

@@ -339,13 +339,13 @@ class Workspace:
 PPO_FIELDS = {"policy_input", "obs_measurements", "start_states", "hidden", "layers", "d_style", "horizon", "context",
               "batch", "gamma", "lam", "clip_eps", "epochs", "minibatches", "lr", "entropy_coef", "value_coef",
               "grad_clip", "updates", "adv_norm", "bc_coef", "bc_final", "bc_turn_weight", "bc_dims", "bc_keep_starts",
-              "bc_min_speed", "bc_label_clip", "variant", "longer_factor", "checkpoint_every"}
+              "bc_min_speed", "bc_label_clip", "bc_style", "variant", "longer_factor", "checkpoint_every"}
 
 
 # Config fields added after experiment directories existed, with the value they behave as when absent: left out of
 # run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
 ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measurements": False, "bc_dims": "both",
-                "bc_keep_starts": False, "bc_label_clip": 1.0}
+                "bc_keep_starts": False, "bc_label_clip": 1.0, "bc_style": "auto"}
 
 
 def _wm_key_dict(cfg) -> dict:

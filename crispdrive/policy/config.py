@@ -8,6 +8,7 @@ from typing import Any
 PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
 POLICY_INPUTS = ("features", "features_meas", "e_tilde")
 START_STATES = ("samples", "means")  # how PPO's start states are filtered (StartStates.build)
+BC_STYLES = ("auto", "random")  # the style the expert-action term conditions an expert step on
 BC_DIMS = ("both", "steer")  # the action dimensions the expert-action term imitates (losses.expert_action_nll)
 
 
@@ -58,6 +59,9 @@ class PolicyConfig:
     # label (full brake, -1) has Beta log-density (alpha - 1) log 1e-4 and drags the fitted mode towards braking in
     # every state the network cannot tell apart (losses.clip_expert_labels, docs/design.md). 1 = no clip
     bc_label_clip: float = 0.95
+    # the style each expert step is imitated in: "auto" = the style its episode's expert drove in where the data
+    # records one (collected with expert_styles="uniform"), else drawn at random; "random" = always drawn at random
+    bc_style: str = "auto"
     variant: str = "ppo"
     longer_factor: float = 2.0  # PPO-longer: this many times the updates
     # GRPO (stage 2)
@@ -78,7 +82,8 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("variant", PPO_VARIANTS), ("policy_input", POLICY_INPUTS),
                               ("kl_estimator", ("analytic", "k3")), ("adv_norm", ("batch", "dreamer")),
-                              ("start_states", START_STATES), ("bc_dims", BC_DIMS)):
+                              ("start_states", START_STATES), ("bc_dims", BC_DIMS),
+                              ("bc_style", BC_STYLES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("hidden", "layers", "d_style", "horizon", "context", "batch", "epochs", "minibatches",

@@ -60,6 +60,8 @@ class StartStates:
     actions: Tensor | None = None  # (S, 2) the expert's decision at each step (`expert_action`; older data: `action`)
     speed: Tensor | None = None  # (S,) the ego speed at each step (m/s)
     meas: Tensor | None = None  # (S, 9) the observed measurements m_t of each step (crispdrive.policy.inputs)
+    # (S,) the style s the expert drove each step's episode in (meta "expert_style"); NaN where none is recorded
+    expert_style: Tensor | None = None
 
     def __getattr__(self, name: str):
         if name == "states":  # not set yet (copy / unpickling): no recursion
@@ -71,7 +73,8 @@ class StartStates:
             return None if t is None else t.to(device)
 
         return StartStates(self.states.to(device), self.valid.to(device), context=self.context,
-                           actions=move(self.actions), speed=move(self.speed), meas=move(self.meas))
+                           actions=move(self.actions), speed=move(self.speed), meas=move(self.meas),
+                           expert_style=move(self.expert_style))
 
     @classmethod
     @torch.no_grad()
@@ -88,7 +91,7 @@ class StartStates:
             raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
         keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first"))] + \
             ["speed", "command", "target_point"]
-        states, actions, speed, meas = [], [], [], []
+        states, actions, speed, meas, styles = [], [], [], [], []
         valid, offset = [], 0
         it = recs
         if progress:
@@ -107,6 +110,8 @@ class StartStates:
             w = read_window(rec.path, 0, rec.length, keys + [label])
             actions.append(torch.as_tensor(np.asarray(w.pop(label)), dtype=torch.float32))
             speed.append(torch.as_tensor(np.asarray(w["speed"]), dtype=torch.float32).reshape(-1))
+            s = rec.meta.get("expert_style")
+            styles.append(torch.full((rec.length,), float("nan") if s is None else float(s)))
             meas.append(observed_measurements(speed[-1], torch.as_tensor(np.asarray(w["command"])).reshape(-1),
                                               torch.as_tensor(np.asarray(w["target_point"]),
                                                               dtype=torch.float32).reshape(-1, 2)))
@@ -122,7 +127,7 @@ class StartStates:
             valid.append(torch.arange(offset + context - 1, offset + rec.length))
             offset += rec.length
         return cls(type(states[0]).cat(states), torch.cat(valid), context=context, actions=torch.cat(actions),
-                   speed=torch.cat(speed), meas=torch.cat(meas))
+                   speed=torch.cat(speed), meas=torch.cat(meas), expert_style=torch.cat(styles))
 
     @torch.no_grad()
     def decision_features(self, model: AnyWorldModel, idx: Tensor, policy_input: str,
@@ -147,6 +152,16 @@ class StartStates:
         if keep_starts and self.actions is not None:
             keep = keep | (self.actions[self.valid, 1] > 0)
         return self.valid[keep]
+
+    def imitation_styles(self, idx: Tensor, drawn: Tensor, mode: str = "auto") -> Tensor:
+        """The style s in which the expert-action term imitates the steps `idx`: with mode "auto" the style their
+        episode's expert drove in, where the data records one; elsewhere (and with mode "random") `drawn`."""
+        if mode not in ("auto", "random"):
+            raise ValueError(f"imitation style mode={mode!r}; allowed: auto, random")
+        if mode == "random" or self.expert_style is None:
+            return drawn
+        rec = self.expert_style[idx.to(self.expert_style.device)].to(drawn)
+        return torch.where(torch.isfinite(rec), rec, drawn)
 
     def __len__(self) -> int:
         return int(self.valid.numel())

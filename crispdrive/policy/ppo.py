@@ -188,7 +188,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                 else:
                     idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
                 feats = starts.decision_features(model, idx.to(device), cfg.policy_input, cfg.obs_measurements)
-                _, an = style_tensor(space, torch.rand(cfg.batch, generator=gen))
+                s_bc = starts.imitation_styles(idx, torch.rand(cfg.batch, generator=gen), cfg.bc_style)
+                _, an = style_tensor(space, s_bc.cpu())
                 bc = (feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip), an.to(device))
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
             step += 1

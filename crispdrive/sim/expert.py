@@ -5,11 +5,17 @@ an emergency vehicle, or nudging away from an invading car). Longitudinal: IDM t
 path curvature, behind the nearest actor in the driving corridor — now or predicted over the next 3 s at constant
 velocity (cut-ins, pedestrians, red-light runners) — and before stop lines (red lights, stop signs, yield points).
 For data collection it adds configurable action noise and recovery perturbations (short steering bursts).
+
+`ExpertConfig.style` makes it drive in a style s in [0, 1] (`driving_style`): slower, with longer gaps, gentler
+acceleration and wider lateral margins towards 0; faster and closer towards 1; s = 0.5 (or None) is the expert
+unchanged. Collected with styles, the demonstrations of the policy's expert-action term carry the style the policy
+is asked to drive in (docs/design.md, "Style-conditioned demonstrations").
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -27,6 +33,48 @@ class ExpertConfig:
     perturb_steer: float = 0.35
     lane_shift_rate: float = 0.22  # metres of planned lateral offset per control step
     margin: float = 0.35  # lateral clearance added to the corridor half-width
+    style: float | None = None  # driving style s in [0, 1] (`driving_style`); None = 0.5, the expert unchanged
+
+    def __post_init__(self) -> None:
+        if self.style is not None:
+            check_expert_style(self.style)
+
+
+@dataclass(frozen=True)
+class DrivingStyle:
+    """The expert's knobs that a driving style moves. The defaults are the expert at s = 0.5."""
+
+    speed_factor: float = 1.0  # times the route's cruise speed
+    lat_accel: float = 2.0  # m/s^2 allowed in curves: v <= sqrt(lat_accel / curvature)
+    accel: float = 2.5  # m/s^2, the IDM maximum acceleration (free road and following)
+    time_gap: float = 1.2  # s, the IDM time headway behind a leader
+    min_gap: float = 2.5  # m, the IDM standstill gap behind a leader
+    margin_extra: float = 0.0  # m added to ExpertConfig.margin: who counts as in the driving corridor
+
+
+CONSERVATIVE_DRIVING = DrivingStyle(speed_factor=0.8, lat_accel=1.5, accel=1.6, time_gap=1.8, min_gap=3.5,
+                                    margin_extra=0.2)
+MODERATE_DRIVING = DrivingStyle()
+AGGRESSIVE_DRIVING = DrivingStyle(speed_factor=1.2, lat_accel=2.6, accel=3.2, time_gap=0.8, min_gap=2.0,
+                                  margin_extra=-0.1)
+
+
+def check_expert_style(s) -> float:
+    if isinstance(s, bool) or not isinstance(s, (int, float, np.floating, np.integer)) or not math.isfinite(s) \
+            or not 0.0 <= float(s) <= 1.0:
+        raise ValueError(f"expert style={s!r} must be a finite number in [0, 1] (or None for the unchanged expert)")
+    return float(s)
+
+
+def driving_style(s: float | None) -> DrivingStyle:
+    """Piecewise-linear between the three anchors: s = 0 conservative, 0.5 moderate (the unchanged expert),
+    1 aggressive. None = moderate."""
+    if s is None:
+        return MODERATE_DRIVING
+    s = check_expert_style(s)
+    lo, hi, w = (CONSERVATIVE_DRIVING, MODERATE_DRIVING, s / 0.5) if s <= 0.5 else \
+        (MODERATE_DRIVING, AGGRESSIVE_DRIVING, (s - 0.5) / 0.5)
+    return DrivingStyle(**{f.name: (1 - w) * getattr(lo, f.name) + w * getattr(hi, f.name) for f in fields(lo)})
 
 
 class Expert:
@@ -34,6 +82,8 @@ class Expert:
 
     def __init__(self, config: ExpertConfig | None = None):
         self.cfg = config or ExpertConfig()
+        self.style = driving_style(self.cfg.style)
+        self.margin = self.cfg.margin + self.style.margin_extra
         self.rng = np.random.default_rng(0)
 
     def reset(self, world, seed: int = 0) -> None:
@@ -55,7 +105,7 @@ class Expert:
     def act(self, world) -> np.ndarray:
         ego = world.ego
         hints = world.scenario.hints
-        cruise = hints.cruise_speed or ego.lane.speed_limit or 10.0
+        cruise = (hints.cruise_speed or ego.lane.speed_limit or 10.0) * self.style.speed_factor
         path, s_ego_idx = self._path(world)
         self._plan_lateral(world, path, cruise)
         # Move the realised offset towards its target.
@@ -249,7 +299,7 @@ class Expert:
             if not static:
                 continue
             s, lat, _ = self._project(path, 0.0, pos[None])
-            if abs(lat[0]) < (ego.WIDTH + a.WIDTH) / 2 + self.cfg.margin and s[0] > s_e:
+            if abs(lat[0]) < (ego.WIDTH + a.WIDTH) / 2 + self.margin and s[0] > s_e:
                 spans.append((s[0] - a.LENGTH / 2, s[0] + a.LENGTH / 2))
         if not spans:
             return None
@@ -275,12 +325,12 @@ class Expert:
             ds = np.maximum(np.diff(cum[j0:j1]), 1e-3)
             kappa = float(np.max(dh / ds))
             if kappa > 1e-3:
-                v_des = min(v_des, np.sqrt(2.0 / kappa))
+                v_des = min(v_des, np.sqrt(self.style.lat_accel / kappa))
         if self.mode == "yield_ev":
             v_des *= 0.8
         if self.shift_target > 0.3 and self.mode == "follow":
             v_des = min(v_des, 5.0)
-        accel = idm_acceleration(ego.speed, v_des, None, a_max=2.5)
+        accel = idm_acceleration(ego.speed, v_des, None, a_max=self.style.accel)
         if self.hold_lane is not None:
             lane = world.road.network.get_lane(self.hold_lane)
             b = self.hold_blocker
@@ -307,8 +357,9 @@ class Expert:
         else:
             near_limit = None
         if gap is not None:
-            accel = min(accel, idm_acceleration(ego.speed, v_des, gap, lead_v, a_max=2.5, b_comf=3.0, s0=2.5,
-                                                time_gap=1.2))
+            st = self.style
+            accel = min(accel, idm_acceleration(ego.speed, v_des, gap, lead_v, a_max=st.accel, b_comf=3.0,
+                                                s0=st.min_gap, time_gap=st.time_gap))
         if near_limit is not None:
             accel = min(accel, near_limit)
         stop = self._stop_gap(world)
@@ -345,7 +396,7 @@ class Expert:
             if (self.mode == "overtake" and world.scenario.hints.overtake_opposite and s[0] > self.pass_end + 5.0
                     and abs(((a.heading - h[0]) + np.pi) % (2 * np.pi) - np.pi) > 2.4):
                 continue  # committed to passing: oncoming traffic beyond the pass zone was judged to leave room
-            half = (ego.WIDTH + a.WIDTH) / 2 + (self.cfg.margin if margin is None else margin)
+            half = (ego.WIDTH + a.WIDTH) / 2 + (self.margin if margin is None else margin)
             for k, t in enumerate(times):
                 if abs(lat[k]) > half:
                     continue

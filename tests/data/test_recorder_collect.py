@@ -104,3 +104,20 @@ def test_expert_action_is_the_decision_before_the_collection_noise(dataset, tmp_
     collect(tmp_path, quiet_cfg, progress=False)
     quiet = read_episode(scan_episodes(tmp_path)[0].path)
     np.testing.assert_array_equal(quiet.steps["expert_action"], quiet.steps["action"])
+
+
+def test_expert_styles_per_episode_are_drawn_from_the_job_and_recorded(tmp_path):
+    from crispdrive.data.collect import episode_style
+
+    cfg = CollectConfig(episodes=4, scenarios=("HardBrake", "CutIn"), sim=SMALL, max_steps=12,
+                        expert_styles="uniform")
+    styles = {job: episode_style(*job, cfg) for job in job_list(cfg)}
+    assert all(0.0 <= s <= 1.0 for s in styles.values()) and len(set(styles.values())) == 4
+    assert styles == {job: episode_style(*job, cfg) for job in job_list(cfg)}  # a resumed run draws the same
+    collect(tmp_path, cfg, progress=False)
+    for rec in scan_episodes(tmp_path):
+        assert rec.meta["expert_style"] == styles[(rec.scenario, rec.seed)] == rec.meta["expert"]["style"]
+    plain = CollectConfig(episodes=1, sim=SMALL)
+    assert episode_style("CutIn", 0, plain) is None
+    with pytest.raises(ValueError, match="expert_styles='sometimes'"):
+        CollectConfig(expert_styles="sometimes")

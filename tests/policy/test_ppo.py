@@ -289,3 +289,25 @@ def test_world_model_trained_on_another_style_space_is_refused(wm_run, tmp_path)
         with pytest.raises(ValueError, match="style space.*train the world model again"):
             stage()
     assert not (run / "policy" / "ckpt").exists()
+
+
+def test_expert_steps_are_imitated_in_the_style_their_expert_drove(wm_run):
+    """The policy fixture's data was collected with expert_styles="uniform": every step carries its episode's
+    style; "auto" imitates a step in it, "random" (and data without styles) in the drawn one."""
+    from crispdrive.data.format import scan_episodes
+
+    model = load_world_model(wm_run / "world_model")
+    lat = wm_run / "world_model" / "latents"
+    st = StartStates.build(model, lat, context=4)
+    recs = [r for r in scan_episodes(lat) if r.length >= 4]
+    want = torch.cat([torch.full((r.length,), float(r.meta["expert_style"])) for r in recs])
+    assert torch.equal(st.expert_style, want)
+    idx = torch.tensor([0, len(want) - 1])
+    drawn = torch.tensor([0.9, 0.1])
+    assert torch.equal(st.imitation_styles(idx, drawn), want[idx])
+    assert torch.equal(st.imitation_styles(idx, drawn, "random"), drawn)
+    partial = StartStates(None, torch.arange(2), context=1, expert_style=torch.tensor([0.3, float("nan")]))
+    assert partial.imitation_styles(torch.arange(2), drawn).tolist() == pytest.approx([0.3, 0.1])
+    assert torch.equal(StartStates(None, torch.arange(2), context=1).imitation_styles(torch.arange(2), drawn), drawn)
+    with pytest.raises(ValueError, match="bc_style='episode'"):
+        PolicyConfig(bc_style="episode")
