@@ -54,7 +54,8 @@ def cmd_collect(args) -> int:
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
-                        expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb),
+                        expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb,
+                                            brake_prob=args.brake_perturb),
                         expert_styles=args.expert_styles)
     t0 = time.time()
     results = collect(args.out, cfg, progress=not args.quiet)
@@ -246,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-steps", type=int, default=None, help="cut each episode after this many steps")
     c.add_argument("--noise", type=float, default=0.05, help="expert action noise (std)")
     c.add_argument("--perturb", type=float, default=0.02, help="chance per step of a recovery perturbation")
+    c.add_argument("--brake-perturb", type=float, default=0.004,
+                   help="chance per step of a brake burst (the car slows, often to a stop, and the expert pulls away)")
     c.add_argument("--expert-styles", choices=("none", "uniform"), default="none",
                    help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
                         "episode; the policy's expert-action term imitates it in that style)")

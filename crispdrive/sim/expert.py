@@ -4,7 +4,8 @@ Lateral: pure pursuit on the route polyline shifted sideways by a planned offset
 an emergency vehicle, or nudging away from an invading car). Longitudinal: IDM towards a cruise speed limited by
 path curvature, behind the nearest actor in the driving corridor — now or predicted over the next 3 s at constant
 velocity (cut-ins, pedestrians, red-light runners) — and before stop lines (red lights, stop signs, yield points).
-For data collection it adds configurable action noise and recovery perturbations (short steering bursts).
+For data collection it adds configurable action noise and recovery perturbations: short steering bursts, and
+brake bursts that slow the car, often to a standstill, so the data shows the expert pulling away again.
 
 `ExpertConfig.style` makes it drive in a style s in [0, 1] (`driving_style`): slower, with longer gaps, gentler
 acceleration and wider lateral margins towards 0; faster and closer towards 1; s = 0.5 (or None) is the expert
@@ -31,6 +32,9 @@ class ExpertConfig:
     perturb_prob: float = 0.0  # chance per step of starting a steering perturbation burst
     perturb_steps: tuple[int, int] = (4, 9)
     perturb_steer: float = 0.35
+    brake_prob: float = 0.0  # chance per step of starting a brake burst (the executed pedal held at -brake_level)
+    brake_steps: tuple[int, int] = (6, 20)
+    brake_level: float = 0.8
     lane_shift_rate: float = 0.22  # metres of planned lateral offset per control step
     margin: float = 0.35  # lateral clearance added to the corridor half-width
     style: float | None = None  # driving style s in [0, 1] (`driving_style`); None = 0.5, the expert unchanged
@@ -38,6 +42,15 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         if self.style is not None:
             check_expert_style(self.style)
+        for name in ("perturb_prob", "brake_prob", "brake_level"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
+        if self.noise_std < 0:
+            raise ValueError(f"ExpertConfig.noise_std={self.noise_std!r} must be >= 0")
+        for name in ("perturb_steps", "brake_steps"):
+            lo, hi = getattr(self, name)
+            if not 1 <= lo < hi:
+                raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r}: need 1 <= low < high (steps)")
 
 
 @dataclass(frozen=True)
@@ -96,6 +109,8 @@ class Expert:
         self.stop_served: dict[int, float] = {}
         self.burst_left = 0
         self.burst_steer = 0.0
+        self.brake_left = 0
+        self.stop_ahead = False  # a binding stop line ahead (no brake burst starts then: the wait logic needs the line)
         self.clean_action = np.zeros(2, np.float32)  # the last decision before the collection noise
         self.hold_lane = None  # lane index to keep while a route lane change waits for a gap
         self.hold_blocker = None  # (vehicle) the target-lane vehicle we are waiting for
@@ -363,6 +378,7 @@ class Expert:
         if near_limit is not None:
             accel = min(accel, near_limit)
         stop = self._stop_gap(world)
+        self.stop_ahead = stop is not None
         if stop is not None:
             accel = min(accel, idm_acceleration(ego.speed, v_des, stop, 0.0, a_max=2.5, b_comf=3.0, s0=0.5,
                                                 time_gap=0.5))
@@ -495,6 +511,11 @@ class Expert:
         elif c.perturb_prob > 0 and self.rng.random() < c.perturb_prob:
             self.burst_left = int(self.rng.integers(*c.perturb_steps))
             self.burst_steer = float(self.rng.choice([-1, 1]) * c.perturb_steer)
+        if self.brake_left > 0:
+            a[1] = -c.brake_level
+            self.brake_left -= 1
+        elif c.brake_prob > 0 and not self.stop_ahead and self.rng.random() < c.brake_prob:  # none drawn at 0
+            self.brake_left = int(self.rng.integers(*c.brake_steps))
         return a
 
 

@@ -71,3 +71,34 @@ def test_expert_agent_drives_in_the_style_it_is_set_up_with():
     assert agent.expert.style == CONSERVATIVE_DRIVING
     agent.setup(None)
     assert agent.expert.style == MODERATE_DRIVING
+
+
+def test_brake_bursts_hold_the_executed_pedal_and_keep_the_clean_label():
+    """Collection's brake bursts: the executed pedal is held at -brake_level for a burst, the label (`clean_action`)
+    stays the expert's own decision — after a burst that slowed the car it is the expert pulling away."""
+    env = make_env("HighwayMerge", render_cameras=False)
+    try:
+        env.reset(seed=1)
+        world = env.unwrapped.world
+        expert = Expert(ExpertConfig(brake_prob=0.05, brake_steps=(10, 11), brake_level=0.8))
+        expert.reset(world, 1)
+        held, labels_after = 0, []
+        for _ in range(150):
+            a = expert.act(world)
+            if a[1] == -0.8:
+                held += 1
+                assert expert.clean_action[1] != -0.8
+            elif held:
+                labels_after.append(float(expert.clean_action[1]))
+            env.step(a)
+        assert held >= 10 and max(labels_after) > 0.2
+    finally:
+        env.close()
+
+
+def test_no_brake_burst_without_brake_prob_and_bad_settings_are_refused():
+    assert ExpertConfig().brake_prob == 0.0
+    for bad in ({"brake_prob": 1.5}, {"brake_level": -0.1}, {"brake_steps": (5, 5)}, {"perturb_prob": -0.2},
+                {"noise_std": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ExpertConfig(**bad)
