@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 import zlib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -101,7 +101,8 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                         "tick_cap")), "max_steps")
         meta = {"scenario": scenario, "seed": int(seed), "abilities": list(world.scenario.abilities),
                 "route_completion": float(info["route"]["completion"]), "end_reason": reason,
-                "expert": asdict(expert_cfg), "expert_style": expert_cfg.style, "description": world.scenario.description}
+                "expert": asdict(expert_cfg), "expert_style": expert_cfg.style,
+                "description": world.scenario.description}
         episode = rec.finish(terminated=terminated, meta=meta)
         path = write_episode(out, episode) if out is not None else None
         return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,

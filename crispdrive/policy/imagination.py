@@ -27,7 +27,7 @@ from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
 from ..world_model.train import AnyWorldModel, step_keys
 from .actor_critic import ActorCritic, style_tensor
-from .config import START_STATES
+from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
 from .style import StyleSpace
 
@@ -156,8 +156,8 @@ class StartStates:
     def imitation_styles(self, idx: Tensor, drawn: Tensor, mode: str = "auto") -> Tensor:
         """The style s in which the expert-action term imitates the steps `idx`: with mode "auto" the style their
         episode's expert drove in, where the data records one; elsewhere (and with mode "random") `drawn`."""
-        if mode not in ("auto", "random"):
-            raise ValueError(f"imitation style mode={mode!r}; allowed: auto, random")
+        if mode not in BC_STYLES:
+            raise ValueError(f"imitation style mode={mode!r}; allowed: {', '.join(BC_STYLES)}")
         if mode == "random" or self.expert_style is None:
             return drawn
         rec = self.expert_style[idx.to(self.expert_style.device)].to(drawn)
