@@ -11,6 +11,9 @@ RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
 # "two_branch": the Crisp-Drive world model (model.WorldModel); "single_branch": the DreamerV3-style single-branch
 # RSSM of the same width ("Base WM", baselines.SingleBranchWorldModel; paper Table 3, first row)
 ARCHITECTURES = ("two_branch", "single_branch")
+# how E_img's feature map becomes g^(n): "gap" global average pooling (the paper), "flatten" every cell's features
+# (keeps where a small object is in the view; docs/design.md, "Coordinates before GAP")
+ENCODER_POOLS = ("gap", "flatten")
 
 
 @dataclass(frozen=True)
@@ -30,6 +33,7 @@ class WorldModelConfig:
     vae_steps: int = 1500  # VAE pretraining steps (frames of random cameras)
     vae_batch: int = 96
     feat_ch: int = 64  # E_img output channels before global average pooling
+    encoder_pool: str = "gap"  # ENCODER_POOLS
     d_ext: int = 32  # extrinsics embedding e_ext
     d_f: int = 128  # per-camera feature f^(n)
     d_v: int = 256  # global observation feature v_t
@@ -78,7 +82,7 @@ class WorldModelConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("architecture", ARCHITECTURES), ("temporal", TEMPORAL_KINDS),
                               ("relevance", RELEVANCE_KINDS), ("relevance_labels", RELEVANCE_LABELS),
-                              ("recon_target", ("latent", "pixels"))):
+                              ("recon_target", ("latent", "pixels")), ("encoder_pool", ENCODER_POOLS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("num_cameras", "image_size", "d_v", "d_h_ego", "d_h_env", "d_ego", "n_reg", "d_reg", "history",

@@ -53,7 +53,9 @@ class MultiCameraEncoder(nn.Module):
             nn.SiLU(), nn.Conv2d(cfg.feat_ch, cfg.feat_ch, 3, padding=1), nn.SiLU(),
         )
         self.ext = ExtrinsicsEncoder(cfg.d_ext)
-        self.w_f = nn.Linear(cfg.feat_ch + cfg.d_ext, cfg.d_f)
+        # "gap": g = GAP(E_img(I)) (feat_ch numbers); "flatten": every cell's features (feat_ch * h * w numbers)
+        d_g = cfg.feat_ch * (latent_hw * latent_hw if cfg.encoder_pool == "flatten" else 1)
+        self.w_f = nn.Linear(d_g + cfg.d_ext, cfg.d_f)
         self.meas = MeasurementEncoder(cfg.d_meas) if cfg.use_measurements else None
         self.w_v = nn.Linear(cfg.num_cameras * cfg.d_f + (cfg.d_meas if cfg.use_measurements else 0), cfg.d_v)
 
@@ -68,7 +70,8 @@ class MultiCameraEncoder(nn.Module):
         check_shape("extrinsics", extrinsics, (b, cfg.num_cameras, 3, 4))
         x = latents.flatten(0, 1)
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
-        g = self.feature(x).mean(dim=(-2, -1)).view(b, n, -1)  # GAP
+        e = self.feature(x)
+        g = (e.flatten(1) if cfg.encoder_pool == "flatten" else e.mean(dim=(-2, -1))).view(b, n, -1)  # GAP
         f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1)).flatten(1)
         if self.meas is not None:
             if meas is None:

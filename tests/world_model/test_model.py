@@ -87,6 +87,26 @@ def test_every_relevance_variant_trains_a_step(relevance):
     assert ("post/relevance" in out.terms) == (relevance == "decomposed")
 
 
+def test_flatten_pooling_tells_where_an_object_is_and_trains():
+    """GAP over a map whose content moved keeps only what the coordinate channels add; "flatten" keeps every cell."""
+    m = model(encoder_pool="flatten")
+    assert m.encoder.w_f.in_features == m.cfg.feat_ch * HW * HW + m.cfg.d_ext
+    bt = batch(m.cfg)
+    out = world_model_loss(m, bt, StyleSpace(), torch.Generator().manual_seed(0))
+    out.total.backward()
+    assert torch.isfinite(out.total) and m.encoder.w_f.weight.grad.abs().sum() > 0
+    lat = torch.zeros(1, m.cfg.num_cameras, m.cfg.vae_latent_ch, HW, HW)
+    left, right = lat.clone(), lat.clone()
+    left[..., 1, 0], right[..., 1, 3] = 3.0, 3.0  # the same blob in another cell
+    meas = torch.zeros(1, 9)
+    meas[0, 3] = 1.0
+    ext = torch.zeros(m.cfg.num_cameras, 3, 4)
+    with torch.no_grad():
+        assert not torch.allclose(m.encoder(left, ext, meas), m.encoder(right, ext, meas))
+    with pytest.raises(ValueError, match="encoder_pool"):
+        get_preset("debug").override(encoder_pool="max")
+
+
 def test_losses_go_down_on_a_fixed_batch():
     m = model()
     bt = batch(m.cfg, b=4, t=8)

@@ -1,0 +1,109 @@
+"""What does the world model's state know about the other road users? Linear and small-MLP probes on held-out data.
+
+The policy drives on the world model's head features (`policy_input="features"`, posterior means filtered as the
+driving agent filters them). It can only avoid a car the features encode. This script fits probes from
+
+  * the observed ego measurements alone (speed, command, target point: what is known without the cameras),
+  * the world model's features (the policy input),
+  * the encoder's output v_t at that step (cameras, extrinsics and measurements fused, before the RSSM),
+  * the VAE latents of the six cameras at that step (what the images hand to the world model),
+
+to two ground-truth quantities of each step, read from the episodes' privileged `ego` and `agents` records:
+
+  * lead distance: the nearest road user ahead in the ego's corridor (0 < x < 40 m, |y| < 2.5 m), 40 m when none;
+  * nearest distance: the nearest road user's centre distance, clipped at 30 m,
+
+trained on the world model's own training episodes (its latent cache) and scored (R²) on held-out episodes, encoded
+with the same VAE. The ridge probe's λ is chosen on the held-out set (slightly optimistic, the same for every input).
+
+Usage:  .venv/bin/python benchmarks/probe_world_model.py --wm RUN/world_model --heldout DATASET [--json OUT]
+        (DATASET: `crispdrive collect --seed-start 5000 ...`, seeds the world model never saw)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from crispdrive.data.format import read_static, read_window, scan_episodes  # noqa: E402
+from crispdrive.eval.probes import lead_and_nearest, mlp_probe, ridge_probe  # noqa: E402
+from crispdrive.policy.imagination import StartStates  # noqa: E402
+from crispdrive.world_model.latent_cache import build_latent_cache  # noqa: E402
+from crispdrive.world_model.losses import batch_measurements  # noqa: E402
+from crispdrive.world_model.measurements import MEAS_KEYS  # noqa: E402
+from crispdrive.world_model.train import load_world_model  # noqa: E402
+
+CONTEXT = 8
+
+
+def probe_inputs(model, latent_dir: Path) -> dict[str, torch.Tensor]:
+    """Per valid step (episodes of at least CONTEXT steps, from their CONTEXT-th step on): the probe inputs and targets."""
+    st = StartStates.build(model, latent_dir, CONTEXT, recurrence="means")
+    idx = st.valid
+    with torch.no_grad():
+        feats = torch.cat([st.decision_features(model, idx[i:i + 1024], "features") for i in range(0, len(idx), 1024)])
+    ys, lats, vs = [], [], []
+    for rec in (r for r in scan_episodes(latent_dir) if r.length >= CONTEXT):  # StartStates.build's order
+        w = read_window(rec.path, 0, rec.length, ["ego", "agents", "agents_mask", "lat_mean", *MEAS_KEYS])
+        ys.append(lead_and_nearest(np.asarray(w["ego"]), np.asarray(w["agents"]), np.asarray(w["agents_mask"])))
+        lat = torch.as_tensor(np.asarray(w["lat_mean"], np.float32))
+        lats.append(lat.reshape(rec.length, -1))
+        ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()
+        meas = batch_measurements({k: torch.as_tensor(np.asarray(w[k]))[None] for k in MEAS_KEYS})[0] \
+            if model.cfg.use_measurements else None
+        with torch.no_grad():
+            vs.append(model.encoder(lat, ext.expand(rec.length, *ext.shape), meas))
+    cat = lambda xs: torch.cat(xs)[idx]  # noqa: E731
+    return {"measurements": st.meas[idx], "world-model features": feats, "encoder output v": cat(vs),
+            "VAE latents": cat(lats), "y": torch.tensor(np.concatenate(ys)).float()[idx]}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--wm", required=True, help="world-model directory (RUN/world_model, with vae/ and latents/)")
+    ap.add_argument("--heldout", required=True, help="a dataset of episodes the world model was not trained on")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    wm = Path(args.wm)
+    for need in (wm / "vae" / "vae.safetensors", wm / "latents"):
+        if not need.exists():
+            ap.error(f"--wm {wm}: {need} does not exist (a world-model directory written by train-world-model)")
+    if not (Path(args.heldout) / "dataset.json").is_file():
+        ap.error(f"--heldout {args.heldout}: not a dataset directory written by crispdrive collect")
+    t0 = time.time()
+    model = load_world_model(wm).eval()
+    train = probe_inputs(model, wm / "latents")
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = build_latent_cache(args.heldout, wm / "vae" / "vae.safetensors", Path(tmp) / "latents",
+                                   progress=False)
+        test = probe_inputs(model, cache)
+    out = {"wm": str(wm), "heldout": str(args.heldout), "train_steps": len(train["y"]), "test_steps": len(test["y"]),
+           "lead_present_frac": float((test["y"][:, 0] < 1).float().mean()), "probes": {}}
+    print(f"train {out['train_steps']} steps, held-out {out['test_steps']} (a road user ahead within 40 m on "
+          f"{100 * out['lead_present_frac']:.0f} % of them)")
+    print(f"{'input':22s} {'dims':>5s} | ridge R²: lead  nearest | MLP R²: lead  nearest")
+    for name in ("measurements", "world-model features", "encoder output v", "VAE latents"):
+        (rl, rn), lam = ridge_probe(train[name], train["y"], test[name], test["y"])
+        ml, mn = mlp_probe(train[name], train["y"], test[name], test["y"])
+        out["probes"][name] = {"dims": train[name].shape[1], "ridge_lead": rl, "ridge_nearest": rn, "ridge_lambda": lam,
+                               "mlp_lead": ml, "mlp_nearest": mn}
+        print(f"{name:22s} {train[name].shape[1]:5d} |        {rl:5.3f}  {rn:5.3f}   |      {ml:5.3f}  {mn:5.3f}")
+    out["seconds"] = time.time() - t0
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Probes of a learned state: how much of a ground-truth quantity a linear or small-MLP readout recovers (R²).
+
+`benchmarks/probe_world_model.py` uses them to ask what the world model's state knows about the other road users:
+the targets (`lead_and_nearest`) come from an episode's privileged `ego` and `agents` records, the inputs are the
+world model's features, the observed measurements or the VAE latents. Probes are fitted on one set of steps and
+scored on held-out steps; R² = 1 − MSE / Var(target) (0: no better than the held-out mean).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+LEAD_MAX, NEAR_MAX, HALF_WIDTH = 40.0, 30.0, 2.5
+RIDGE_LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+
+
+def lead_and_nearest(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(T, 2) per step: the lead distance / 40 (the nearest road user ahead in the ego's corridor, 0 < x < 40 m and
+    |y| < 2.5 m in the ego frame; 40 m when there is none) and the nearest road user's centre distance / 30 (clipped
+    at 30 m). `ego` (T, ≥3) world x, y, yaw; `agents` (T, A, ≥4) with world x, y in columns 2, 3
+    (`sim.env.AGENT_FEATURES`); `mask` (T, A) the valid rows."""
+    ego, agents, mask = np.asarray(ego, float), np.asarray(agents, float), np.asarray(mask, bool)
+    if ego.ndim != 2 or ego.shape[1] < 3 or agents.ndim != 3 or agents.shape[2] < 4 or mask.shape != agents.shape[:2] \
+            or len(ego) != len(agents):
+        raise ValueError(f"lead_and_nearest: ego {ego.shape}, agents {agents.shape} and mask {mask.shape} do not "
+                         "describe the same steps (ego (T, >=3), agents (T, A, >=4), mask (T, A))")
+    dx, dy = agents[..., 2] - ego[:, None, 0], agents[..., 3] - ego[:, None, 1]
+    c, s = np.cos(ego[:, 2])[:, None], np.sin(ego[:, 2])[:, None]
+    fx, fy = c * dx + s * dy, -s * dx + c * dy  # ego frame, x forward (sim.labels.to_ego_frame, vectorised)
+    ahead = mask & (fx > 0) & (fx < LEAD_MAX) & (np.abs(fy) < HALF_WIDTH)
+    lead = np.where(ahead, fx, LEAD_MAX).min(1, initial=LEAD_MAX)
+    near = np.where(mask, np.hypot(fx, fy), NEAR_MAX).min(1, initial=NEAR_MAX)
+    return np.stack([lead / LEAD_MAX, np.minimum(near, NEAR_MAX) / NEAR_MAX], 1).astype(np.float32)
+
+
+def r2(pred: Tensor, target: Tensor) -> float:
+    """1 − MSE / Var(target) of one column."""
+    return float(1 - ((pred - target) ** 2).mean() / target.var())
+
+
+def _check(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor) -> None:
+    if xtr.dim() != 2 or xte.dim() != 2 or xtr.shape[1] != xte.shape[1] or ytr.shape[1:] != yte.shape[1:] \
+            or len(xtr) != len(ytr) or len(xte) != len(yte) or len(xtr) < 2 or len(xte) < 2:
+        raise ValueError(f"probe: inputs {tuple(xtr.shape)} / {tuple(xte.shape)} and targets {tuple(ytr.shape)} / "
+                         f"{tuple(yte.shape)} do not match (2-D, same widths, at least 2 steps each)")
+
+
+def ridge_probe(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor,
+                lambdas: tuple[float, ...] = RIDGE_LAMBDAS) -> tuple[list[float], float]:
+    """Ridge regression on standardised inputs, closed form; the λ of `lambdas` with the best summed held-out R².
+    Returns (held-out R² per target column, that λ)."""
+    _check(xtr, ytr, xte, yte)
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-4
+    a = torch.cat([(xtr - mu) / sd, torch.ones(len(xtr), 1)], 1).double()
+    b = torch.cat([(xte - mu) / sd, torch.ones(len(xte), 1)], 1).double()
+    g, rhs = a.T @ a, a.T @ ytr.double()
+    best: tuple[list[float], float] | None = None
+    for lam in lambdas:
+        p = (b @ torch.linalg.solve(g + lam * torch.eye(len(g), dtype=g.dtype), rhs)).float()
+        scores = [r2(p[:, k], yte[:, k]) for k in range(yte.shape[1])]
+        if best is None or sum(scores) > sum(best[0]):
+            best = (scores, lam)
+    return best
+
+
+def mlp_probe(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor, steps: int = 3000, hidden: int = 256,
+              seed: int = 0) -> list[float]:
+    """A one-hidden-layer SiLU MLP (Adam 1e-3, weight decay 1e-4, batch 256, `steps` updates, seeded) on standardised
+    inputs; held-out R² per target column."""
+    _check(xtr, ytr, xte, yte)
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-4
+    xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(xtr.shape[1], hidden), torch.nn.SiLU(), torch.nn.Linear(hidden, ytr.shape[1]))
+    opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4)
+    for _ in range(steps):
+        j = torch.randint(len(xtr), (min(256, len(xtr)),), generator=gen)
+        loss = ((net(xtr[j]) - ytr[j]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        p = net(xte)
+    return [r2(p[:, k], yte[:, k]) for k in range(yte.shape[1])]
