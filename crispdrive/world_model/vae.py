@@ -416,7 +416,9 @@ def _read_weights(path: os.PathLike | str) -> tuple[dict[str, Tensor], VAECheckp
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"VAE weights {path} do not exist")
+        hint = " (that is a directory: pass its weights file, e.g. RUN/world_model/vae/vae.safetensors)" \
+            if path.is_dir() else ""
+        raise FileNotFoundError(f"VAE weights {path} do not exist{hint}")
     try:
         with safe_open(os.fspath(path), framework="pt", device="cpu") as f:
             meta = f.metadata() or {}

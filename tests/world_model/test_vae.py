@@ -238,6 +238,8 @@ def test_nan_guard_skips_poisoned_step(dataset, tmp_path, monkeypatch):
 def test_load_vae_rejects_bad_files(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_vae(tmp_path / "missing.safetensors")
+    with pytest.raises(FileNotFoundError, match="directory: pass its weights file"):
+        load_vae(tmp_path)
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a safetensors file")
     with pytest.raises(VAECheckpointError, match="unreadable"):
