@@ -2,7 +2,7 @@
 
 `benchmarks/probe_world_model.py` uses them to ask what the world model's state knows about the other road users:
 the targets (`lead_and_nearest`) come from an episode's privileged `ego` and `agents` records, the inputs are the
-world model's features, the observed measurements or the VAE latents. Probes are fitted on one set of steps and
+world model's features, its encoder output, the observed measurements or the VAE latents. Probes are fitted on one set of steps and
 scored on held-out steps; R² = 1 − MSE / Var(target) (0: no better than the held-out mean).
 """
 

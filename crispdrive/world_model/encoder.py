@@ -71,7 +71,7 @@ class MultiCameraEncoder(nn.Module):
         x = latents.flatten(0, 1)
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         e = self.feature(x)
-        g = (e.flatten(1) if cfg.encoder_pool == "flatten" else e.mean(dim=(-2, -1))).view(b, n, -1)  # GAP
+        g = (e.flatten(1) if cfg.encoder_pool == "flatten" else e.mean(dim=(-2, -1))).view(b, n, -1)  # g^(n)
         f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1)).flatten(1)
         if self.meas is not None:
             if meas is None:
