@@ -46,7 +46,7 @@ CONTEXT = 8
 
 
 def probe_inputs(model, latent_dir: Path) -> dict[str, torch.Tensor]:
-    """Per valid step (episodes of at least CONTEXT steps, from their CONTEXT-th step on): the probe inputs and targets."""
+    """Per valid step (episodes of at least CONTEXT steps, from their CONTEXT-th step on): probe inputs and targets."""
     st = StartStates.build(model, latent_dir, CONTEXT, recurrence="means")
     idx = st.valid
     with torch.no_grad():

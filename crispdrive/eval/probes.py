@@ -2,8 +2,8 @@
 
 `benchmarks/probe_world_model.py` uses them to ask what the world model's state knows about the other road users:
 the targets (`lead_and_nearest`) come from an episode's privileged `ego` and `agents` records, the inputs are the
-world model's features, its encoder output, the observed measurements or the VAE latents. Probes are fitted on one set of steps and
-scored on held-out steps; R² = 1 − MSE / Var(target) (0: no better than the held-out mean).
+world model's features, its encoder output, the observed measurements or the VAE latents. Probes are fitted on one
+set of steps and scored on held-out steps; R² = 1 − MSE / Var(target) (0: no better than the held-out mean).
 """
 
 from __future__ import annotations
@@ -47,14 +47,20 @@ def _check(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor) -> None:
                          f"{tuple(yte.shape)} do not match (2-D, same widths, at least 2 steps each)")
 
 
+def _standardise(xtr: Tensor, xte: Tensor) -> tuple[Tensor, Tensor]:
+    """Both sets scaled by the fitting set's mean and std."""
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-4
+    return (xtr - mu) / sd, (xte - mu) / sd
+
+
 def ridge_probe(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor,
                 lambdas: tuple[float, ...] = RIDGE_LAMBDAS) -> tuple[list[float], float]:
     """Ridge regression on standardised inputs, closed form; the λ of `lambdas` with the best summed held-out R².
     Returns (held-out R² per target column, that λ)."""
     _check(xtr, ytr, xte, yte)
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-4
-    a = torch.cat([(xtr - mu) / sd, torch.ones(len(xtr), 1)], 1).double()
-    b = torch.cat([(xte - mu) / sd, torch.ones(len(xte), 1)], 1).double()
+    xtr, xte = _standardise(xtr, xte)
+    a = torch.cat([xtr, torch.ones(len(xtr), 1)], 1).double()
+    b = torch.cat([xte, torch.ones(len(xte), 1)], 1).double()
     g, rhs = a.T @ a, a.T @ ytr.double()
     best: tuple[list[float], float] | None = None
     for lam in lambdas:
@@ -70,11 +76,12 @@ def mlp_probe(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor, steps: int = 3
     """A one-hidden-layer SiLU MLP (Adam 1e-3, weight decay 1e-4, batch 256, `steps` updates, seeded) on standardised
     inputs; held-out R² per target column."""
     _check(xtr, ytr, xte, yte)
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-4
-    xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
+    xtr, xte = _standardise(xtr, xte)
     gen = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
-    net = torch.nn.Sequential(torch.nn.Linear(xtr.shape[1], hidden), torch.nn.SiLU(), torch.nn.Linear(hidden, ytr.shape[1]))
+    with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the caller's global RNG
+        torch.manual_seed(seed)
+        net = torch.nn.Sequential(torch.nn.Linear(xtr.shape[1], hidden), torch.nn.SiLU(),
+                                  torch.nn.Linear(hidden, ytr.shape[1]))
     opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4)
     for _ in range(steps):
         j = torch.randint(len(xtr), (min(256, len(xtr)),), generator=gen)
