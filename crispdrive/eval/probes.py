@@ -12,27 +12,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
-LEAD_MAX, NEAR_MAX, HALF_WIDTH = 40.0, 30.0, 2.5
+from ..world_model import road_users
+from ..world_model.road_users import LEAD_MAX, NEAR_MAX  # noqa: F401  (re-exported for the probes' users)
+
 RIDGE_LAMBDAS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
 
 
 def lead_and_nearest(ego: np.ndarray, agents: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(T, 2) per step: the lead distance / 40 (the nearest road user ahead in the ego's corridor, 0 < x < 40 m and
-    |y| < 2.5 m in the ego frame; 40 m when there is none) and the nearest road user's centre distance / 30 (clipped
-    at 30 m). `ego` (T, ≥3) world x, y, yaw; `agents` (T, A, ≥4) with world x, y in columns 2, 3
-    (`sim.env.AGENT_FEATURES`); `mask` (T, A) the valid rows."""
-    ego, agents, mask = np.asarray(ego, float), np.asarray(agents, float), np.asarray(mask, bool)
-    if ego.ndim != 2 or ego.shape[1] < 3 or agents.ndim != 3 or agents.shape[2] < 4 or mask.shape != agents.shape[:2] \
-            or len(ego) != len(agents):
-        raise ValueError(f"lead_and_nearest: ego {ego.shape}, agents {agents.shape} and mask {mask.shape} do not "
-                         "describe the same steps (ego (T, >=3), agents (T, A, >=4), mask (T, A))")
-    dx, dy = agents[..., 2] - ego[:, None, 0], agents[..., 3] - ego[:, None, 1]
-    c, s = np.cos(ego[:, 2])[:, None], np.sin(ego[:, 2])[:, None]
-    fx, fy = c * dx + s * dy, -s * dx + c * dy  # ego frame, x forward (sim.labels.to_ego_frame, vectorised)
-    ahead = mask & (fx > 0) & (fx < LEAD_MAX) & (np.abs(fy) < HALF_WIDTH)
-    lead = np.where(ahead, fx, LEAD_MAX).min(1, initial=LEAD_MAX)
-    near = np.where(mask, np.hypot(fx, fy), NEAR_MAX).min(1, initial=NEAR_MAX)
-    return np.stack([lead / LEAD_MAX, np.minimum(near, NEAR_MAX) / NEAR_MAX], 1).astype(np.float32)
+    """(T, 2) per step: the lead distance / 40 and the nearest road user's distance / 30 of one episode's records
+    (`world_model.road_users.lead_and_nearest`, the same targets the optional auxiliary readout trains on).
+    `ego` (T, ≥3), `agents` (T, A, ≥4), `mask` (T, A)."""
+    ego, agents, mask = (torch.as_tensor(np.asarray(a)) for a in (ego, agents, mask))
+    return road_users.lead_and_nearest(ego, agents, mask).numpy()
 
 
 def r2(pred: Tensor, target: Tensor) -> float:

@@ -39,6 +39,7 @@ from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHe
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
                      weighted_heads)
 from .measurements import D_MEAS, with_decoded_measurements
+from .road_users import D_ROAD, road_targets
 from .model import TensorFields
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -127,6 +128,7 @@ class SingleBranchWorldModel(nn.Module):
         self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
         self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
         self.meas_head = MeasurementHead(self.d_e, cfg.head_hidden, D_MEAS) if cfg.use_measurements else None
+        self.road_head = MeasurementHead(self.d_e, cfg.head_hidden, D_ROAD) if cfg.alpha_lead > 0 else None
 
     # ------------------------------------------------------------------------------------------ observe
     def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor,
@@ -259,6 +261,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
+    road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
@@ -269,7 +272,8 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
         if weight <= 0:
             continue
         feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
-        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas)
+        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
+                           road)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
     kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats)

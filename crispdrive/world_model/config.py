@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -27,6 +28,8 @@ class WorldModelConfig:
     use_measurements: bool = True
     d_meas: int = 32
     alpha_m: float = 1.0  # weight of the measurement reconstruction term
+    # privileged auxiliary readout of the lead and nearest road-user distances (road_users.py); 0 = the paper's L_w
+    alpha_lead: float = 0.0
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
@@ -89,6 +92,8 @@ class WorldModelConfig:
                      "seq_len", "batch_size", "steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not (math.isfinite(self.alpha_lead) and self.alpha_lead >= 0):
+            raise ValueError(f"WorldModelConfig.alpha_lead={self.alpha_lead!r} must be a finite weight >= 0")
         if not 1 <= self.num_cameras <= 8:
             raise ValueError(f"WorldModelConfig.num_cameras={self.num_cameras}: 1 to 8 cameras")
 

@@ -24,6 +24,7 @@ from ..policy.style import StyleSpace, reward_from_raw
 from ..sim.reward import RAW_NAMES
 from .measurements import measurement_vector
 from .relevance import relevance_bce
+from .road_users import road_targets
 from .state import Gaussian
 
 
@@ -115,9 +116,10 @@ def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
 
 
 def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
-               cont_target: Tensor, meas: Tensor | None) -> dict[str, Tensor]:
+               cont_target: Tensor, meas: Tensor | None, road: Tensor | None = None) -> dict[str, Tensor]:
     """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
-    continuation and, with measurements, their reconstruction. Shared by every world model with these heads."""
+    continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
+    auxiliary lead / nearest road-user readout. Shared by every world model with these heads."""
     t, b = feats.shape[:2]
     lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
     out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target),
@@ -125,13 +127,16 @@ def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor
            "cont": continuation_nll(model.cont(feats), cont_target)}
     if meas is not None:
         out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1))
+    if road is not None:
+        out["lead"] = mse(model.road_head(feats), road)
     return out
 
 
 def weighted_heads(cfg, heads: dict[str, Tensor]) -> Tensor:
-    """alpha_o * recon + alpha_r * reward + continuation (+ alpha_m * measurements)."""
+    """alpha_o * recon + alpha_r * reward + continuation (+ alpha_m * measurements) (+ alpha_lead * lead readout)."""
     total = cfg.alpha_o * heads["recon"] + cfg.alpha_r * heads["reward"] + heads["cont"]
-    return total + cfg.alpha_m * heads["meas"] if "meas" in heads else total
+    total = total + cfg.alpha_m * heads["meas"] if "meas" in heads else total
+    return total + cfg.alpha_lead * heads["lead"] if "lead" in heads else total
 
 
 @dataclass
@@ -152,6 +157,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
+    road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
@@ -165,7 +171,8 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         z_ego, z_env = (traj.z_ego, traj.z_env) if path == "post" else (traj.zr_ego, traj.zr_env)
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
-        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas)
+        heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
+                           road)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
         if y is not None and dec.rho is not None:

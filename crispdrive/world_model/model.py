@@ -33,6 +33,7 @@ from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .measurements import D_MEAS, with_decoded_measurements
+from .road_users import D_ROAD
 from .relevance import RelevanceOutput, decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
@@ -135,6 +136,7 @@ class WorldModel(nn.Module):
         self.cont = ContinuationHead(self.d_e, cfg.head_hidden)
         self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
         self.meas_head = MeasurementHead(self.d_e, cfg.head_hidden, D_MEAS) if cfg.use_measurements else None
+        self.road_head = MeasurementHead(self.d_e, cfg.head_hidden, D_ROAD) if cfg.alpha_lead > 0 else None
         self.history = PriorHistory(cfg.history, cfg.d_ego + cfg.d_env)
 
     # ------------------------------------------------------------------------------------------ observe

@@ -44,6 +44,7 @@ from .config import WorldModelConfig
 from .losses import world_model_loss
 from .measurements import MEAS_KEYS
 from .model import WorldModel
+from .road_users import ROAD_KEYS
 
 AnyWorldModel = WorldModel | SingleBranchWorldModel
 
@@ -57,7 +58,7 @@ def step_keys(cfg: WorldModelConfig) -> list[str]:
     """Step keys a training window needs: the latent path reads `lat_mean` from the latent cache, the pixel path
     reads raw `images` from the dataset."""
     keys = STEP_KEYS if cfg.recon_target == "latent" else ["images"] + STEP_KEYS[1:]
-    return keys + (list(MEAS_KEYS) if cfg.use_measurements else [])
+    return keys + (list(MEAS_KEYS) if cfg.use_measurements else []) + (list(ROAD_KEYS) if cfg.alpha_lead > 0 else [])
 
 
 def make_world_model(cfg: WorldModelConfig, latent_hw: int) -> AnyWorldModel:

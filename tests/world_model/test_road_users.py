@@ -1,0 +1,103 @@
+"""The optional auxiliary lead / nearest road-user readout: its targets, its loss term (present only when alpha_lead > 0,
+trained by both world models) and the data it asks for."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from crispdrive.policy.style import StyleSpace
+from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss
+from crispdrive.world_model.config import get_preset
+from crispdrive.world_model.losses import world_model_loss
+from crispdrive.world_model.model import WorldModel
+from crispdrive.world_model.road_users import LEAD_MAX, NEAR_MAX, ROAD_KEYS, lead_and_nearest
+from crispdrive.world_model.train import step_keys
+
+from .test_model import HW, batch
+
+BUILD = {"two_branch": (WorldModel, world_model_loss), "single_branch": (SingleBranchWorldModel, single_branch_loss)}
+
+
+def _agent(x, y):
+    row = torch.zeros(10)
+    row[2], row[3] = x, y
+    return row
+
+
+def with_road_users(bt, seed=0):
+    """A batch with ego poses and three road users per step whose distances vary over the window."""
+    g = torch.Generator().manual_seed(seed)
+    b, t = bt["prev_action"].shape[:2]
+    ego = torch.zeros(b, t, 3)
+    ego[..., 0] = torch.arange(t).float() * 2.0
+    agents = torch.zeros(b, t, 3, 10)
+    agents[..., 2] = ego[..., None, 0] + torch.rand(b, t, 3, generator=g) * 50 - 10
+    agents[..., 3] = torch.randn(b, t, 3, generator=g) * 3
+    return {**bt, "ego": ego, "agents": agents, "agents_mask": torch.ones(b, t, 3, dtype=torch.bool)}
+
+
+def test_targets_in_the_ego_frame_with_leading_dims_and_no_agents():
+    # the ego at (10, 0) heading +y: a car 12 m further along +y is the lead, one 5 m behind it is the nearest
+    ego = torch.tensor([[[10.0, 0.0, math.pi / 2]]])  # (1, 1, 3)
+    agents = torch.stack([_agent(10, 12), _agent(10, -5), _agent(25, 0)])[None, None]  # (1, 1, 3, 10)
+    y = lead_and_nearest(ego, agents, torch.ones(1, 1, 3, dtype=torch.bool))
+    assert y.shape == (1, 1, 2)
+    assert y[0, 0, 0].item() == pytest.approx(12 / LEAD_MAX, abs=1e-5)
+    assert y[0, 0, 1].item() == pytest.approx(5 / NEAR_MAX, abs=1e-5)
+    masked = lead_and_nearest(ego, agents, torch.tensor([[[False, True, True]]]))  # the lead is padding
+    assert masked[0, 0, 0].item() == pytest.approx(1.0)
+    empty = lead_and_nearest(ego, torch.zeros(1, 1, 0, 10), torch.zeros(1, 1, 0, dtype=torch.bool))
+    assert torch.equal(empty, torch.ones(1, 1, 2))  # nobody around: both at their far values
+    far = lead_and_nearest(ego, torch.stack([_agent(10, 200)])[None, None], torch.ones(1, 1, 1, dtype=torch.bool))
+    assert far[0, 0, 1].item() == pytest.approx(1.0)  # clipped at 30 m
+    with pytest.raises(ValueError, match="same steps"):
+        lead_and_nearest(torch.zeros(2, 3), torch.zeros(3, 4, 10), torch.ones(3, 4, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("arch", sorted(BUILD))
+def test_the_readout_is_absent_by_default_and_trains_when_weighted(arch):
+    cls, loss = BUILD[arch]
+    torch.manual_seed(0)
+    plain = cls(get_preset("debug").override(architecture=arch), HW)
+    assert plain.road_head is None
+    out = loss(plain, batch(plain.cfg), StyleSpace(), torch.Generator().manual_seed(0))  # no road-user records needed
+    assert not any(k.endswith("/lead") for k in out.terms)
+
+    torch.manual_seed(0)
+    m = cls(get_preset("debug").override(architecture=arch, alpha_lead=10.0), HW)
+    bt = with_road_users(batch(m.cfg, b=4, t=8))
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = last = None
+    for step in range(30):
+        torch.manual_seed(step)
+        out = loss(m, bt, StyleSpace(), torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        out.total.backward()
+        if step == 0:
+            first = out.terms
+            assert m.road_head.net[0].weight.grad.abs().sum() > 0
+            assert m.encoder.w_v.weight.grad.abs().sum() > 0  # the readout's error reaches the encoder
+        opt.step()
+        last = out.terms
+    assert "post/lead" in first and "prior/lead" in first
+    assert last["post/lead"] < 0.5 * first["post/lead"], (first["post/lead"], last["post/lead"])
+
+
+def test_missing_records_and_bad_weights_are_named():
+    torch.manual_seed(0)
+    m = WorldModel(get_preset("debug").override(alpha_lead=1.0), HW)
+    with pytest.raises(ValueError, match="alpha_lead"):
+        world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="alpha_lead"):
+            get_preset("debug").override(alpha_lead=bad)
+
+
+def test_step_keys_ask_for_the_road_user_records_only_when_weighted():
+    cfg = get_preset("debug")
+    assert not set(ROAD_KEYS) & set(step_keys(cfg))
+    assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0)))
+    assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0, recon_target="pixels")))
