@@ -185,20 +185,22 @@ class WindowDataset(Dataset):
             raise ValueError(f"static_keys {sorted(clash)} clash with step keys of the same name")
         if self.with_index and {"_episode", "_start"} & (set(self.keys) | set(self.static_keys)):
             raise ValueError("with_index=True adds '_episode' and '_start', which clash with stored keys")
-        kept = []
+        kept, absent = [], set()
         for r in selected:
-            if all(k in r.steps for k in self.keys) and all(k in r.static for k in self.static_keys):
+            lacks = {k for k in self.keys if k not in r.steps} | {k for k in self.static_keys if k not in r.static}
+            if not lacks:
                 kept.append(r)
             else:
                 self.skipped_missing_keys += 1
+                absent |= lacks
         if self.skipped_missing_keys:
-            warnings.warn(f"{self.skipped_missing_keys} episode(s) in {self.root} lack some of the keys "
-                          f"{list(self.keys) + list(self.static_keys)} and are skipped", stacklevel=2)
+            warnings.warn(f"{self.skipped_missing_keys} episode(s) in {self.root} lack the keys {sorted(absent)} "
+                          "and are skipped", stacklevel=2)
         if not kept:
             raise ValueError(
                 f"no usable episodes in {self.root}: {self.n_files} readable file(s), {self.skipped_short} shorter "
                 f"than {need} steps, {self.skipped_scenario} of other scenarios, {self.skipped_missing_keys} missing "
-                f"keys"
+                f"keys" + (f" (absent: {sorted(absent)})" if absent else "")
             )
         # every episode must agree on dtype/trailing shape, or batches could not be collated
         ref = kept[0]

@@ -102,7 +102,7 @@ def test_key_selection_stride_and_filters(dataset_dir: Path) -> None:
         WindowDataset(dataset_dir, 41)
     with pytest.raises(ValueError, match="clash"):
         WindowDataset(dataset_dir, SEQ, keys=["images"], static_keys=["images"])
-    with pytest.warns(UserWarning, match="lack some of the keys"), pytest.raises(ValueError, match="missing keys"):
+    with pytest.warns(UserWarning, match="lack the keys"), pytest.raises(ValueError, match="no_such_key"):
         WindowDataset(dataset_dir, SEQ, keys=["no_such_key"])
 
 

@@ -28,6 +28,8 @@ from crispdrive.eval.segmentation import (
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.sim.scene import SEMANTIC_PALETTE, Semantic
 
+from ..world_model.synthetic import road_records
+
 
 def make_semantic_dataset(root, episodes=2, T=24, n_cam=6, size=32, seed=0, semantic=True):
     """Episodes with every key the world model trains on and images that are the palette colours of consistent
@@ -57,6 +59,7 @@ def make_semantic_dataset(root, episodes=2, T=24, n_cam=6, size=32, seed=0, sema
             "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
             "speed": rng.uniform(0, 12, T).astype(np.float32), "command": rng.integers(0, 6, T),
             "target_point": rng.normal(0, 10, (T, 2)).astype(np.float32),
+            **road_records(rng, T),
         }
         if semantic:
             steps["semantic"] = sem

@@ -27,6 +27,9 @@ def batch(cfg, b=2, t=6, seed=0):
         "rel_grid_ttc": (torch.rand(b, t, 8, 8, generator=g) < 0.1).to(torch.uint8),
         "speed": torch.rand(b, t, generator=g) * 12, "command": torch.randint(0, 6, (b, t), generator=g),
         "target_point": torch.randn(b, t, 2, generator=g) * 10,
+        # road-user records for the lead readout (alpha_lead > 0): ego x, y, yaw and three agents' x, y in columns 2, 3
+        "ego": torch.randn(b, t, 3, generator=g) * 5, "agents": torch.randn(b, t, 3, 10, generator=g) * 20,
+        "agents_mask": torch.ones(b, t, 3, dtype=torch.bool),
     }
     out["is_first"][:, 0] = True
     for k in ("n_pass", "dest_reached", "v_parallel", "v_perp", "d_perp", "collision", "collision_speed"):

@@ -27,6 +27,8 @@ from crispdrive.world_model.train import (
 )
 from crispdrive.world_model.vae import load_vae, pretrain_vae
 
+from .synthetic import road_records
+
 N_CAM, S = 6, 32
 CPU = torch.device("cpu")
 
@@ -55,6 +57,7 @@ def make_raw(root, episodes=2, T=20, seed=0):
             "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
             "speed": rng.uniform(0, 12, T).astype(np.float32), "command": rng.integers(0, 6, T),
             "target_point": rng.normal(0, 10, (T, 2)).astype(np.float32),
+            **road_records(rng, T),
         }
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:

@@ -58,10 +58,10 @@ def test_targets_in_the_ego_frame_with_leading_dims_and_no_agents():
 
 
 @pytest.mark.parametrize("arch", sorted(BUILD))
-def test_the_readout_is_absent_by_default_and_trains_when_weighted(arch):
+def test_the_readout_is_absent_at_zero_weight_and_trains_when_weighted(arch):
     cls, loss = BUILD[arch]
     torch.manual_seed(0)
-    plain = cls(get_preset("debug").override(architecture=arch), HW)
+    plain = cls(get_preset("debug").override(architecture=arch, alpha_lead=0.0), HW)
     assert plain.road_head is None
     out = loss(plain, batch(plain.cfg), StyleSpace(), torch.Generator().manual_seed(0))  # no road-user records needed
     assert not any(k.endswith("/lead") for k in out.terms)
@@ -89,15 +89,17 @@ def test_the_readout_is_absent_by_default_and_trains_when_weighted(arch):
 def test_missing_records_and_bad_weights_are_named():
     torch.manual_seed(0)
     m = WorldModel(get_preset("debug").override(alpha_lead=1.0), HW)
+    bt = {k: v for k, v in batch(m.cfg).items() if k != "agents"}  # data recorded without the road users
     with pytest.raises(ValueError, match="alpha_lead"):
-        world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+        world_model_loss(m, bt, StyleSpace(), torch.Generator().manual_seed(0))
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="alpha_lead"):
             get_preset("debug").override(alpha_lead=bad)
 
 
 def test_step_keys_ask_for_the_road_user_records_only_when_weighted():
-    cfg = get_preset("debug")
+    cfg = get_preset("debug").override(alpha_lead=0.0)
+    assert get_preset("paper").alpha_lead == 0.0  # the paper's L_w
     assert not set(ROAD_KEYS) & set(step_keys(cfg))
     assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0)))
     assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0, recon_target="pixels")))

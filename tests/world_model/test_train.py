@@ -13,6 +13,8 @@ from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.config import get_preset
 from crispdrive.world_model.train import load_checkpoint, resolve_device, train_dynamics
 
+from .synthetic import road_records
+
 N_CAM, C, HW = 6, 4, 4
 
 
@@ -30,6 +32,7 @@ def make_cache(root, episodes=2, T=20, seed=0):
             "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
             "speed": rng.uniform(0, 12, T).astype(np.float32), "command": rng.integers(0, 6, T),
             "target_point": rng.normal(0, 10, (T, 2)).astype(np.float32),
+            **road_records(rng, T),
         }
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:
