@@ -66,12 +66,14 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
 
         bench = Bench(bench.name, bench.version, tuple(r for r in bench.routes if r.scenario in eval_scenarios))
     results: dict[str, dict] = {}
+    pair = None
     # The GRPO policy (the system's final output) in the three styles and the baselines; PPO vs GRPO over the whole
     # bench is measured outside the demo (BENCHMARKS.md) — it would double the demo's longest stage.
     for agent, styles in ((f"{run}#grpo", STYLES), ("lane-keep", None), ("constant", None), ("random", None)):
         label = agent.replace(f"{run}#", "crisp-drive/") if "#" in agent else agent
         summ = evaluate(agent, bench, out / "eval" / label.replace("/", "-"), styles=styles, workers=workers,
                         sim=sim, progress=progress, max_steps=max_steps)
+        pair = pair or summ.get("clearance_collision_free")
         for st, block in (summ.get("styles_results") or {"-": summ}).items():
             results[f"{label} ({st})" if st != "-" else label] = {
                 k: block[k] for k in ("driving_score", "success_rate", "efficiency", "comfort", "style_quantities")}
@@ -84,7 +86,8 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
         "ppo": {"updates": ppo.get("updates"), "imagined_steps_per_s": ppo.get("imagined_steps_per_s"),
                 "last": ppo.get("last")},
         "grpo": {k: grpo.get(k) for k in ("updates", "rollouts_per_s", "restarts", "zero_var_groups", "last")},
-        "eval": {"bench": bench.name, "seeds": eval_seeds, "routes": len(bench.routes), "results": results},
+        "eval": {"bench": bench.name, "seeds": eval_seeds, "routes": len(bench.routes), "results": results,
+                 "clearance_collision_free": pair},
         "images": images,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -106,6 +109,11 @@ def summary_markdown(summary: dict) -> str:
         lines.append(f"| {name} | {f(r['driving_score'])} | {f(r['success_rate'])} | {f(r['efficiency'])} | "
                      f"{f(r['comfort'], 3)} | {f(q.get('min_clearance_m'))} | {f(q.get('mean_abs_jerk'), 2)} | "
                      f"{f(q.get('mean_speed'), 2)} |")
+    pair = ev.get("clearance_collision_free")
+    if pair:
+        lines += ["", f"Minimum clearance, conservative minus aggressive, on the {pair['routes']} routes neither style "
+                  f"collided on: median {pair['median']:+.2f} m, mean {pair['mean']:+.2f} m (conservative larger on "
+                  f"{pair['conservative_larger']}, aggressive on {pair['aggressive_larger']})."]
     lines += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["seconds"].items()),
               f"Total: {summary['total_seconds'] / 60:.1f} min", ""]
     return "\n".join(lines)

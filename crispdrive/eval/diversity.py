@@ -86,3 +86,31 @@ def per_style_table(records: list[dict]) -> dict[str, dict]:
                         "min_clearance_m": float(np.mean(clear)) if clear else None,
                         "mean_abs_jerk": float(np.mean(jerk)) if jerk else None}
     return table
+
+
+def paired_style_difference(records: list[dict], quantity: str = "min_clearance_m", a: str = "conservative",
+                            b: str = "aggressive", collision_free: bool = True) -> dict | None:
+    """Per route, `quantity` of style `a` minus that of style `b` (a record's `meta`), over the routes driven in both
+    styles and, with `collision_free`, collided in neither: a collision ends a route at the contact distance, so over
+    all routes the mean minimum clearance counts collisions rather than how close a style drives. Returns the number
+    of routes, the median and mean difference and on how many routes each style is larger; None when no route
+    qualifies (a style not evaluated, or every route collided)."""
+    by: dict[str, dict[str, dict]] = defaultdict(dict)
+    for r in records:
+        by[r["route_id"]][str(r.get("meta", {}).get("style"))] = r
+    diffs = []
+    for styles in by.values():
+        ra, rb = styles.get(a), styles.get(b)
+        if ra is None or rb is None:
+            continue
+        if collision_free and any(r["infractions"].get(k) for r in (ra, rb) for k in COLLISION_KEYS):
+            continue
+        va, vb = ra["meta"].get(quantity), rb["meta"].get(quantity)
+        if va is not None and vb is not None:
+            diffs.append(float(va) - float(vb))
+    if not diffs:
+        return None
+    d = np.asarray(diffs)
+    return {"quantity": quantity, "styles": [a, b], "collision_free": collision_free, "routes": len(d),
+            "median": float(np.median(d)), "mean": float(d.mean()),
+            f"{a}_larger": int((d > 0).sum()), f"{b}_larger": int((d < 0).sum())}

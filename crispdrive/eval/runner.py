@@ -20,6 +20,7 @@ import numpy as np
 from ..sim.config import SimConfig
 from .agents import Agent, CameraObservation, make_agent
 from .bench import Bench, RouteSpec
+from .diversity import paired_style_difference
 from ..utils.atomic import atomic_write_text as _atomic_write
 from .log import RouteLog
 
@@ -328,6 +329,10 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     if styles:
         summary["styles_results"] = per_style
         first = per_style[style_list[0][0]]
+        # conservative vs aggressive minimum clearance, paired per route on the routes neither collided on
+        pair = paired_style_difference(records)
+        if pair is not None:
+            summary["clearance_collision_free"] = pair
     else:
         first = per_style["default"]
     summary.update({k: first[k] for k in ("driving_score", "success_rate", "efficiency", "comfort", "abilities",

@@ -54,6 +54,9 @@ def test_demo_runs_the_whole_pipeline_at_debug_scale(tmp_path, capsys):
     assert "crisp-drive/grpo (aggressive)" in text and "lane-keep" in text and "demo done in" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["eval"]["routes"] == 1 and len(summary["eval"]["results"]) == 6
+    assert "post/lead" in summary["world_model"]["last"]  # the debug preset trains the lead readout on real data
+    pair = summary["eval"]["clearance_collision_free"]  # None only when the route ended in a collision
+    assert pair is None or (pair["routes"] == 1 and "collided on" in (out / "summary.md").read_text())
     for stage in ("world_model", "policy", "grpo"):
         assert (out / "run" / stage / "ckpt" / "latest.json").exists()
 

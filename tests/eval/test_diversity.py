@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from crispdrive.eval.criteria import INFRACTION_KEYS
-from crispdrive.eval.diversity import pair_divergence, per_style_table, style_diversity
+from crispdrive.eval.diversity import pair_divergence, paired_style_difference, per_style_table, style_diversity
 
 
 def _rec(route, style, traj, status="Completed", infractions=None, clearance=5.0, jerk=1.0):
@@ -67,3 +67,21 @@ def test_per_style_table_counts_collisions_and_success():
     assert t["aggressive"]["min_clearance_m"] == pytest.approx(2.0)
     assert t["conservative"]["collision_rate"] == 0.0
     assert t["conservative"]["success_rate"] == pytest.approx(100.0)
+
+
+def test_paired_style_difference_skips_routes_either_style_collided_on():
+    line = np.zeros((3, 2))
+    hit = {"collisions_vehicle": ["hit"]}
+    recs = [_rec("r1", "conservative", line, clearance=6.0), _rec("r1", "aggressive", line, clearance=4.0),
+            _rec("r2", "conservative", line, clearance=5.0), _rec("r2", "aggressive", line, clearance=9.0),
+            _rec("r3", "conservative", line, clearance=7.0), _rec("r3", "aggressive", line, clearance=6.5),
+            _rec("r4", "conservative", line, clearance=3.0, infractions=hit), _rec("r4", "aggressive", line, clearance=8.0),
+            _rec("r5", "conservative", line, clearance=8.0)]  # driven in one style only
+    d = paired_style_difference(recs)
+    assert d["routes"] == 3 and d["conservative_larger"] == 2 and d["aggressive_larger"] == 1
+    assert d["median"] == pytest.approx(0.5) and d["mean"] == pytest.approx((2.0 - 4.0 + 0.5) / 3)
+    every = paired_style_difference(recs, collision_free=False)
+    assert every["routes"] == 4 and every["aggressive_larger"] == 2
+    jerk = paired_style_difference(recs, quantity="mean_abs_jerk", a="aggressive", b="conservative")
+    assert jerk["routes"] == 3 and jerk["median"] == 0.0
+    assert paired_style_difference(recs, a="moderate") is None

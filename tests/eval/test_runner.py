@@ -97,6 +97,11 @@ def test_styles_give_per_style_blocks(tmp_path):
     s = evaluate("constant", bench, tmp_path / "st", styles=["conservative", "0.7"], sim=SMALL, max_steps=20,
                  progress=False)
     assert set(s["styles_results"]) == {"conservative", "s=0.7"}
+    assert "clearance_collision_free" not in s  # no aggressive run to pair with
+    s = evaluate("constant", bench, tmp_path / "ca", styles=["conservative", "aggressive"], sim=SMALL, max_steps=20,
+                 progress=False)
+    pair = s["clearance_collision_free"]  # the constant agent drives the same way in both styles
+    assert pair["routes"] == 1 and pair["median"] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_random_and_lane_keep_do_worse_than_expert(tmp_path):
