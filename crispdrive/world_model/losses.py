@@ -6,6 +6,10 @@
 The reward target r_t is recomputed from the logged raw reward quantities under a style configuration alpha sampled
 per sequence, so the reward head learns r(s, a; alpha) from one episode rescored for many alpha.
 
+Two additions, each switchable: with ego measurements, alpha_m ||m^_t - m_t||^2 (measurements.py); with
+alpha_lead > 0, alpha_lead ||Road(e_t) - [d_lead/40; d_near/30]||^2 from privileged road-user records
+(road_users.py; 0 = the paper's L_w).
+
 What I_t is depends on the reconstruction path (`cfg.recon_target`, docs/design.md "Reconstruction target"): on the
 latent path (`LatentRecon`, the default) the observations are the cached VAE latent maps and I_t is that latent map;
 on the pixel path (`crispdrive.world_model.pixels.PixelRecon`) the VAE encoder turns the raw frames into the latent
