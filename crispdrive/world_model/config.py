@@ -119,7 +119,8 @@ PRESETS: dict[str, WorldModelConfig] = {
                               d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20, alpha_lead=1000.0),
     # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
     # Sized for <= 15 minutes on 2 CPU cores (BENCHMARKS.md): a narrow VAE, short pretraining, batch 8.
-    # alpha_lead: the privileged lead / nearest readout (road_users.py; BENCHMARKS.md "auxiliary lead readout").
+    # alpha_lead: the privileged lead / nearest readout (road_users.py; docs/design.md "Auxiliary lead readout",
+    # BENCHMARKS.md "The lead readout").
     "demo": WorldModelConfig(image_size=64, vae_base_ch=16, vae_steps=600, vae_batch=48, dec_ch=32, seq_len=32,
                              batch_size=8, steps=800, alpha_lead=1000.0),
     # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training, the paper's L_w).

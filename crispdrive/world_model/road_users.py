@@ -38,9 +38,8 @@ def lead_and_nearest(ego: Tensor, agents: Tensor, mask: Tensor) -> Tensor:
     ahead = mask & (fx > 0) & (fx < LEAD_MAX) & (fy.abs() < HALF_WIDTH)
     # a padding column at the far value keeps amin defined when there are no agent rows at all
     pad = fx.new_ones(*fx.shape[:-1], 1)
-    lead = torch.cat([torch.where(ahead, fx, LEAD_MAX * torch.ones_like(fx)), LEAD_MAX * pad], -1).amin(-1)
-    near = torch.cat([torch.where(mask, torch.hypot(fx, fy), NEAR_MAX * torch.ones_like(fx)), NEAR_MAX * pad],
-                     -1).amin(-1)
+    lead = torch.cat([torch.where(ahead, fx, LEAD_MAX), LEAD_MAX * pad], -1).amin(-1)
+    near = torch.cat([torch.where(mask, torch.hypot(fx, fy), NEAR_MAX), NEAR_MAX * pad], -1).amin(-1)
     return torch.stack([lead / LEAD_MAX, near.clamp(max=NEAR_MAX) / NEAR_MAX], -1)
 
 
