@@ -1,0 +1,174 @@
+"""Comparing evaluations across training seeds: the figures of BENCHMARKS.md's per-seed policy tables
+(`benchmarks/policy_seeds.py` prints them from `crispdrive evaluate` output directories).
+
+Per seed: the driving score of the PPO policy and of each GRPO style, per-route paired differences against a
+baseline (lane-keep) and GRPO against its PPO start, and the issue's style checks on the same routes:
+
+- jerk ordered: mean |jerk| conservative < moderate < aggressive (conservative < aggressive when moderate is absent);
+- efficiency ordered: Bench2Drive efficiency conservative < aggressive;
+- clearance (mean): mean minimum clearance conservative > aggressive over all routes (collisions included: a
+  collision ends a route at the contact distance);
+- clearance (collision-free): on the routes neither style collided on, conservative keeps more clearance on more
+  routes than aggressive does (`diversity.paired_style_difference`).
+
+Across seeds: mean ± sample standard deviation of each score, the number of seeds passing each check, and the
+per-route difference against the baseline after averaging each route's score over the seeds (mean ± standard error
+over routes: the seed noise averages out before the route noise is counted).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .diversity import COLLISION_KEYS, paired_style_difference
+from .metrics import aggregate
+from .runner import load_results
+
+STYLES = ("conservative", "moderate", "aggressive")
+CHECKS = ("jerk_ordered", "efficiency_ordered", "clearance_mean", "clearance_collision_free")
+
+
+def load_records(eval_dir: str | Path) -> list[dict]:
+    """The route records of one `crispdrive evaluate --out DIR` directory (its results.json, validated)."""
+    path = Path(eval_dir) / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{eval_dir}: no results.json (not a `crispdrive evaluate --out` directory)")
+    return list(load_results(path)["_checkpoint"]["records"])
+
+
+def _style_of(r: dict):
+    return r.get("meta", {}).get("style")
+
+
+def styles_in(records: list[dict]) -> list:
+    return sorted({_style_of(r) for r in records}, key=lambda s: (s is None, str(s)))
+
+
+def _route_scores(records: list[dict], style, what: str) -> dict[str, float]:
+    present = styles_in(records)
+    if style is None and len(present) > 1:
+        raise ValueError(f"{what} holds the styles {present}: name the one to compare")
+    if style is not None and style not in present:
+        raise ValueError(f"{what} holds no route driven in style {style!r} (styles: {present})")
+    return {r["route_id"]: float(r["scores"]["score_composed"]) for r in records
+            if style is None or _style_of(r) == style}
+
+
+def paired_score(a: list[dict], b: list[dict], style_a=None, style_b=None) -> dict:
+    """Per route, driving score of `a` (style `style_a`) minus that of `b`, over the routes in both: n, mean and its
+    standard error. A style of None = the records' only style (ValueError when they hold several)."""
+    sa, sb = _route_scores(a, style_a, "the first records"), _route_scores(b, style_b, "the second records")
+    common = sorted(set(sa) & set(sb))
+    if not common:
+        raise ValueError("paired_score: the two evaluations share no route")
+    d = np.array([sa[k] - sb[k] for k in common])
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+    return {"routes": len(d), "mean": float(d.mean()), "se": se}
+
+
+def style_quantities(records: list[dict], style) -> dict:
+    """Driving score, efficiency, mean |jerk|, mean minimum clearance, mean speed and collided routes of one style."""
+    recs = [r for r in records if _style_of(r) == style]
+    if not recs:
+        raise ValueError(f"no route driven in style {style!r}")
+    agg = aggregate(recs)
+
+    def mean(key):
+        vals = [r["meta"][key] for r in recs if r.get("meta", {}).get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {"routes": len(recs), "driving_score": agg["driving_score"], "efficiency": agg["efficiency"],
+            "mean_abs_jerk": mean("mean_abs_jerk"), "min_clearance_m": mean("min_clearance_m"),
+            "mean_speed": mean("mean_speed"),
+            "collisions": int(sum(any(r["infractions"].get(k) for k in COLLISION_KEYS) for r in recs))}
+
+
+def _lt(x, y) -> bool | None:
+    return None if x is None or y is None else bool(x < y)
+
+
+def style_checks(records: list[dict]) -> dict:
+    """The style checks of the module docstring for one multi-style evaluation; a check is None when a quantity it
+    needs is missing (a style not evaluated, no road user met, every route collided)."""
+    present = set(styles_in(records))
+    if not {"conservative", "aggressive"} <= present:
+        raise ValueError("style checks need conservative and aggressive routes; the records hold "
+                         f"{sorted(map(str, present))}")
+    q = {s: style_quantities(records, s) for s in STYLES if s in present}
+    c, a = q["conservative"], q["aggressive"]
+    jerk = [q[s]["mean_abs_jerk"] for s in STYLES if s in q]
+    jerk_ok = None if None in jerk else all(x < y for x, y in zip(jerk, jerk[1:]))
+    pair = paired_style_difference(records)
+    return {"quantities": q, "clearance_pairs": pair,
+            "jerk_ordered": jerk_ok,
+            "efficiency_ordered": _lt(c["efficiency"], a["efficiency"]),
+            "clearance_mean": _lt(a["min_clearance_m"], c["min_clearance_m"]),
+            "clearance_collision_free": None if pair is None else bool(pair["conservative_larger"]
+                                                                       > pair["aggressive_larger"])}
+
+
+@dataclass
+class SeedEvals:
+    """One training seed's evaluations: `grpo` (multi-style records) and, optionally, `ppo` (single-style)."""
+
+    seed: int
+    grpo: list[dict]
+    ppo: list[dict] | None = None
+
+
+def _mean_sd(vals: list[float]) -> dict:
+    v = np.asarray(vals, float)
+    return {"n": len(v), "mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else float("nan"),
+            "values": [float(x) for x in v]}
+
+
+def seed_averaged_paired(evals: list[list[dict]], baseline: list[dict], style=None) -> dict:
+    """Each route's driving score averaged over the seeds' evaluations (routes evaluated in every seed), then paired
+    against the baseline: n routes, mean difference and its standard error over routes."""
+    per_seed = [_route_scores(e, style, f"evaluation {i}") for i, e in enumerate(evals)]
+    common = set.intersection(*(set(s) for s in per_seed))
+    avg = [{"route_id": k, "scores": {"score_composed": float(np.mean([s[k] for s in per_seed]))}, "meta": {}}
+           for k in sorted(common)]
+    return paired_score(avg, baseline, None, None)
+
+
+def seed_summary(seeds: list[SeedEvals], baseline: list[dict] | None = None, compare_style: str = "moderate") -> dict:
+    """Per-seed rows and the across-seed aggregate (module docstring). `compare_style`: the GRPO style compared
+    with the PPO policy and with the baseline (the PPO policy is evaluated in it)."""
+    if not seeds:
+        raise ValueError("seed_summary: no seed given")
+    rows, checks = [], defaultdict(list)
+    for s in seeds:
+        ch = style_checks(s.grpo)
+        row = {"seed": s.seed, "grpo": ch["quantities"], "checks": {k: ch[k] for k in CHECKS},
+               "clearance_pairs": ch["clearance_pairs"]}
+        if s.ppo is not None:
+            row["ppo_driving_score"] = aggregate(s.ppo)["driving_score"]
+            row["grpo_minus_ppo"] = paired_score(s.grpo, s.ppo, compare_style, None)
+            if baseline is not None:
+                row["ppo_vs_baseline"] = paired_score(s.ppo, baseline)
+        if baseline is not None:
+            row["grpo_vs_baseline"] = paired_score(s.grpo, baseline, compare_style, None)
+        for k in CHECKS:
+            checks[k].append(ch[k])
+        rows.append(row)
+    styles = [st for st in STYLES if all(st in r["grpo"] for r in rows)]
+    out = {"seeds": [r["seed"] for r in rows], "rows": rows,
+           "grpo_driving_score": {st: _mean_sd([r["grpo"][st]["driving_score"] for r in rows]) for st in styles},
+           "checks_passed": {k: {"passed": sum(v is True for v in vals), "of": sum(v is not None for v in vals)}
+                             for k, vals in checks.items()}}
+    with_ppo = [r for r in rows if "ppo_driving_score" in r]
+    if with_ppo:
+        out["ppo_driving_score"] = _mean_sd([r["ppo_driving_score"] for r in with_ppo])
+        out["grpo_minus_ppo"] = _mean_sd([r["grpo_minus_ppo"]["mean"] for r in with_ppo])
+    if baseline is not None:
+        if with_ppo:
+            out["ppo_vs_baseline_seed_averaged"] = seed_averaged_paired([s.ppo for s in seeds if s.ppo is not None],
+                                                                        baseline)
+        out["grpo_vs_baseline_seed_averaged"] = {
+            st: seed_averaged_paired([s.grpo for s in seeds], baseline, st) for st in styles}
+    return out

@@ -1,0 +1,123 @@
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from crispdrive.eval.criteria import INFRACTION_KEYS
+from crispdrive.eval.runner import RESULTS_FORMAT
+from crispdrive.eval.seeds import (SeedEvals, load_records, paired_score, seed_averaged_paired, seed_summary,
+                                   style_checks)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def rec(route, style, ds=50.0, eff=100.0, jerk=1.0, clear=5.0, collided=False, speed=8.0):
+    infr = {k: [] for k in INFRACTION_KEYS}
+    if collided:
+        infr["collisions_vehicle"] = ["hit"]
+    return {"index": 0, "route_id": route, "status": "Failed" if collided else "Completed", "infractions": infr,
+            "scores": {"score_route": 100.0, "score_penalty": ds / 100.0, "score_composed": ds},
+            "num_infractions": int(collided),
+            "meta": {"style": style, "efficiency": eff, "mean_abs_jerk": jerk, "min_clearance_m": clear,
+                     "mean_speed": speed}}
+
+
+def styled(routes=("r1", "r2", "r3"), ds=(60.0, 50.0, 40.0), eff=(90.0, 100.0, 110.0), jerk=(0.5, 1.0, 2.0),
+           clear=(6.0, 5.0, 4.0), collided_aggressive=()):
+    out = []
+    for i, s in enumerate(("conservative", "moderate", "aggressive")):
+        for r in routes:
+            hit = s == "aggressive" and r in collided_aggressive
+            out.append(rec(r, s, ds[i], eff[i], jerk[i], clear[i], collided=hit))
+    return out
+
+
+def test_paired_score_per_route_mean_and_se():
+    a = [rec("r1", "moderate", 60.0), rec("r2", "moderate", 40.0), rec("r3", "moderate", 50.0)]
+    b = [rec("r1", None, 50.0), rec("r2", None, 50.0), rec("r4", None, 0.0)]  # r3, r4 unpaired
+    p = paired_score(a, b)
+    assert p["routes"] == 2 and p["mean"] == pytest.approx(0.0) and p["se"] == pytest.approx(10.0)
+
+
+def test_paired_score_names_an_ambiguous_or_missing_style():
+    multi = styled()
+    with pytest.raises(ValueError, match="name the one"):
+        paired_score(multi, multi)
+    with pytest.raises(ValueError, match="'sporty'"):
+        paired_score(multi, multi, "sporty", "moderate")
+    with pytest.raises(ValueError, match="share no route"):
+        paired_score([rec("a", None)], [rec("b", None)])
+
+
+def test_style_checks_pass_and_fail():
+    ok = style_checks(styled())
+    assert ok["jerk_ordered"] and ok["efficiency_ordered"] and ok["clearance_mean"] and ok["clearance_collision_free"]
+    assert ok["quantities"]["conservative"]["driving_score"] == pytest.approx(60.0)
+    bad = style_checks(styled(jerk=(0.5, 3.0, 2.0), eff=(120.0, 100.0, 110.0), clear=(4.0, 5.0, 6.0)))
+    assert bad["jerk_ordered"] is False and bad["efficiency_ordered"] is False
+    assert bad["clearance_mean"] is False and bad["clearance_collision_free"] is False
+
+
+def test_style_checks_collision_free_leaves_collided_routes_out():
+    # the aggressive car collided on every route: no route qualifies, the check is unknown, not passed
+    recs = styled(collided_aggressive=("r1", "r2", "r3"))
+    ch = style_checks(recs)
+    assert ch["clearance_collision_free"] is None and ch["clearance_pairs"] is None
+    assert ch["quantities"]["aggressive"]["collisions"] == 3
+    with pytest.raises(ValueError, match="conservative and aggressive"):
+        style_checks([rec("r1", "moderate")])
+
+
+def test_seed_averaged_paired_averages_routes_before_pairing():
+    s0 = [rec("r1", "moderate", 70.0), rec("r2", "moderate", 30.0)]
+    s1 = [rec("r1", "moderate", 50.0), rec("r2", "moderate", 50.0)]
+    base = [rec("r1", None, 40.0), rec("r2", None, 40.0)]
+    p = seed_averaged_paired([s0, s1], base)
+    assert p["routes"] == 2 and p["mean"] == pytest.approx(10.0)  # route means 60 and 40: +20 and 0
+    assert p["se"] == pytest.approx(10.0)
+
+
+def test_seed_summary_counts_checks_and_grpo_minus_ppo():
+    base = [rec(r, None, 40.0) for r in ("r1", "r2", "r3")]
+    ppo = [rec(r, "moderate", 45.0) for r in ("r1", "r2", "r3")]
+    good, bad = styled(), styled(jerk=(2.0, 1.0, 0.5))
+    out = seed_summary([SeedEvals(0, good, ppo), SeedEvals(1, bad, ppo)], base)
+    assert out["checks_passed"]["jerk_ordered"] == {"passed": 1, "of": 2}
+    assert out["checks_passed"]["efficiency_ordered"] == {"passed": 2, "of": 2}
+    assert out["grpo_minus_ppo"]["values"] == pytest.approx([5.0, 5.0])
+    assert out["ppo_vs_baseline_seed_averaged"]["mean"] == pytest.approx(5.0)
+    assert out["grpo_vs_baseline_seed_averaged"]["conservative"]["mean"] == pytest.approx(20.0)
+    assert out["grpo_driving_score"]["aggressive"]["mean"] == pytest.approx(40.0)
+    with pytest.raises(ValueError, match="no seed"):
+        seed_summary([])
+
+
+def _write_eval(d: Path, records: list[dict]) -> Path:
+    d.mkdir(parents=True)
+    (d / "results.json").write_text(json.dumps({"crispdrive": {"format": RESULTS_FORMAT},
+                                                "_checkpoint": {"records": records}}))
+    return d
+
+
+def test_load_records_names_a_directory_without_results(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        load_records(tmp_path)
+    assert len(load_records(_write_eval(tmp_path / "e", styled()))) == 9
+
+
+def test_policy_seeds_script_prints_the_table(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("policy_seeds", ROOT / "benchmarks" / "policy_seeds.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    g = [_write_eval(tmp_path / f"g{i}", styled()) for i in range(2)]
+    p = [_write_eval(tmp_path / f"p{i}", [rec(r, "moderate", 45.0) for r in ("r1", "r2", "r3")]) for i in range(2)]
+    base = _write_eval(tmp_path / "lk", [rec(r, None, 40.0) for r in ("r1", "r2", "r3")])
+    out_json = tmp_path / "s.json"
+    assert mod.main(["--grpo", *map(str, g), "--ppo", *map(str, p), "--baseline", str(base), "--seeds", "3", "4",
+                     "--json", str(out_json)]) == 0
+    text = capsys.readouterr().out
+    assert "| 3 | 45.0 (+5.0 ± 0.0)" in text and "jerk_ordered: 2 of 2 seeds" in text
+    assert json.loads(out_json.read_text())["seeds"] == [3, 4]
+    assert mod.main(["--grpo", str(g[0]), "--baseline", str(tmp_path / "missing")]) == 2
+    assert "no results.json" in capsys.readouterr().err
