@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
-POLICY_INPUTS = ("features", "features_meas", "e_tilde")
+POLICY_INPUTS = ("features", "features_meas", "features_road", "e_tilde")
 START_STATES = ("samples", "means")  # how PPO's start states are filtered (StartStates.build)
 BC_STYLES = ("auto", "random")  # the style the expert-action term conditions an expert step on
 BC_DIMS = ("both", "steer")  # the action dimensions the expert-action term imitates (losses.expert_action_nll)
@@ -16,7 +16,8 @@ BC_DIMS = ("both", "steer")  # the action dimensions the expert-action term imit
 class PolicyConfig:
     # networks: actor pi(a | h) and critic V(h), h = [world-model feature; c_alpha]
     # "features" = [e~; h_ego; z_ego; h_env; z_env] (what the heads read), "features_meas" = those and the measurement
-    # head's decoding of them (speed, target point, command; docs/design.md), or "e_tilde" alone
+    # head's decoding of them (speed, target point, command; docs/design.md), "features_road" = the features and the
+    # world model's lead readout of them (needs alpha_lead > 0; not in the paper, docs/design.md), or "e_tilde" alone
     policy_input: str = "features"
     # append the observed ego measurements m_t (speed, target point, command: what every Bench2Drive agent gets) to
     # the policy input; in imagination the start step's m_t is held over the horizon (crispdrive.policy.inputs)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ..policy.config import POLICY_INPUTS as POLICY_INPUT_KINDS
 from ..policy.style import StyleEncoder, StyleSpace
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
@@ -39,7 +40,7 @@ from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHe
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
                      weighted_heads)
 from .measurements import D_MEAS, with_decoded_measurements
-from .road_users import D_ROAD, road_targets
+from .road_users import D_ROAD, road_targets, with_road_readout
 from .model import TensorFields
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -196,17 +197,25 @@ class SingleBranchWorldModel(nn.Module):
 
     def policy_input_dim(self, kind: str) -> int:
         """Width of `policy_input(features, kind)`: d_e."""
-        if _check_policy_kind(kind) == "features_meas":
+        kind = _check_policy_kind(kind)
+        if kind == "features_meas":
             if self.meas_head is None:
                 with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
             return self.d_e + D_MEAS
+        if kind == "features_road":
+            if self.road_head is None:
+                with_road_readout(torch.zeros(0, self.d_e), None)  # raises, naming the option
+            return self.d_e + D_ROAD
         return self.d_e
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
         """The policy's world-model input: the model state [h; z]. The single-branch model has no e~, so
         kind="e_tilde" is refused."""
-        if _check_policy_kind(kind) == "features_meas":
+        kind = _check_policy_kind(kind)
+        if kind == "features_meas":
             return with_decoded_measurements(features, self.meas_head)
+        if kind == "features_road":
+            return with_road_readout(features, self.road_head)
         return features
 
     # ------------------------------------------------------------------------------------------ imagine
@@ -241,8 +250,8 @@ def _check_policy_kind(kind: str) -> str:
         raise ValueError("policy_input='e_tilde': the single-branch world model (architecture=single_branch) has no "
                          "decision representation e~; its policy reads the model state [h; z]: use "
                          "policy_input=features")
-    if kind not in ("features", "features_meas"):
-        raise ValueError(f"policy_input={kind!r}; allowed: features, features_meas, e_tilde")
+    if kind not in POLICY_INPUT_KINDS:
+        raise ValueError(f"policy_input={kind!r}; allowed: {', '.join(POLICY_INPUT_KINDS)}")
     return kind
 
 

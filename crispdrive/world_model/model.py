@@ -28,12 +28,13 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
+from ..policy.config import POLICY_INPUTS as POLICY_INPUT_KINDS
 from ..policy.style import StyleEncoder
 from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .measurements import D_MEAS, with_decoded_measurements
-from .road_users import D_ROAD
+from .road_users import D_ROAD, with_road_readout
 from .relevance import RelevanceOutput, decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
@@ -219,14 +220,20 @@ class WorldModel(nn.Module):
         kind = _policy_kind(kind)
         if kind == "features_meas" and self.meas_head is None:
             with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
-        return {"features": self.d_e, "features_meas": self.d_e + D_MEAS, "e_tilde": self.cfg.d_rel}[kind]
+        if kind == "features_road" and self.road_head is None:
+            with_road_readout(torch.zeros(0, self.d_e), None)  # raises, naming the option
+        return {"features": self.d_e, "features_meas": self.d_e + D_MEAS, "features_road": self.d_e + D_ROAD,
+                "e_tilde": self.cfg.d_rel}[kind]
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
-        """The policy's world-model input: all head features ("features"), or e~ alone ("e_tilde", their first d_rel
-        numbers)."""
+        """The policy's world-model input: all head features ("features"), those and the measurement head's
+        ("features_meas") or the lead readout's ("features_road") decoding of them, or e~ alone ("e_tilde", their
+        first d_rel numbers)."""
         kind = _policy_kind(kind)
         if kind == "features_meas":
             return with_decoded_measurements(features, self.meas_head)
+        if kind == "features_road":
+            return with_road_readout(features, self.road_head)
         return features if kind == "features" else features[..., :self.cfg.d_rel]
 
     # ------------------------------------------------------------------------------------------ decision
@@ -300,6 +307,6 @@ class WorldModel(nn.Module):
 
 
 def _policy_kind(kind: str) -> str:
-    if kind not in ("features", "features_meas", "e_tilde"):
-        raise ValueError(f"policy_input={kind!r}; allowed: features, features_meas, e_tilde")
+    if kind not in POLICY_INPUT_KINDS:
+        raise ValueError(f"policy_input={kind!r}; allowed: {', '.join(POLICY_INPUT_KINDS)}")
     return kind

@@ -11,6 +11,9 @@ d_lead is the nearest road user ahead in the ego's corridor (0 < x < 40 m, |y| <
 there is none), d_near the nearest road user's centre distance, clipped at 30 m. Like the relevance labels these
 come from the episode's ground truth and are used at training time only; the agent still drives from the cameras
 (docs/design.md, "auxiliary lead readout"). alpha_lead = 0 is the paper's L_w.
+
+`policy_input="features_road"` (a policy option, not in the paper) appends the head's prediction to the policy's
+input — the same readout of the same features in imagination and in closed loop (`with_road_readout`).
 """
 
 from __future__ import annotations
@@ -50,3 +53,12 @@ def road_targets(batch: dict) -> Tensor:
         raise ValueError(f"alpha_lead > 0 needs {missing} in the data (recorded by crispdrive collect); "
                          "or set alpha_lead=0")
     return lead_and_nearest(batch["ego"], batch["agents"], batch["agents_mask"]).transpose(0, 1)
+
+
+def with_road_readout(features: Tensor, head: torch.nn.Module | None) -> Tensor:
+    """policy_input="features_road": the head features followed by the lead readout's prediction from them
+    ([d_lead / 40, d_near / 30]), so the policy reads the distance to the car ahead explicitly (docs/design.md)."""
+    if head is None:
+        raise ValueError("policy_input='features_road' needs a world model trained with alpha_lead > 0 (its lead "
+                         "readout predicts the distances the policy would read)")
+    return torch.cat([features, head(features)], -1)

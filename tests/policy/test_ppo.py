@@ -164,9 +164,10 @@ def test_expert_steps_can_keep_the_expert_pulling_away():
     assert st.expert_steps(0.5, keep_starts=True).tolist() == [1, 3, 4]
 
 
-def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path):
-    """policy_input=features_meas: the actor reads the head features and the measurement head's decoding of them,
-    in imagination and in closed loop."""
+@pytest.mark.parametrize("kind,extra", [("features_meas", 9), ("features_road", 2)])
+def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path, kind, extra):
+    """policy_input=features_meas / features_road: the actor reads the head features and the measurement head's /
+    the lead readout's decoding of them, in imagination and in closed loop."""
     import numpy as np
 
     from crispdrive.eval.agents import make_agent
@@ -176,12 +177,12 @@ def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path)
 
     run = tmp_path / "fm"
     shutil.copytree(wm_run / "world_model", run / "world_model")
-    cfg = get_preset("debug").override(updates=2, policy_input="features_meas", bc_coef=1.0)
+    cfg = get_preset("debug").override(updates=2, policy_input=kind, bc_coef=1.0)
     m = train_policy(run, cfg, CPU, progress=False)
     assert m["updates"] == 2
     model = load_world_model(run / "world_model")
     ac, pcfg, _ = load_policy(run)
-    assert pcfg.policy_input == "features_meas" and ac.d_feature == model.d_e + 9
+    assert pcfg.policy_input == kind and ac.d_feature == model.d_e + extra
     agent = make_agent(str(run))
     agent.setup(0.5)
     log = run_route(agent, RouteSpec("t/HardBrake/1000000", "HardBrake", 1_000_000),

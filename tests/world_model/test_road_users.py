@@ -103,3 +103,18 @@ def test_step_keys_ask_for_the_road_user_records_only_when_weighted():
     assert not set(ROAD_KEYS) & set(step_keys(cfg))
     assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0)))
     assert set(ROAD_KEYS) <= set(step_keys(cfg.override(alpha_lead=1.0, recon_target="pixels")))
+
+
+@pytest.mark.parametrize("arch", sorted(BUILD))
+def test_the_policy_may_read_the_readout_only_when_it_exists(arch):
+    cls, _ = BUILD[arch]
+    model = cls(get_preset("debug").override(architecture=arch, alpha_lead=10.0), HW)
+    f = torch.randn(5, model.d_e)
+    x = model.policy_input(f, "features_road")
+    assert model.policy_input_dim("features_road") == model.d_e + 2 == x.shape[-1]
+    assert torch.equal(x[:, :model.d_e], f) and torch.allclose(x[:, model.d_e:], model.road_head(f))
+    plain = cls(get_preset("debug").override(architecture=arch, alpha_lead=0.0), HW)
+    with pytest.raises(ValueError, match="alpha_lead > 0"):
+        plain.policy_input_dim("features_road")
+    with pytest.raises(ValueError, match="alpha_lead > 0"):
+        plain.policy_input(f, "features_road")
