@@ -8,14 +8,19 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 DEMO_OUT ?= demo_out
 STAMP  := $(VENV)/.stamp-install
+SPEC_FILE := $(VENV)/.torch-spec
 
-.PHONY: demo test setup clean bench browser
+.PHONY: demo test setup clean bench browser FORCE
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# The torch spec of the last install: rewritten only when TORCH_SPEC changes, so changing it reinstalls.
+$(SPEC_FILE): FORCE | $(PY)
+	@echo '$(TORCH_SPEC)' | cmp -s - $@ || echo '$(TORCH_SPEC)' > $@
+
 # Install torch first and explicitly (the CPU wheel on disk); an unpinned torch would pull a multi-GB CUDA build.
-$(STAMP): pyproject.toml | $(PY)
+$(STAMP): pyproject.toml $(SPEC_FILE) | $(PY)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "$(TORCH_SPEC)"
 	$(PIP) install -q -e ".[test]"

@@ -54,10 +54,10 @@ def cmd_experiment(args) -> int:
 
 
 def register(sub) -> None:
-    e = sub.add_parser("experiment", help="reproduce a table of the paper (3-9, or all) at a chosen budget",
+    e = sub.add_parser("experiment", help="reproduce a table of the paper (3-10, or all) at a chosen budget",
                        description="Train, evaluate and tabulate the rows of the paper's tables. Every stage "
                                    "resumes; rows shared between tables are trained once per --out.")
-    e.add_argument("table", help="table3 .. table9, a comma-separated list, or all")
+    e.add_argument("table", help="table3 .. table10, a comma-separated list, or all")
     e.add_argument("--out", required=True, help="experiment directory (shared by the tables run into it)")
     e.add_argument("--preset", default="demo", help="debug | demo | paper (the shared budget)")
     e.add_argument("--data", default=None, help="an existing expert dataset to train on (default: collect one)")

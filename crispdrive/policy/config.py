@@ -46,7 +46,8 @@ class PolicyConfig:
     # lambda-returns) as DreamerV3 does, so small, noisy imagined reward differences are not blown up to unit scale.
     adv_norm: str = "dreamer"
     # Expert-action regularisation of the actor during PPO (NOT in the paper; docs/design.md): adds
-    # -bc_coef * (1 - k/updates) * log pi(a_expert | h) on observed dataset steps, styles drawn at random. 0 = the paper.
+    # -w_k * log pi(a_expert | h) on observed dataset steps, w_k linear from bc_coef to bc_final over the updates, each
+    # step in the style `bc_style` says. 0 = the paper.
     bc_coef: float = 0.0
     bc_final: float = 0.0  # the expert-action weight decays linearly from bc_coef to this over the PPO updates
     # expert steps of the expert-action term are drawn with probability ~ 1 + bc_turn_weight * |expert steer|, so the
