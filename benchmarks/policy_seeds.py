@@ -28,7 +28,7 @@ def _pm(d: dict, f: str = "+.1f") -> str:
 
 def markdown(summary: dict) -> str:
     lines = ["| seed | PPO DS (vs baseline) | GRPO DS C / M / A (vs baseline) | efficiency C / M / A | "
-             "jerk m/s³ C / M / A | min clearance m C / M / A | collision-free C vs A (routes, median m) | "
+             "jerk m/s³ C / M / A | min clearance m C / M / A | collision-free C vs A (routes, median m, sign test) | "
              "collisions GRPO C / M / A |", "|" + "---|" * 8]
     for r in summary["rows"]:
         q = r["grpo"]
@@ -38,7 +38,7 @@ def markdown(summary: dict) -> str:
             f" ({_pm(r['grpo_vs_baseline'])})" if "grpo_vs_baseline" in r else "")
         p = r["clearance_pairs"]
         pair = "–" if p is None else f"{p['conservative_larger']} / {p['aggressive_larger']} of {p['routes']}, " \
-                                     f"{p['median']:+.2f}"
+                                     f"{p['median']:+.2f}, p {p['sign_p']:.2f}"
         lines.append(f"| {r['seed']} | {ppo} | {grpo} | {_fmt_styles(q, 'efficiency', '.1f')} | "
                      f"{_fmt_styles(q, 'mean_abs_jerk', '.2f')} | {_fmt_styles(q, 'min_clearance_m', '.2f')} | "
                      f"{pair} | {_fmt_styles(q, 'collisions', 'd')} |")

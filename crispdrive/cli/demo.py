@@ -113,7 +113,8 @@ def summary_markdown(summary: dict) -> str:
     if pair:
         lines += ["", f"Minimum clearance, conservative minus aggressive, on the {pair['routes']} routes neither style "
                   f"collided on: median {pair['median']:+.2f} m, mean {pair['mean']:+.2f} m (conservative larger on "
-                  f"{pair['conservative_larger']}, aggressive on {pair['aggressive_larger']})."]
+                  f"{pair['conservative_larger']}, aggressive on {pair['aggressive_larger']}"
+                  + (f"; sign test p = {pair['sign_p']:.2f}" if "sign_p" in pair else "") + ")."]
     lines += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["seconds"].items()),
               f"Total: {summary['total_seconds'] / 60:.1f} min", ""]
     return "\n".join(lines)

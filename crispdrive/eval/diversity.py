@@ -93,8 +93,9 @@ def paired_style_difference(records: list[dict], quantity: str = "min_clearance_
     """Per route, `quantity` of style `a` minus that of style `b` (a record's `meta`), over the routes driven in both
     styles and, with `collision_free`, collided in neither: a collision ends a route at the contact distance, so over
     all routes the mean minimum clearance counts collisions rather than how close a style drives. Returns the number
-    of routes, the median and mean difference and on how many routes each style is larger; None when no route
-    qualifies (a style not evaluated, or every route collided)."""
+    of routes, the median and mean difference, on how many routes each style is larger and `sign_p`, the two-sided
+    sign test of those counts (ties left out; scipy's exact binomial test, 1.0 when every route ties); None when no
+    route qualifies (a style not evaluated, or every route collided)."""
     by: dict[str, dict[str, dict]] = defaultdict(dict)
     for r in records:
         by[r["route_id"]][str(r.get("meta", {}).get("style"))] = r
@@ -111,6 +112,16 @@ def paired_style_difference(records: list[dict], quantity: str = "min_clearance_
     if not diffs:
         return None
     d = np.asarray(diffs)
+    n_a, n_b = int((d > 0).sum()), int((d < 0).sum())
     return {"quantity": quantity, "styles": [a, b], "collision_free": collision_free, "routes": len(d),
-            "median": float(np.median(d)), "mean": float(d.mean()),
-            f"{a}_larger": int((d > 0).sum()), f"{b}_larger": int((d < 0).sum())}
+            "median": float(np.median(d)), "mean": float(d.mean()), f"{a}_larger": n_a, f"{b}_larger": n_b,
+            "sign_p": sign_test(n_a, n_b)}
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact sign test: P(a split at least this uneven | each non-tied route equally likely either way)."""
+    if wins + losses == 0:
+        return 1.0
+    from scipy.stats import binomtest
+
+    return float(binomtest(wins, wins + losses, 0.5).pvalue)

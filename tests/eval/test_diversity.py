@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from crispdrive.eval.criteria import INFRACTION_KEYS
-from crispdrive.eval.diversity import pair_divergence, paired_style_difference, per_style_table, style_diversity
+from crispdrive.eval.diversity import (pair_divergence, paired_style_difference, per_style_table, sign_test,
+                                      style_diversity)
 
 
 def _rec(route, style, traj, status="Completed", infractions=None, clearance=5.0, jerk=1.0):
@@ -80,8 +81,15 @@ def test_paired_style_difference_skips_routes_either_style_collided_on():
     d = paired_style_difference(recs)
     assert d["routes"] == 3 and d["conservative_larger"] == 2 and d["aggressive_larger"] == 1
     assert d["median"] == pytest.approx(0.5) and d["mean"] == pytest.approx((2.0 - 4.0 + 0.5) / 3)
+    assert d["sign_p"] == pytest.approx(1.0)  # 2 against 1 is no evidence
     every = paired_style_difference(recs, collision_free=False)
     assert every["routes"] == 4 and every["aggressive_larger"] == 2
     jerk = paired_style_difference(recs, quantity="mean_abs_jerk", a="aggressive", b="conservative")
-    assert jerk["routes"] == 3 and jerk["median"] == 0.0
+    assert jerk["routes"] == 3 and jerk["median"] == 0.0 and jerk["sign_p"] == 1.0  # every route ties
     assert paired_style_difference(recs, a="moderate") is None
+
+
+def test_sign_test_exact_values():
+    assert sign_test(0, 0) == 1.0
+    assert sign_test(10, 0) == pytest.approx(2 * 0.5 ** 10)
+    assert sign_test(7, 3) == pytest.approx(sign_test(3, 7)) == pytest.approx(0.34375)
