@@ -58,7 +58,7 @@ def markdown(summary: dict) -> str:
         lines.append(f"- GRPO {s} vs baseline, seed-averaged per route: {_pm(d)}")
     for k in CHECKS:
         c = summary["checks_passed"][k]
-        lines.append(f"- {k}: {c['passed']} of {c['of']} seeds")
+        lines.append(f"- {k}: {c['passed']} of {c['of']} seeds (sign test over seeds p = {c['sign_p']:.3f})")
     return "\n".join(lines)
 
 

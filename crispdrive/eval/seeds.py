@@ -11,7 +11,8 @@ baseline (lane-keep) and GRPO against its PPO start, and the issue's style check
 - clearance (collision-free): on the routes neither style collided on, conservative keeps more clearance on more
   routes than aggressive does (`diversity.paired_style_difference`).
 
-Across seeds: mean ± sample standard deviation of each score, the number of seeds passing each check, and the
+Across seeds: mean ± sample standard deviation of each score, the number of seeds passing each check (with the
+two-sided sign test of passes against failures: the seeds are independent training runs), and the
 per-route difference against the baseline after averaging each route's score over the seeds (mean ± standard error
 over routes: the seed noise averages out before the route noise is counted).
 """
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .diversity import COLLISION_KEYS, paired_style_difference
+from .diversity import COLLISION_KEYS, paired_style_difference, sign_test
 from .metrics import aggregate
 from .runner import load_results
 
@@ -126,6 +127,13 @@ def _mean_sd(vals: list[float]) -> dict:
             "values": [float(x) for x in v]}
 
 
+def _passed(vals: list) -> dict:
+    """How many seeds pass a check, of those where it is known, and the two-sided sign test of passes against
+    failures over those independently trained seeds (`diversity.sign_test`)."""
+    yes, known = sum(v is True for v in vals), sum(v is not None for v in vals)
+    return {"passed": yes, "of": known, "sign_p": sign_test(yes, known - yes)}
+
+
 def seed_averaged_paired(evals: list[list[dict]], baseline: list[dict], style=None) -> dict:
     """Each route's driving score averaged over the seeds' evaluations (routes evaluated in every seed), then paired
     against the baseline: n routes, mean difference and its standard error over routes."""
@@ -159,8 +167,7 @@ def seed_summary(seeds: list[SeedEvals], baseline: list[dict] | None = None, com
     styles = [st for st in STYLES if all(st in r["grpo"] for r in rows)]
     out = {"seeds": [r["seed"] for r in rows], "rows": rows,
            "grpo_driving_score": {st: _mean_sd([r["grpo"][st]["driving_score"] for r in rows]) for st in styles},
-           "checks_passed": {k: {"passed": sum(v is True for v in vals), "of": sum(v is not None for v in vals)}
-                             for k, vals in checks.items()}}
+           "checks_passed": {k: _passed(vals) for k, vals in checks.items()}}
     with_ppo = [r for r in rows if "ppo_driving_score" in r]
     if with_ppo:
         out["ppo_driving_score"] = _mean_sd([r["ppo_driving_score"] for r in with_ppo])

@@ -83,8 +83,8 @@ def test_seed_summary_counts_checks_and_grpo_minus_ppo():
     ppo = [rec(r, "moderate", 45.0) for r in ("r1", "r2", "r3")]
     good, bad = styled(), styled(jerk=(2.0, 1.0, 0.5))
     out = seed_summary([SeedEvals(0, good, ppo), SeedEvals(1, bad, ppo)], base)
-    assert out["checks_passed"]["jerk_ordered"] == {"passed": 1, "of": 2}
-    assert out["checks_passed"]["efficiency_ordered"] == {"passed": 2, "of": 2}
+    assert out["checks_passed"]["jerk_ordered"] == {"passed": 1, "of": 2, "sign_p": 1.0}
+    assert out["checks_passed"]["efficiency_ordered"] == {"passed": 2, "of": 2, "sign_p": pytest.approx(0.5)}
     assert out["grpo_minus_ppo"]["values"] == pytest.approx([5.0, 5.0])
     assert out["ppo_vs_baseline_seed_averaged"]["mean"] == pytest.approx(5.0)
     assert out["grpo_vs_baseline_seed_averaged"]["conservative"]["mean"] == pytest.approx(20.0)
@@ -117,7 +117,7 @@ def test_policy_seeds_script_prints_the_table(tmp_path, capsys):
     assert mod.main(["--grpo", *map(str, g), "--ppo", *map(str, p), "--baseline", str(base), "--seeds", "3", "4",
                      "--json", str(out_json)]) == 0
     text = capsys.readouterr().out
-    assert "| 3 | 45.0 (+5.0 ± 0.0)" in text and "jerk_ordered: 2 of 2 seeds" in text
+    assert "| 3 | 45.0 (+5.0 ± 0.0)" in text and "jerk_ordered: 2 of 2 seeds (sign test over seeds p = 0.500)" in text
     assert json.loads(out_json.read_text())["seeds"] == [3, 4]
     assert mod.main(["--grpo", str(g[0]), "--baseline", str(tmp_path / "missing")]) == 2
     assert "no results.json" in capsys.readouterr().err
