@@ -27,7 +27,7 @@ import numpy as np
 
 from .diversity import COLLISION_KEYS, paired_style_difference, sign_test
 from .metrics import aggregate
-from .runner import load_results
+from .runner import load_results, style_summary
 
 STYLES = ("conservative", "moderate", "aggressive")
 CHECKS = ("jerk_ordered", "efficiency_ordered", "clearance_mean", "clearance_collision_free")
@@ -77,14 +77,8 @@ def style_quantities(records: list[dict], style) -> dict:
     if not recs:
         raise ValueError(f"no route driven in style {style!r}")
     agg = aggregate(recs)
-
-    def mean(key):
-        vals = [r["meta"][key] for r in recs if r.get("meta", {}).get(key) is not None]
-        return float(np.mean(vals)) if vals else None
-
     return {"routes": len(recs), "driving_score": agg["driving_score"], "efficiency": agg["efficiency"],
-            "mean_abs_jerk": mean("mean_abs_jerk"), "min_clearance_m": mean("min_clearance_m"),
-            "mean_speed": mean("mean_speed"),
+            **style_summary(recs),  # the means of min_clearance_m, mean_abs_jerk, mean_speed, as summary.json has them
             "collisions": int(sum(any(r["infractions"].get(k) for k in COLLISION_KEYS) for r in recs))}
 
 
