@@ -191,4 +191,6 @@ def test_chunked_checkpointed_vae_gives_the_same_loss_and_gradients(raw):
         if g0 is None:
             assert g1 is None
         else:
-            torch.testing.assert_close(g0, g1, rtol=1e-4, atol=1e-5)
+            # summation order differs between one pass and checkpointed chunks: the absolute tolerance scales with
+            # the gradient (the debug preset's alpha_lead = 1000 makes some of them large)
+            torch.testing.assert_close(g0, g1, rtol=1e-4, atol=1e-5 * max(1.0, g0.abs().max().item()))
