@@ -39,9 +39,9 @@ from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
                      weighted_heads)
-from .measurements import D_MEAS, with_decoded_measurements
-from .road_users import D_ROAD, road_targets, with_road_readout
-from .model import TensorFields
+from .measurements import D_MEAS
+from .road_users import D_ROAD, road_targets
+from .model import TensorFields, readout_width, with_readout
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
 
@@ -196,27 +196,13 @@ class SingleBranchWorldModel(nn.Module):
         return self.features(traj.h, traj.z)
 
     def policy_input_dim(self, kind: str) -> int:
-        """Width of `policy_input(features, kind)`: d_e."""
-        kind = _check_policy_kind(kind)
-        if kind == "features_meas":
-            if self.meas_head is None:
-                with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
-            return self.d_e + D_MEAS
-        if kind == "features_road":
-            if self.road_head is None:
-                with_road_readout(torch.zeros(0, self.d_e), None)  # raises, naming the option
-            return self.d_e + D_ROAD
-        return self.d_e
+        """Width of `policy_input(features, kind)`: d_e, plus the readout's when the kind asks for one."""
+        return readout_width(_check_policy_kind(kind), self.d_e, self.meas_head, self.road_head)
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
         """The policy's world-model input: the model state [h; z]. The single-branch model has no e~, so
         kind="e_tilde" is refused."""
-        kind = _check_policy_kind(kind)
-        if kind == "features_meas":
-            return with_decoded_measurements(features, self.meas_head)
-        if kind == "features_road":
-            return with_road_readout(features, self.road_head)
-        return features
+        return with_readout(features, _check_policy_kind(kind), self.meas_head, self.road_head)
 
     # ------------------------------------------------------------------------------------------ imagine
     def imagine(self, traj: SingleTrajectory, start: int, horizon: int, policy=None,

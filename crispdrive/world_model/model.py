@@ -218,23 +218,18 @@ class WorldModel(nn.Module):
     def policy_input_dim(self, kind: str) -> int:
         """Width of `policy_input(features, kind)`."""
         kind = _policy_kind(kind)
-        if kind == "features_meas" and self.meas_head is None:
-            with_decoded_measurements(torch.zeros(0, self.d_e), None)  # raises, naming the option
-        if kind == "features_road" and self.road_head is None:
-            with_road_readout(torch.zeros(0, self.d_e), None)  # raises, naming the option
-        return {"features": self.d_e, "features_meas": self.d_e + D_MEAS, "features_road": self.d_e + D_ROAD,
-                "e_tilde": self.cfg.d_rel}[kind]
+        if kind == "e_tilde":
+            return self.cfg.d_rel
+        return readout_width(kind, self.d_e, self.meas_head, self.road_head)
 
     def policy_input(self, features: Tensor, kind: str) -> Tensor:
         """The policy's world-model input: all head features ("features"), those and the measurement head's
         ("features_meas") or the lead readout's ("features_road") decoding of them, or e~ alone ("e_tilde", their
         first d_rel numbers)."""
         kind = _policy_kind(kind)
-        if kind == "features_meas":
-            return with_decoded_measurements(features, self.meas_head)
-        if kind == "features_road":
-            return with_road_readout(features, self.road_head)
-        return features if kind == "features" else features[..., :self.cfg.d_rel]
+        if kind == "e_tilde":
+            return features[..., :self.cfg.d_rel]
+        return with_readout(features, kind, self.meas_head, self.road_head)
 
     # ------------------------------------------------------------------------------------------ decision
     def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor,
@@ -304,6 +299,26 @@ class WorldModel(nn.Module):
                           _stack_rel(rels) if policy is not None else None)
         return Decision(dec.e_tilde[context:], dec.features[context:], dec.attention[context:],
                         None if dec.rho is None else dec.rho[context:])
+
+
+READOUT_WIDTH = {"features": 0, "features_meas": D_MEAS, "features_road": D_ROAD}
+
+
+def with_readout(features: Tensor, kind: str, meas_head: nn.Module | None, road_head: nn.Module | None) -> Tensor:
+    """The head features, followed for "features_meas" / "features_road" by the measurement head's / the lead
+    readout's decoding of them (a model without that head is refused, naming the option). Both world models."""
+    if kind == "features_meas":
+        return with_decoded_measurements(features, meas_head)
+    if kind == "features_road":
+        return with_road_readout(features, road_head)
+    return features
+
+
+def readout_width(kind: str, d_e: int, meas_head: nn.Module | None, road_head: nn.Module | None) -> int:
+    """Width of `with_readout(features, kind, ...)` for d_e-wide features; refuses a missing head the same way."""
+    if {"features_meas": meas_head, "features_road": road_head}.get(kind, True) is None:
+        with_readout(torch.zeros(0, d_e), kind, None, None)  # raises, naming the option
+    return d_e + READOUT_WIDTH[kind]
 
 
 def _policy_kind(kind: str) -> str:
