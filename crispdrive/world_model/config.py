@@ -14,7 +14,7 @@ RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
 ARCHITECTURES = ("two_branch", "single_branch")
 # how E_img's feature map becomes g^(n): "gap" global average pooling (the paper), "flatten" every cell's features
 # (keeps where a small object is in the view; docs/design.md, "Coordinates before GAP")
-ENCODER_POOLS = ("gap", "flatten")
+ENCODER_POOLS = ("gap", "flatten", "gap_max")
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,10 @@ class WorldModelConfig:
     vae_latent_ch: int = 8
     vae_steps: int = 1500  # VAE pretraining steps (frames of random cameras)
     vae_batch: int = 96
+    # weight of the VAE's salient-pixel term (vae.salient_mse: pixels that stand out of their image row, i.e. road
+    # users, signs, markings); 0 = the plain pixel MSE of the paper (docs/design.md "VAE salient-pixel term")
+    vae_salient_weight: float = 0.0
+    vae_salient_threshold: float = 0.08  # colour difference from the row median that makes a pixel salient
     feat_ch: int = 64  # E_img output channels before global average pooling
     encoder_pool: str = "gap"  # ENCODER_POOLS
     d_ext: int = 32  # extrinsics embedding e_ext
@@ -92,8 +96,11 @@ class WorldModelConfig:
                      "seq_len", "batch_size", "steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
-        if not (math.isfinite(self.alpha_lead) and self.alpha_lead >= 0):
-            raise ValueError(f"WorldModelConfig.alpha_lead={self.alpha_lead!r} must be a finite weight >= 0")
+        for name in ("alpha_lead", "vae_salient_weight"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")
+        if not 0 < self.vae_salient_threshold < 1:
+            raise ValueError(f"WorldModelConfig.vae_salient_threshold={self.vae_salient_threshold!r} must be in (0, 1)")
         if not 1 <= self.num_cameras <= 8:
             raise ValueError(f"WorldModelConfig.num_cameras={self.num_cameras}: 1 to 8 cameras")
 

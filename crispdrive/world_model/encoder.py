@@ -37,6 +37,15 @@ class ExtrinsicsEncoder(nn.Module):
         return self.net(extrinsics.flatten(-2))
 
 
+def pool(e: Tensor, kind: str) -> Tensor:
+    """(B, C, h, w) feature maps -> (B, d_g) per `kind` (config.ENCODER_POOLS)."""
+    if kind == "flatten":
+        return e.flatten(1)
+    if kind == "gap_max":
+        return torch.cat([e.mean(dim=(-2, -1)), e.amax(dim=(-2, -1))], -1)
+    return e.mean(dim=(-2, -1))
+
+
 class MultiCameraEncoder(nn.Module):
     def __init__(self, cfg: WorldModelConfig, latent_hw: int):
         super().__init__()
@@ -53,8 +62,10 @@ class MultiCameraEncoder(nn.Module):
             nn.SiLU(), nn.Conv2d(cfg.feat_ch, cfg.feat_ch, 3, padding=1), nn.SiLU(),
         )
         self.ext = ExtrinsicsEncoder(cfg.d_ext)
-        # "gap": g = GAP(E_img(I)) (feat_ch numbers); "flatten": every cell's features (feat_ch * h * w numbers)
-        d_g = cfg.feat_ch * (latent_hw * latent_hw if cfg.encoder_pool == "flatten" else 1)
+        # "gap": g = GAP(E_img(I)) (feat_ch numbers); "flatten": every cell's features (feat_ch * h * w numbers);
+        # "gap_max": [GAP; global max pool] (2 * feat_ch): a feature one or two cells light up survives the max where
+        # the average dilutes it by the map's 64 cells (docs/design.md "encoder_pool")
+        d_g = cfg.feat_ch * {"gap": 1, "flatten": latent_hw * latent_hw, "gap_max": 2}[cfg.encoder_pool]
         self.w_f = nn.Linear(d_g + cfg.d_ext, cfg.d_f)
         self.meas = MeasurementEncoder(cfg.d_meas) if cfg.use_measurements else None
         self.w_v = nn.Linear(cfg.num_cameras * cfg.d_f + (cfg.d_meas if cfg.use_measurements else 0), cfg.d_v)
@@ -71,7 +82,7 @@ class MultiCameraEncoder(nn.Module):
         x = latents.flatten(0, 1)
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         e = self.feature(x)
-        g = (e.flatten(1) if cfg.encoder_pool == "flatten" else e.mean(dim=(-2, -1))).view(b, n, -1)  # g^(n)
+        g = pool(e, cfg.encoder_pool).view(b, n, -1)  # g^(n)
         f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1)).flatten(1)
         if self.meas is not None:
             if meas is None:

@@ -280,7 +280,9 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     vae_path.parent.mkdir(parents=True, exist_ok=True)
     vae_metrics = pretrain_vae(data_dir, vae_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch,
                                image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
-                               resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch)
+                               resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
+                               salient_weight=cfg.vae_salient_weight,
+                               salient_threshold=cfg.vae_salient_threshold)
     vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
     if cfg.recon_target == "pixels":
         from .pixels import pixel_rollout_strip

@@ -21,6 +21,15 @@ so the default beta=1e-4 is the ELBO with sigma ~ 0.035). On simulator frames be
 the 8 latent channels nearly unused after 400 steps (KL < 0.04 nats each) and blurred lane dashes and vehicles away;
 beta=1e-4 used all 8 and reached a lower reconstruction error at the same step.
 
+Salient-pixel term (``salient_weight > 0``; NOT in the paper, docs/design.md "VAE salient-pixel term"). Road users,
+cones, signs and lane markings cover about 2 % of a 64x64 frame; with a uniform pixel MSE the 600-step demo VAE
+reconstructs sky and grass and drops them (a parked car 30 m ahead is gone from the decoding, so nothing downstream
+can brake for it). ``salient_mask`` marks the pixels whose colour differs from their image row's median colour by
+more than ``SALIENT_THRESHOLD`` (mean absolute difference over the channels, [0, 1] scale): on a level camera a row is
+mostly one surface (sky, ground, road), so what stands out of its row is an object or a marking. The term is the MSE
+over those pixels, ``total = recon_mse + salient_weight * salient_mse + beta * kl``. No labels: it works on any
+camera frames (CARLA's too), and the row statistic needs only a roughly level horizon.
+
 Checkpoints of ``pretrain_vae(out_path="run/vae.safetensors")``::
 
     run/vae.safetensors   weights (safetensors); its metadata holds the config, step and digest (self-describing:
@@ -244,16 +253,40 @@ class VAEOutput:
 
 @dataclass
 class VAELoss:
-    """Batch-mean loss terms (0-d tensors): ``total = recon_mse + beta * kl``."""
+    """Batch-mean loss terms (0-d tensors): ``total = recon_mse + salient_weight * salient_mse + beta * kl``."""
 
     total: Tensor
     recon_mse: Tensor
     kl: Tensor
     beta: float
+    salient_mse: Tensor | None = None  # MSE over the salient pixels (None when salient_weight = 0)
 
     def floats(self) -> dict[str, float]:
-        return {"loss": float(self.total.detach()), "recon_mse": float(self.recon_mse.detach()),
-                "kl": float(self.kl.detach())}
+        out = {"loss": float(self.total.detach()), "recon_mse": float(self.recon_mse.detach()),
+               "kl": float(self.kl.detach())}
+        if self.salient_mse is not None:
+            out["salient_mse"] = float(self.salient_mse.detach())
+        return out
+
+
+SALIENT_THRESHOLD = 0.08  # mean absolute colour difference from the row median ([0, 1] scale) that marks a pixel
+
+
+def salient_mask(x: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
+    """(B, S, S) float {0, 1}: the pixels of images ``x`` (B, C, S, S) in [0, 1] whose colour differs from their
+    row's median colour (per channel, over the width) by more than ``threshold`` on average over the channels."""
+    if x.dim() != 4:
+        raise ValueError(f"salient_mask: x must be (B, C, H, W), got shape {tuple(x.shape)}")
+    med = x.median(dim=3, keepdim=True).values
+    return ((x - med).abs().mean(1) > float(threshold)).to(x.dtype)
+
+
+def salient_mse(x: Tensor, recon: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
+    """0-d: the squared error per pixel element over the salient pixels of each image (``salient_mask`` of the
+    target), averaged over the batch; an image without salient pixels contributes 0."""
+    m = salient_mask(x, threshold).flatten(1)
+    e = (recon - x).pow(2).mean(1).flatten(1)
+    return ((m * e).sum(1) / m.sum(1).clamp(min=1.0)).mean()
 
 
 def elbo_terms(x: Tensor, recon: Tensor, posterior: Gaussian) -> tuple[Tensor, Tensor]:
@@ -264,13 +297,20 @@ def elbo_terms(x: Tensor, recon: Tensor, posterior: Gaussian) -> tuple[Tensor, T
     return recon_mse, kl.flatten(1).mean(1)
 
 
-def vae_loss(x: Tensor, out: VAEOutput, beta: float) -> VAELoss:
-    """The pretraining loss as a pure function of the forward outputs (``x`` is kept for the signature's clarity:
-    the terms in ``out`` were computed against it)."""
-    del x
+def vae_loss(x: Tensor, out: VAEOutput, beta: float, salient_weight: float = 0.0,
+             salient_threshold: float = SALIENT_THRESHOLD) -> VAELoss:
+    """The pretraining loss as a pure function of the images and the forward outputs (``recon_mse`` and ``kl`` in
+    ``out`` were computed against ``x``; the salient term reads ``x`` itself)."""
+    if salient_weight < 0:
+        raise ValueError(f"salient_weight={salient_weight} must be >= 0")
     recon_mse = out.recon_mse.mean()
     kl = out.kl.mean()
-    return VAELoss(total=recon_mse + float(beta) * kl, recon_mse=recon_mse, kl=kl, beta=float(beta))
+    total = recon_mse + float(beta) * kl
+    sal = None
+    if salient_weight > 0:
+        sal = salient_mse(x, out.recon, salient_threshold)
+        total = total + float(salient_weight) * sal
+    return VAELoss(total=total, recon_mse=recon_mse, kl=kl, beta=float(beta), salient_mse=sal)
 
 
 class ImageVAE(nn.Module):
@@ -346,8 +386,9 @@ class ImageVAE(nn.Module):
         recon_mse, kl = elbo_terms(x, recon, post)
         return VAEOutput(recon=recon, posterior=post, z=z, recon_mse=recon_mse, kl=kl)
 
-    def loss(self, x: Tensor, beta: float = 1e-4, *, generator: torch.Generator | None = None) -> VAELoss:
-        return vae_loss(x, self(x, generator=generator), beta)
+    def loss(self, x: Tensor, beta: float = 1e-4, *, generator: torch.Generator | None = None,
+             salient_weight: float = 0.0) -> VAELoss:
+        return vae_loss(x, self(x, generator=generator), beta, salient_weight)
 
 
 # ----------------------------------------------------------------------------------------------- checkpoint files
@@ -550,6 +591,9 @@ class _TrainSettings:
     grad_clip: float | None
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
+    # absent from the settings of VAEs trained before the salient term existed (= weight 0)
+    salient_weight: float = 0.0
+    salient_threshold: float = SALIENT_THRESHOLD
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -604,7 +648,8 @@ def pretrain_vae(dataset_dir: os.PathLike | str, out_path: os.PathLike | str, st
                  lr: float = 1e-3, image_size: int = 64, seed: int = 0, device: torch.device | str = "cpu",
                  progress: bool = True, resume: bool = True, *, base_ch: int = 32, latent_ch: int = 8,
                  n_down: int = 3, ch_mult: Sequence[int] | None = None, beta: float = 1e-4,
-                 cameras_per_step: int = 6,
+                 cameras_per_step: int = 6, salient_weight: float = 0.0,
+                 salient_threshold: float = SALIENT_THRESHOLD,
                  grad_clip: float | None = 1.0, checkpoint_every: int = 250, cache_bytes: int = DEFAULT_CACHE_BYTES,
                  max_consecutive_skips: int = 20, strip_frames: int = 8) -> dict[str, Any]:
     """Pretrain the shared camera VAE on random single-camera frames of ``dataset_dir``; returns metrics.
@@ -637,9 +682,14 @@ def pretrain_vae(dataset_dir: os.PathLike | str, out_path: os.PathLike | str, st
                     ch_mult=tuple(ch_mult or ()))
     if cameras_per_step < 1:
         raise ValueError(f"cameras_per_step={cameras_per_step} must be >= 1")
+    if not (salient_weight >= 0 and math.isfinite(salient_weight)):
+        raise ValueError(f"salient_weight={salient_weight} must be a finite number >= 0")
+    if not 0 < salient_threshold < 1:
+        raise ValueError(f"salient_threshold={salient_threshold} must be in (0, 1) (a colour difference)")
     settings = _TrainSettings(batch_size=int(batch_size), cameras_per_step=int(cameras_per_step), lr=float(lr),
                               beta=float(beta), seed=int(seed),
-                              grad_clip=None if grad_clip is None else float(grad_clip))
+                              grad_clip=None if grad_clip is None else float(grad_clip),
+                              salient_weight=float(salient_weight), salient_threshold=float(salient_threshold))
     sampler = FrameSampler(dataset_dir, cache_bytes=cache_bytes)
     try:
         return _pretrain(sampler, paths, cfg, settings, steps, image_size, seed, device, progress, resume,
@@ -661,7 +711,9 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
         diffs = []
         if state.get("config") != cfg.to_json():
             diffs.append(f"architecture {state.get('config')} != {cfg.to_json()}")
-        if state.get("train") != settings.to_json():
+        # a VAE from before the salient term has neither key (its weight was 0)
+        saved = {"salient_weight": 0.0, "salient_threshold": SALIENT_THRESHOLD, **(state.get("train") or {})}
+        if saved != settings.to_json():
             diffs.append(f"training settings {state.get('train')} != {settings.to_json()}")
         if diffs:
             raise VAECheckpointError(f"cannot resume {paths.train_state}: " + "; ".join(diffs) +
@@ -710,7 +762,7 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
             gen = torch.Generator(device=device)
             gen.manual_seed(noise_seed)
             out = model(x, generator=gen)
-            loss = vae_loss(x, out, settings.beta)
+            loss = vae_loss(x, out, settings.beta, settings.salient_weight, settings.salient_threshold)
             ok = bool(torch.isfinite(loss.total))
             if ok:
                 opt.zero_grad(set_to_none=True)

@@ -110,6 +110,23 @@ def test_flatten_pooling_tells_where_an_object_is_and_trains():
         get_preset("debug").override(encoder_pool="max")
 
 
+def test_gap_max_pooling_keeps_a_one_cell_feature_the_average_dilutes():
+    from crispdrive.world_model.encoder import pool
+
+    e = torch.zeros(2, 3, 8, 8)
+    e[0, 1, 4, 4] = 6.4  # one cell lit
+    g = pool(e, "gap_max")
+    assert g.shape == (2, 6)
+    torch.testing.assert_close(g[0], torch.tensor([0.0, 0.1, 0.0, 0.0, 6.4, 0.0]))  # mean 6.4 / 64, max 6.4
+    torch.testing.assert_close(pool(e, "gap"), g[:, :3])
+    assert pool(e, "flatten").shape == (2, 192)
+    m = model(encoder_pool="gap_max")
+    assert m.encoder.w_f.in_features == 2 * m.cfg.feat_ch + m.cfg.d_ext
+    out = world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+    out.total.backward()
+    assert torch.isfinite(out.total) and m.encoder.w_f.weight.grad.abs().sum() > 0
+
+
 def test_losses_go_down_on_a_fixed_batch():
     m = model()
     bt = batch(m.cfg, b=4, t=8)

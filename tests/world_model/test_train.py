@@ -90,6 +90,11 @@ def test_bad_settings(tmp_path):
     with pytest.raises(ValueError, match="latent channels"):
         train_dynamics(cache2, tmp_path / "y", get_preset("debug").override(vae_latent_ch=8, seq_len=8, steps=1),
                        torch.device("cpu"), progress=False)
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match="vae_salient_weight"):
+            get_preset("debug").override(vae_salient_weight=bad)
+    with pytest.raises(ValueError, match="vae_salient_threshold"):
+        get_preset("debug").override(vae_salient_threshold=0.0)
     with pytest.raises(ValueError, match="--device 'tpu'"):
         resolve_device("tpu")
     assert resolve_device("auto").type in ("cpu", "cuda")

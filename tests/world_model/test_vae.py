@@ -25,6 +25,8 @@ from crispdrive.world_model.vae import (
     prepare_images,
     pretrain_vae,
     read_vae_info,
+    salient_mask,
+    salient_mse,
     tensor_to_images,
     vae_digest,
     vae_loss,
@@ -68,6 +70,87 @@ def test_shapes_and_loss_terms():
     assert big.encode(torch.rand(1, 3, 64, 64)).mean.shape == (1, 8, 8, 8)
     # the encoding of a frame does not depend on the rest of its batch (GroupNorm, no batch statistics)
     torch.testing.assert_close(m.encode(x[:2]).mean, post.mean[:2], rtol=1e-5, atol=1e-6)
+
+
+def _road_frame() -> torch.Tensor:
+    """(1, 3, 32, 32): a sky half and a ground half (each row one colour), a 3x4 dark box on the ground."""
+    x = torch.empty(1, 3, 32, 32)
+    x[:, :, :16] = torch.tensor([0.45, 0.65, 0.9])[:, None, None]
+    x[:, :, 16:] = torch.tensor([0.35, 0.4, 0.3])[:, None, None]
+    x[:, :, 20:23, 10:14] = torch.tensor([0.1, 0.1, 0.4])[:, None, None]
+    return x
+
+
+def test_salient_mask_marks_what_stands_out_of_its_row():
+    x = _road_frame()
+    m = salient_mask(x)
+    assert m.shape == (1, 32, 32)
+    expect = torch.zeros(1, 32, 32)
+    expect[:, 20:23, 10:14] = 1.0
+    torch.testing.assert_close(m, expect)  # the box, not the sky/ground edge (every row is one surface)
+    # a difference below the threshold is not salient
+    faint = x.clone()
+    faint[:, :, 5, 3] += 0.05
+    assert float(salient_mask(faint)[0, 5, 3]) == 0.0
+    assert float(salient_mask(faint, threshold=0.03)[0, 5, 3]) == 1.0
+    with pytest.raises(ValueError, match="salient_mask"):
+        salient_mask(x[0])
+
+
+def test_salient_mse_and_the_weighted_loss():
+    x = _road_frame()
+    recon = x.clone()
+    recon[:, :, 20:23, 10:14] = torch.tensor([0.35, 0.4, 0.3])[:, None, None]  # the box erased
+    # the MSE over the 12 box pixels equals their error; the plain MSE dilutes it by the 1024 pixels
+    box_err = ((torch.tensor([0.1, 0.1, 0.4]) - torch.tensor([0.35, 0.4, 0.3])) ** 2).mean()
+    torch.testing.assert_close(salient_mse(x, recon), box_err)
+    torch.testing.assert_close(((recon - x) ** 2).mean(), box_err * 12 / 1024)
+    # an image with nothing salient contributes 0 (not NaN)
+    flat = torch.full((2, 3, 8, 8), 0.5)
+    assert float(salient_mse(flat, flat * 0.0)) == 0.0
+    m = ImageVAE(image_size=32, base_ch=8, latent_ch=4, n_down=3)
+    out = m(x, sample=False)
+    plain, weighted = vae_loss(x, out, beta=1e-4), vae_loss(x, out, beta=1e-4, salient_weight=2.0)
+    assert plain.salient_mse is None and "salient_mse" not in plain.floats()
+    torch.testing.assert_close(weighted.total, plain.total + 2.0 * salient_mse(x, out.recon))
+    assert weighted.floats()["salient_mse"] > 0
+    # the term's gradient reaches the decoder only through the salient pixels
+    recon_leaf = out.recon.detach().requires_grad_(True)
+    salient_mse(x, recon_leaf).backward()
+    g = recon_leaf.grad.abs().sum(1)[0]
+    assert float(g[20:23, 10:14].min()) > 0 and float(g.sum() - g[20:23, 10:14].sum()) == 0.0
+    with pytest.raises(ValueError, match="salient_weight"):
+        vae_loss(x, out, beta=1e-4, salient_weight=-1.0)
+
+
+def test_pretrain_with_the_salient_term_records_it_and_resumes(dataset, tmp_path):
+    kw = dict(batch_size=8, lr=1e-3, seed=1, checkpoint_every=2, **TINY)
+    out = tmp_path / "vae.safetensors"
+    plain = pretrain_vae(dataset, tmp_path / "p" / "vae.safetensors", steps=4, resume=False, **kw)
+    sal = pretrain_vae(dataset, out, steps=4, resume=False, salient_weight=1.0, **kw)
+    assert sal["losses"] != plain["losses"] and all(math.isfinite(v) for v in sal["losses"])
+    side = json.loads(checkpoint_paths(out).sidecar.read_text())
+    assert side["train"]["salient_weight"] == 1.0 and side["train"]["salient_threshold"] == 0.08
+    with pytest.raises(VAECheckpointError, match="cannot resume"):  # another weight changes the updates
+        pretrain_vae(dataset, out, steps=6, resume=True, salient_weight=0.5, **kw)
+    with pytest.raises(ValueError, match="salient_weight"):
+        pretrain_vae(dataset, tmp_path / "bad" / "vae.safetensors", steps=1, salient_weight=float("nan"), **kw)
+    with pytest.raises(ValueError, match="salient_threshold"):
+        pretrain_vae(dataset, tmp_path / "bad" / "vae.safetensors", steps=1, salient_threshold=0.0, **kw)
+
+
+def test_a_vae_from_before_the_salient_term_resumes(dataset, tmp_path):
+    """Training states written before `salient_weight` existed have no such key: they mean weight 0."""
+    kw = dict(batch_size=8, lr=1e-3, seed=2, checkpoint_every=2, **TINY)
+    out = tmp_path / "vae.safetensors"
+    full = pretrain_vae(dataset, tmp_path / "full" / "vae.safetensors", steps=4, resume=False, **kw)
+    pretrain_vae(dataset, out, steps=2, resume=False, **kw)
+    state_path = checkpoint_paths(out).train_state
+    state = torch.load(state_path, weights_only=False)
+    del state["train"]["salient_weight"], state["train"]["salient_threshold"]
+    torch.save(state, state_path)
+    rest = pretrain_vae(dataset, out, steps=4, resume=True, **kw)
+    assert rest["start_step"] == 2 and rest["losses"] == full["losses"][2:]
 
 
 def test_images_to_tensor_round_trip():
@@ -171,11 +254,11 @@ def test_resume_after_a_kill_between_checkpoints(dataset, tmp_path, monkeypatch)
     real = vae_mod.vae_loss
     calls = {"n": 0}
 
-    def killed_at_step_7(x, out, beta):
+    def killed_at_step_7(x, out, beta, *rest):
         calls["n"] += 1
         if calls["n"] == 8:
             raise KeyboardInterrupt
-        return real(x, out, beta)
+        return real(x, out, beta, *rest)
 
     monkeypatch.setattr(vae_mod, "vae_loss", killed_at_step_7)
     with pytest.raises(KeyboardInterrupt):
@@ -207,8 +290,8 @@ def test_nan_guard_skips_poisoned_step(dataset, tmp_path, monkeypatch):
     real = vae_mod.vae_loss
     calls = {"n": 0}
 
-    def poisoned(x, out, beta):
-        loss = real(x, out, beta)
+    def poisoned(x, out, beta, *rest):
+        loss = real(x, out, beta, *rest)
         calls["n"] += 1
         if calls["n"] == 2:  # the second step's loss is NaN
             loss = VAELoss(total=loss.total * float("nan"), recon_mse=loss.recon_mse, kl=loss.kl, beta=loss.beta)
@@ -226,8 +309,8 @@ def test_nan_guard_skips_poisoned_step(dataset, tmp_path, monkeypatch):
     assert json.loads(checkpoint_paths(tmp_path / "nan" / "vae.safetensors").sidecar.read_text())["skipped_steps"] == 1
 
     # a run that keeps diverging stops
-    def always_nan(x, out, beta):
-        loss = real(x, out, beta)
+    def always_nan(x, out, beta, *rest):
+        loss = real(x, out, beta, *rest)
         return VAELoss(total=loss.total * float("nan"), recon_mse=loss.recon_mse, kl=loss.kl, beta=loss.beta)
 
     monkeypatch.setattr(vae_mod, "vae_loss", always_nan)
