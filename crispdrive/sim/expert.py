@@ -4,8 +4,10 @@ Lateral: pure pursuit on the route polyline shifted sideways by a planned offset
 an emergency vehicle, or nudging away from an invading car). Longitudinal: IDM towards a cruise speed limited by
 path curvature, behind the nearest actor in the driving corridor — now or predicted over the next 3 s at constant
 velocity (cut-ins, pedestrians, red-light runners) — and before stop lines (red lights, stop signs, yield points).
-For data collection it adds configurable action noise and recovery perturbations: short steering bursts, and
-brake bursts that slow the car, often to a standstill, so the data shows the expert pulling away again.
+For data collection it adds configurable action noise and recovery perturbations: short steering bursts, brake
+bursts that slow the car, often to a standstill, so the data shows the expert pulling away again, and inattention
+bursts — for a few seconds the executed action keeps the lane and the speed and ignores everything ahead — so the data
+holds the collisions (and near misses) an expert never has; the label stays the attentive expert's decision.
 
 `ExpertConfig.style` makes it drive in a style s in [0, 1] (`driving_style`): slower, with longer gaps, gentler
 acceleration and wider lateral margins towards 0; faster and closer towards 1; s = 0.5 (or None) is the expert
@@ -24,6 +26,9 @@ from .actors import ActorClass, Pedestrian, StaticObstacle, TrafficVehicle, idm_
 from .rules import RED, YELLOW
 
 PRED_TIMES = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
+# m: inattention bursts start only while the expert follows a road user this close, or approaches a static blocker
+# of its lane this close (before it would pull out to pass it, at 35 m)
+INATTENTIVE_RANGE, INATTENTIVE_BLOCK_RANGE = 20.0, 40.0
 
 
 @dataclass
@@ -35,6 +40,11 @@ class ExpertConfig:
     brake_prob: float = 0.0  # chance per step of starting a brake burst (the executed pedal held at -brake_level)
     brake_steps: tuple[int, int] = (6, 20)
     brake_level: float = 0.8
+    # chance per step, while a road user (a static blocker of the lane) is within INATTENTIVE_RANGE (_BLOCK_RANGE) m ahead, of
+    # starting an inattention burst: the executed action holds the current lateral offset and speed (blind to the
+    # leader, stop lines, obstacles) for inattentive_steps; the label stays the expert's decision
+    inattentive_prob: float = 0.0
+    inattentive_steps: tuple[int, int] = (15, 40)
     lane_shift_rate: float = 0.22  # metres of planned lateral offset per control step
     margin: float = 0.35  # lateral clearance added to the corridor half-width
     style: float | None = None  # driving style s in [0, 1] (`driving_style`); None = 0.5, the expert unchanged
@@ -42,12 +52,12 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         if self.style is not None:
             check_expert_style(self.style)
-        for name in ("perturb_prob", "brake_prob", "brake_level"):
+        for name in ("perturb_prob", "brake_prob", "brake_level", "inattentive_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
         if self.noise_std < 0:
             raise ValueError(f"ExpertConfig.noise_std={self.noise_std!r} must be >= 0")
-        for name in ("perturb_steps", "brake_steps"):
+        for name in ("perturb_steps", "brake_steps", "inattentive_steps"):
             lo, hi = getattr(self, name)
             if not 1 <= lo < hi:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r}: need 1 <= low < high (steps)")
@@ -110,6 +120,10 @@ class Expert:
         self.burst_left = 0
         self.burst_steer = 0.0
         self.brake_left = 0
+        self.inattentive_left = 0
+        self.inattentive_hold = (0.0, 0.0)  # (lateral offset, speed) held while inattentive
+        self.lead_gap = None  # the gap to the road user the expert follows (None: nothing ahead), set by act()
+        self.block_gap = None  # the distance to a static blocker in the un-shifted lane (overtaking scenarios)
         self.stop_ahead = False  # a binding stop line ahead (no brake burst starts then: the wait logic needs the line)
         self.clean_action = np.zeros(2, np.float32)  # the last decision before the collection noise
         self.hold_lane = None  # lane index to keep while a route lane change waits for a gap
@@ -122,6 +136,7 @@ class Expert:
         hints = world.scenario.hints
         cruise = (hints.cruise_speed or ego.lane.speed_limit or 10.0) * self.style.speed_factor
         path, s_ego_idx = self._path(world)
+        plan = self._plan_state() if self.inattentive_left > 0 else None
         self._plan_lateral(world, path, cruise)
         # Move the realised offset towards its target.
         d = np.clip(self.shift_target - self.shift, -self.cfg.lane_shift_rate, self.cfg.lane_shift_rate)
@@ -132,6 +147,9 @@ class Expert:
         # The expert's own decision, before the collection noise: the label an imitation term should learn (the
         # executed, perturbed action is what the world model's dynamics see; docs/design.md, "Expert").
         self.clean_action = np.clip(a, -1.0, 1.0).astype(np.float32)
+        if plan is not None:  # inattentive: the label was planned from here, but the plan did not move (unseen)
+            self._restore_plan(plan)
+        a = self._inattentive(world, path, a)
         a = self._perturb(a)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
@@ -229,6 +247,7 @@ class Expert:
         # 2) Overtake static blockers where the scenario allows it.
         if hints.overtake_lane_offset is not None:
             blk = self._blocker(world, path, s_e)
+            self.block_gap = None if blk is None else blk[0] - s_e
             off = hints.overtake_lane_offset
             if self.mode == "follow" and blk is not None and blk[0] - s_e < 35.0:
                 s_end = blk[1]
@@ -359,6 +378,7 @@ class Expert:
                                                     s0=0.5, time_gap=0.5))
             shift = 0.0
         gap, lead_v = self._leader(world, path, shift, s_e) if self.hold_lane is None else self._lane_leader(world)
+        self.lead_gap = gap
         if self.mode != "follow" or abs(self.shift) > 0.3:
             # While moving sideways, also keep clear of what is in front of where the car actually is.
             actual = float(self._project(path, 0.0, ego.position[None])[1][0])
@@ -501,6 +521,36 @@ class Expert:
         return True
 
     # ------------------------------------------------------------------------------------------ noise
+    _PLAN_FIELDS = ("shift", "shift_target", "mode", "pass_end", "hold_lane", "hold_blocker")
+
+    def _plan_state(self) -> tuple:
+        return tuple(getattr(self, k) for k in self._PLAN_FIELDS) + (set(self.committed),)
+
+    def _restore_plan(self, plan: tuple) -> None:
+        for k, v in zip(self._PLAN_FIELDS, plan):
+            setattr(self, k, v)
+        self.committed = plan[-1]
+
+    def _inattentive(self, world, path, a: np.ndarray) -> np.ndarray:
+        """An inattention burst replaces the decision by "keep the offset and the speed" (pure pursuit at the held
+        offset, a proportional pedal towards the held speed). One may start only while a road user is within
+        INATTENTIVE_RANGE ahead or a static blocker of the lane within INATTENTIVE_BLOCK_RANGE — the moments whose
+        outcome the data lacks; no number is drawn otherwise, nor with
+        inattentive_prob = 0 (older collections replay bit for bit)."""
+        c, ego = self.cfg, world.ego
+        hazard = ((self.lead_gap is not None and self.lead_gap < INATTENTIVE_RANGE)
+                  or (self.block_gap is not None and 0.0 < self.block_gap < INATTENTIVE_BLOCK_RANGE))
+        if (self.inattentive_left == 0 and c.inattentive_prob > 0 and hazard
+                and self.rng.random() < c.inattentive_prob):
+            self.inattentive_left = int(self.rng.integers(*c.inattentive_steps))
+            self.inattentive_hold = (self.shift, float(ego.speed))
+        if self.inattentive_left == 0:
+            return a
+        self.inattentive_left -= 1
+        shift, speed = self.inattentive_hold
+        accel = float(np.clip(1.5 * (speed - ego.speed), -2.0, 2.0))
+        return np.array([self._pursuit(world, path, shift), accel / (ego.max_accel if accel >= 0 else ego.max_brake)])
+
     def _perturb(self, a: np.ndarray) -> np.ndarray:
         c = self.cfg
         if c.noise_std > 0:

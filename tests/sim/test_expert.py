@@ -99,6 +99,53 @@ def test_brake_bursts_hold_the_executed_pedal_and_keep_the_clean_label():
 def test_no_brake_burst_without_brake_prob_and_bad_settings_are_refused():
     assert ExpertConfig().brake_prob == 0.0
     for bad in ({"brake_prob": 1.5}, {"brake_level": -0.1}, {"brake_steps": (5, 5)}, {"perturb_prob": -0.2},
-                {"noise_std": -1.0}):
+                {"noise_std": -1.0}, {"inattentive_prob": 2.0}, {"inattentive_steps": (0, 4)}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
+
+
+def _drive_episode(scenario: str, seed: int, cfg: ExpertConfig, steps: int = 400) -> tuple[list, list]:
+    """(executed actions, clean labels, inattentive flags) and the events of one expert-driven episode."""
+    env = make_env(scenario, render_cameras=False)
+    try:
+        env.reset(seed=seed)
+        world = env.unwrapped.world
+        expert = Expert(cfg)
+        expert.reset(world, seed)
+        rows, events = [], []
+        for _ in range(steps):
+            a = expert.act(world)
+            rows.append((a.copy(), expert.clean_action.copy(), expert.inattentive_left > 0))
+            _, _, term, trunc, info = env.step(a)
+            events += [e["type"] for e in info["events"]]
+            if term or trunc:
+                break
+        return rows, events
+    finally:
+        env.close()
+
+
+def test_inattention_bursts_drive_into_a_parked_car_the_label_still_avoids():
+    """An inattention burst holds lane and speed, blind to the parked car ahead; the expert's plan does not move
+    while it lasts, the label is the attentive decision from there (it brakes as the gap closes), and the episode ends
+    in the collision the expert alone never has."""
+    cfg = ExpertConfig(inattentive_prob=1.0, inattentive_steps=(60, 61))
+    rows, events = _drive_episode("ParkedObstacle", 0, cfg)
+    assert "collision" in events
+    burst = [(a, lab) for a, lab, on in rows if on]
+    assert len(burst) >= 10
+    assert max(abs(float(a[0])) for a, _ in burst) < 0.05  # kept the lane
+    assert min(float(lab[1]) for _, lab in burst) < -0.5  # the label brakes hard before the parked car
+    assert min(float(a[1]) for a, _ in burst) > -0.2
+    clean, clean_events = _drive_episode("ParkedObstacle", 0, ExpertConfig())
+    assert "collision" not in clean_events and not any(on for _, _, on in clean)
+
+
+def test_inattention_starts_only_with_something_ahead():
+    """No road user within range ahead, no burst (and no random number drawn: the episode is bit for bit the one
+    without inattention)."""
+    plain, _ = _drive_episode("HighwayExit", 0, ExpertConfig(noise_std=0.05), steps=60)
+    rows, _ = _drive_episode("HighwayExit", 0, ExpertConfig(noise_std=0.05, inattentive_prob=1.0), steps=60)
+    first = next((k for k, (_, _, on) in enumerate(rows) if on), len(rows))
+    for (a, _, _), (b, _, _) in zip(plain[:first], rows[:first]):
+        np.testing.assert_array_equal(a, b)
