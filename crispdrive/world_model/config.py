@@ -30,6 +30,9 @@ class WorldModelConfig:
     alpha_m: float = 1.0  # weight of the measurement reconstruction term
     # privileged auxiliary readout of the lead and nearest road-user distances (road_users.py); 0 = the paper's L_w
     alpha_lead: float = 0.0
+    # weight of the terminal steps (collisions, route ends) in the reward and continuation terms; 1 = the paper's
+    # L_w. The expert's data holds a few (docs/design.md "Terminal steps")
+    terminal_weight: float = 1.0
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
@@ -96,6 +99,8 @@ class WorldModelConfig:
                      "seq_len", "batch_size", "steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not (math.isfinite(self.terminal_weight) and self.terminal_weight > 0):
+            raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
         for name in ("alpha_lead", "vae_salient_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")

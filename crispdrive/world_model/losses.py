@@ -43,8 +43,23 @@ def mse(pred: Tensor, target: Tensor) -> Tensor:
     return ((pred - target) ** 2).flatten(2).sum(-1).mean()
 
 
-def continuation_nll(logits: Tensor, cont: Tensor) -> Tensor:
-    return F.binary_cross_entropy_with_logits(logits, cont)
+def terminal_weights(cont: Tensor, terminal_weight: float) -> Tensor:
+    """Per-step loss weights: `terminal_weight` on terminal steps (cont = 0), 1 elsewhere (docs/design.md,
+    "Terminal steps")."""
+    return 1.0 + (float(terminal_weight) - 1.0) * (1.0 - cont)
+
+
+def continuation_nll(logits: Tensor, cont: Tensor, terminal_weight: float = 1.0) -> Tensor:
+    """Binary cross-entropy of the continuation logits, terminal steps weighted by `terminal_weight` (1 = plain)."""
+    if terminal_weight == 1.0:
+        return F.binary_cross_entropy_with_logits(logits, cont)
+    return F.binary_cross_entropy_with_logits(logits, cont, weight=terminal_weights(cont, terminal_weight))
+
+
+def reward_mse(pred: Tensor, target: Tensor, cont: Tensor, terminal_weight: float = 1.0) -> Tensor:
+    """Squared error of the reward head, terminal steps (where a collision's r_col lands) weighted alike."""
+    err = (pred - target) ** 2
+    return err.mean() if terminal_weight == 1.0 else (terminal_weights(cont, terminal_weight) * err).mean()
 
 
 def label_grid(grid: Tensor, n_reg: int) -> Tensor:
@@ -125,10 +140,11 @@ def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor
     continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
     auxiliary lead / nearest road-user readout. Shared by every world model with these heads."""
     t, b = feats.shape[:2]
+    w_term = float(getattr(model.cfg, "terminal_weight", 1.0))
     lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
     out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target),
-           "reward": ((model.reward(feats, c_alpha) - r_target) ** 2).mean(),
-           "cont": continuation_nll(model.cont(feats), cont_target)}
+           "reward": reward_mse(model.reward(feats, c_alpha), r_target, cont_target, w_term),
+           "cont": continuation_nll(model.cont(feats), cont_target, w_term)}
     if meas is not None:
         out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1))
     if road is not None:

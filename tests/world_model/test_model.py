@@ -8,7 +8,8 @@ import torch
 
 from crispdrive.policy.style import StyleSpace
 from crispdrive.world_model.config import RELEVANCE_KINDS, TEMPORAL_KINDS, get_preset
-from crispdrive.world_model.losses import label_grid, relevance_targets, world_model_loss
+from crispdrive.world_model.losses import (continuation_nll, label_grid, relevance_targets, reward_mse,
+                                           terminal_weights, world_model_loss)
 from crispdrive.world_model.model import WorldModel
 
 HW = 4
@@ -216,3 +217,21 @@ def test_decide_with_per_step_relevance_equals_decide_over_the_window():
     step = m.decide(traj.z_ego, traj.z_env, traj.h_ego, traj.h_env, rels)
     assert torch.allclose(whole.features, step.features, atol=1e-6)
     assert torch.allclose(whole.rho, step.rho, atol=1e-6)
+
+
+def test_terminal_weight_scales_only_the_terminal_steps():
+    cont = torch.tensor([[1.0, 1.0, 1.0, 0.0]])  # the last step is terminal (a collision)
+    torch.testing.assert_close(terminal_weights(cont, 20.0), torch.tensor([[1.0, 1.0, 1.0, 20.0]]))
+    logits = torch.tensor([[2.0, 1.0, 3.0, 4.0]])  # the head says "continues" at the collision
+    plain = torch.nn.functional.binary_cross_entropy_with_logits(logits, cont, reduction="none")
+    torch.testing.assert_close(continuation_nll(logits, cont), plain.mean())
+    torch.testing.assert_close(continuation_nll(logits, cont, 20.0), (plain[0, :3].sum() + 20 * plain[0, 3]) / 4)
+    pred, target = torch.zeros(1, 4), torch.tensor([[0.1, -0.1, 0.0, -5.0]])  # r_col missed at the collision
+    torch.testing.assert_close(reward_mse(pred, target, cont), (target ** 2).mean())
+    torch.testing.assert_close(reward_mse(pred, target, cont, 20.0), torch.tensor((0.02 + 20 * 25.0) / 4))
+    m = model(terminal_weight=20.0)
+    out = world_model_loss(m, batch(m.cfg), StyleSpace(), torch.Generator().manual_seed(0))
+    assert torch.isfinite(out.total)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="terminal_weight"):
+            get_preset("debug").override(terminal_weight=bad)
