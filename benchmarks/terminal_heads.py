@@ -1,0 +1,78 @@
+"""What the world model's reward and continuation heads say where its training episodes end in a collision.
+
+    python benchmarks/terminal_heads.py --run RUN [--style 0.5] [--window 32]
+
+For every episode of RUN/world_model's latent cache whose last step is a collision, the posterior over the window of
+`--window` steps ending there is filtered and the heads are read at the collision step and 5 steps (0.5 s) before:
+the reward head at style s (its c_alpha), and sigma(continuation logit). For reference the table gives the recorded
+reward of that step (the simulator's default coefficients, `crispdrive.sim.reward`) and whether it is terminal.
+These are the model's own training episodes: a head that says ~0 and 1.00 here has not learned what a collision is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from crispdrive.data.dataset import WindowDataset  # noqa: E402
+from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
+from crispdrive.policy.agent import check_style  # noqa: E402
+from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.world_model.train import load_world_model, step_keys  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True, help="run directory holding world_model/ and its latents")
+    ap.add_argument("--style", type=float, default=0.5, help="style s in [0, 1] of the reward head (0.5)")
+    ap.add_argument("--window", type=int, default=32, help="filtered steps ending at the collision (32)")
+    args = ap.parse_args(argv)
+    style = check_style(args.style)
+    if args.window < 6:
+        ap.error(f"--window {args.window} must be >= 6")
+    torch.set_num_threads(1)
+    wm_dir = args.run / "world_model"
+    model = load_world_model(wm_dir).eval()
+    keys = sorted(set(step_keys(model.cfg)) | {"rt_collision", "reward", "is_terminal"})
+    ds = WindowDataset(wm_dir / "latents", seq_len=args.window, keys=keys, static_keys=["extrinsics"], stride=1)
+    _, alpha_norm = style_tensor(StyleSpace(), style)
+    rows = []
+    try:
+        ends = {}  # episode -> index of its last window (the one ending at the episode's last step)
+        for i in range(len(ds)):
+            ends[ds.window_index(i)[0]] = i  # windows are in start order within an episode
+        with torch.no_grad():
+            for e, i in sorted(ends.items()):
+                item = ds[i]
+                if not bool(item["rt_collision"][-1] > 0):
+                    continue
+                batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
+                feats = model.decision_features(model.observe_batch(batch))
+                feats = feats.reshape(-1, feats.shape[-1])
+                c_alpha = model.style_embedding(alpha_norm[None]).expand(feats.shape[0], -1)
+                r = model.reward(feats, c_alpha).numpy()
+                cont = torch.sigmoid(model.cont(feats)).numpy()
+                rows.append((ds.episode_path(e).name, float(item["reward"][-1]), bool(item["is_terminal"][-1]),
+                             float(r[-1]), float(cont[-1]), float(r[-6]), float(cont[-6])))
+    finally:
+        ds.close()
+    print(f"{len(rows)} collision endings in {wm_dir}/latents; heads at style {style:g}")
+    print("| episode | recorded reward | terminal | reward head | continuation | reward head −0.5 s | "
+          "continuation −0.5 s |\n|---|---|---|---|---|---|---|")
+    for name, rec, term, r, c, r5, c5 in rows:
+        print(f"| {name} | {rec:.2f} | {term} | {r:.2f} | {c:.2f} | {r5:.2f} | {c5:.2f} |")
+    if rows:
+        a = np.asarray([row[1:] for row in rows], float)
+        print(f"mean: recorded {a[:, 0].mean():.2f}, reward head {a[:, 2].mean():.2f}, continuation "
+              f"{a[:, 3].mean():.2f} (0.5 s before: {a[:, 4].mean():.2f}, {a[:, 5].mean():.2f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
