@@ -1,6 +1,7 @@
 """How well image VAEs reconstruct what driving needs: the reconstruction error per semantic class.
 
     python benchmarks/vae_objects.py --data D --vae A.safetensors [B.safetensors ...] [--frames 400] [--json F]
+                                     [--picture PNG --scenario ParkedObstacle]
 
 D must hold semantic masks (`crispdrive collect --semantic ...`; held-out episodes, i.e. other seeds than the VAEs'
 training data). For each VAE, `--frames` random camera frames of D (the same frames for every VAE) are encoded and
@@ -9,6 +10,9 @@ gives the mean absolute error per pixel ([0, 1] scale, mean over the channels) a
 class's pixels reconstructed within `--kept` (default 0.05) — "kept". Road users, cones, signs and markings cover ~2 %
 of a frame, so the all-pixel error says little about them; the road's asphalt differs from the grass beside it by
 only ~0.05 (mean over the channels), so a road error near 0.05 means the decoding has lost where the road is.
+
+`--picture PNG` also draws the front camera of the first `--scenario` episode of D as the road user ahead closes in
+(5 frames from where the closest one appears within 40 m to its closest approach): the frames on top, each VAE's decoding below.
 """
 
 from __future__ import annotations
@@ -53,6 +57,47 @@ def frames(data: Path, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 @torch.no_grad()
+def picture(data: Path, scenario: str, vaes: list[Path], out: Path, n_frames: int = 5) -> None:
+    """Front-camera frames of the first `scenario` episode as the road user it comes closest to closes in, and
+    their decodings."""
+    import imageio.v3 as iio
+
+    from crispdrive.data.format import EpisodeReader, scan_episodes
+    from crispdrive.world_model.road_users import LEAD_MAX, lead_and_nearest
+
+    recs = [r for r in scan_episodes(data) if r.scenario == scenario]
+    if not recs:
+        raise SystemExit(f"--picture: no {scenario} episode in {data}")
+    reader = EpisodeReader(recs[0].path)
+    try:
+        w = reader.window(0, reader.header.length, ["images", "ego", "agents", "agents_mask"])
+    finally:
+        reader.close()
+    lead = lead_and_nearest(torch.as_tensor(w["ego"]), torch.as_tensor(w["agents"]),
+                            torch.as_tensor(w["agents_mask"]))[:, 0].numpy() * LEAD_MAX
+    ahead = lead < LEAD_MAX - 0.5
+    if not ahead.any():
+        raise SystemExit(f"--picture: nothing comes within {LEAD_MAX:g} m ahead in {recs[0].path.name}")
+    closest = int(np.argmin(lead))  # the closest approach, from where that road user appeared ahead
+    first = closest
+    while first > 0 and ahead[first - 1]:
+        first -= 1
+    steps = np.linspace(first, closest, n_frames).round().astype(int).tolist()
+    frames = w["images"][steps, 0]  # (k, H, W, 3), CAM_FRONT
+    rows = [np.concatenate(list(frames), 1)]
+    with torch.no_grad():
+        for p in vaes:
+            vae = load_vae(p).eval()
+            x = prepare_images(frames, vae.config.image_size, name="frames")
+            rec = (vae.decode(vae.encode(x).mean).clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
+            rows.append(np.concatenate(list(rec), 1))
+    img = np.concatenate(rows, 0).repeat(3, 0).repeat(3, 1)
+    iio.imwrite(out, img)
+    print(f"picture: {out} ({scenario} {recs[0].path.name}, steps {steps}, lead "
+          f"{', '.join(f'{lead[s]:.0f}' for s in steps)} m; rows: frames, then {', '.join(str(p) for p in vaes)})")
+
+
+@torch.no_grad()
 def class_errors(vae_path: Path, ims: np.ndarray, sems: np.ndarray, kept: float, batch: int = 96) -> dict:
     vae = load_vae(vae_path).eval()
     errs = []
@@ -77,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=400, help="camera frames scored (default 400)")
     ap.add_argument("--kept", type=float, default=0.05, help="error under which a pixel counts as kept (0.05)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--picture", type=Path, help="also draw the front camera and its decodings here (PNG)")
+    ap.add_argument("--scenario", default="ParkedObstacle", help="the picture's scenario type (ParkedObstacle)")
     args = ap.parse_args(argv)
     if args.frames < 1:
         ap.error(f"--frames {args.frames} must be >= 1")
@@ -96,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         cells = ["—" if r[k]["mae"] is None else f"{r[k]['mae']:.3f} ({100 * r[k]['kept']:.0f} %)" for k in names]
         print(f"| {p} | " + " | ".join(cells) + " |")
     print("pixels per class: " + ", ".join(f"{k} {next(iter(results.values()))[k]['pixels']}" for k in names))
+    if args.picture:
+        picture(args.data, args.scenario, args.vae, args.picture)
     if args.json:
         args.json.write_text(json.dumps({"data": str(args.data), "frames": len(ims), "kept": args.kept,
                                           "results": results}, indent=1))
