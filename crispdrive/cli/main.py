@@ -249,9 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--perturb", type=float, default=0.02, help="chance per step of a recovery perturbation")
     c.add_argument("--brake-perturb", type=float, default=0.004,
                    help="chance per step of a brake burst (the car slows, often to a stop, and the expert pulls away)")
-    c.add_argument("--inattention", type=float, default=0.0,
-                   help="chance per step of an inattention burst (1.5-4 s holding lane and speed, blind to what is "
-                        "ahead: the data gets collisions and near misses; the label stays the expert's decision)")
+    c.add_argument("--inattention", type=float, default=0.05,
+                   help="chance per step, while a road user is close ahead, of an inattention burst (1.5-4 s "
+                        "keeping lane and speed, blind to it: the data gets collisions and late recoveries; the "
+                        "label stays the expert's decision)")
     c.add_argument("--expert-styles", choices=("none", "uniform"), default="none",
                    help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
                         "episode; the policy's expert-action term imitates it in that style)")

@@ -39,7 +39,7 @@ class CollectConfig:
     max_steps: int | None = None  # cut episodes short (debug); None = run to the end
     sim: SimConfig = field(default_factory=SimConfig)
     expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(noise_std=0.05, perturb_prob=0.02,
-                                                                      brake_prob=0.004))
+                                                                      brake_prob=0.004, inattentive_prob=0.05))
     expert_styles: str = "none"  # "uniform": each episode's expert drives in its own style s ~ U[0, 1]
 
     def __post_init__(self) -> None:

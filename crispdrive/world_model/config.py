@@ -128,13 +128,17 @@ PRESETS: dict[str, WorldModelConfig] = {
     # Seconds on a laptop CPU: the smoke tests and CI.
     "debug": WorldModelConfig(image_size=32, vae_base_ch=8, vae_latent_ch=4, vae_steps=10, vae_batch=12, feat_ch=16, d_ext=8, d_f=32, d_v=64,
                               d_h_ego=32, d_h_env=64, d_ego=8, n_reg=16, d_reg=4, d_temporal=16, d_rel=16,
-                              d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20, alpha_lead=1000.0),
+                              d_style=8, head_hidden=64, seq_len=8, batch_size=4, steps=20, alpha_lead=1000.0,
+                              vae_salient_weight=1.0, encoder_pool="gap_max"),
     # Minutes on 2 CPU cores: visibly useful reconstructions and short-horizon predictions.
     # Sized for <= 15 minutes on 2 CPU cores (BENCHMARKS.md): a narrow VAE, short pretraining, batch 8.
     # alpha_lead: the privileged lead / nearest readout (road_users.py; docs/design.md "Auxiliary lead readout",
     # BENCHMARKS.md "The lead readout").
+    # vae_salient_weight / encoder_pool="gap_max": the VAE keeps small road users and the encoder's pool does not
+    # average them away (docs/design.md; BENCHMARKS.md "Why the agent drives into parked cars").
     "demo": WorldModelConfig(image_size=64, vae_base_ch=16, vae_steps=600, vae_batch=48, dec_ch=32, seq_len=32,
-                             batch_size=8, steps=800, alpha_lead=1000.0),
+                             batch_size=8, steps=800, alpha_lead=1000.0, vae_salient_weight=1.0,
+                             encoder_pool="gap_max"),
     # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training, the paper's L_w).
     "paper": WorldModelConfig(image_size=128, vae_base_ch=64, vae_steps=50_000, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
                               d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,

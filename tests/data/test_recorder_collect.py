@@ -20,8 +20,10 @@ SMALL = SimConfig(image_width=32, image_height=32)
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds")
+    # without inattention bursts (the collection default), so every episode must complete
     cfg = CollectConfig(episodes=3, scenarios=("HardBrake", "PedestrianCrossing", "StopSign"), workers=1,
-                        record_semantic=True, sim=SMALL)
+                        record_semantic=True, sim=SMALL,
+                        expert=ExpertConfig(noise_std=0.05, perturb_prob=0.02, brake_prob=0.004))
     results = collect(out, cfg, progress=False)
     return out, results
 
