@@ -6,8 +6,8 @@ path curvature, behind the nearest actor in the driving corridor — now or pred
 velocity (cut-ins, pedestrians, red-light runners) — and before stop lines (red lights, stop signs, yield points).
 For data collection it adds configurable action noise and recovery perturbations: short steering bursts, brake
 bursts that slow the car, often to a standstill, so the data shows the expert pulling away again, and inattention
-bursts — for a few seconds the executed action keeps the lane and the speed and ignores everything ahead — so the data
-holds the collisions (and near misses) an expert never has; the label stays the attentive expert's decision.
+bursts — for a few seconds the executed action keeps the lane and the speed and ignores what is ahead — so the
+data holds the collisions (and late recoveries) an expert never has; the label stays the attentive decision.
 
 `ExpertConfig.style` makes it drive in a style s in [0, 1] (`driving_style`): slower, with longer gaps, gentler
 acceleration and wider lateral margins towards 0; faster and closer towards 1; s = 0.5 (or None) is the expert
@@ -40,9 +40,10 @@ class ExpertConfig:
     brake_prob: float = 0.0  # chance per step of starting a brake burst (the executed pedal held at -brake_level)
     brake_steps: tuple[int, int] = (6, 20)
     brake_level: float = 0.8
-    # chance per step, while a road user (a static blocker of the lane) is within INATTENTIVE_RANGE (_BLOCK_RANGE) m ahead, of
-    # starting an inattention burst: the executed action holds the current lateral offset and speed (blind to the
-    # leader, stop lines, obstacles) for inattentive_steps; the label stays the expert's decision
+    # chance per step, while a road user is within INATTENTIVE_RANGE m ahead (a static blocker of the lane within
+    # INATTENTIVE_BLOCK_RANGE), of starting an inattention burst: the executed action holds the current lateral
+    # offset and speed (blind to the leader, stop lines, obstacles) for inattentive_steps; the label stays the
+    # expert's decision
     inattentive_prob: float = 0.0
     inattentive_steps: tuple[int, int] = (15, 40)
     lane_shift_rate: float = 0.22  # metres of planned lateral offset per control step
@@ -535,8 +536,8 @@ class Expert:
         """An inattention burst replaces the decision by "keep the offset and the speed" (pure pursuit at the held
         offset, a proportional pedal towards the held speed). One may start only while a road user is within
         INATTENTIVE_RANGE ahead or a static blocker of the lane within INATTENTIVE_BLOCK_RANGE — the moments whose
-        outcome the data lacks; no number is drawn otherwise, nor with
-        inattentive_prob = 0 (older collections replay bit for bit)."""
+        outcome the data lacks; no number is drawn otherwise, nor with inattentive_prob = 0 (older collections
+        replay bit for bit)."""
         c, ego = self.cfg, world.ego
         hazard = ((self.lead_gap is not None and self.lead_gap < INATTENTIVE_RANGE)
                   or (self.block_gap is not None and 0.0 < self.block_gap < INATTENTIVE_BLOCK_RANGE))
