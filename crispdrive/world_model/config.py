@@ -15,6 +15,7 @@ ARCHITECTURES = ("two_branch", "single_branch")
 # how E_img's feature map becomes g^(n): "gap" global average pooling (the paper), "flatten" every cell's features
 # (keeps where a small object is in the view; docs/design.md, "Coordinates before GAP")
 ENCODER_POOLS = ("gap", "flatten", "gap_max")
+SALIENT_THRESHOLD = 0.08  # mean absolute colour difference from the row median ([0, 1] scale), vae.salient_mask
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class WorldModelConfig:
     # weight of the VAE's salient-pixel term (vae.salient_mse: pixels that stand out of their image row, i.e. road
     # users, signs, markings); 0 = the plain pixel MSE of the paper (docs/design.md "VAE salient-pixel term")
     vae_salient_weight: float = 0.0
-    vae_salient_threshold: float = 0.08  # colour difference from the row median that makes a pixel salient
+    vae_salient_threshold: float = SALIENT_THRESHOLD  # colour difference from the row median making a pixel salient
     feat_ch: int = 64  # E_img output channels before global average pooling
     encoder_pool: str = "gap"  # ENCODER_POOLS
     d_ext: int = 32  # extrinsics embedding e_ext

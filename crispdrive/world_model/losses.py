@@ -140,7 +140,7 @@ def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor
     continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
     auxiliary lead / nearest road-user readout. Shared by every world model with these heads."""
     t, b = feats.shape[:2]
-    w_term = float(getattr(model.cfg, "terminal_weight", 1.0))
+    w_term = float(model.cfg.terminal_weight)
     lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
     out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target),
            "reward": reward_mse(model.reward(feats, c_alpha), r_target, cont_target, w_term),

@@ -70,6 +70,7 @@ from torch import Tensor, nn
 
 from ..data.dataset import DEFAULT_CACHE_BYTES, WindowDataset
 from ..utils.atomic import atomic_write_bytes as _atomic_write
+from .config import SALIENT_THRESHOLD
 from .state import Gaussian
 
 __all__ = [
@@ -269,7 +270,6 @@ class VAELoss:
         return out
 
 
-SALIENT_THRESHOLD = 0.08  # mean absolute colour difference from the row median ([0, 1] scale) that marks a pixel
 
 
 def salient_mask(x: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
