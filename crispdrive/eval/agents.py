@@ -32,6 +32,7 @@ class Agent(ABC):
     name = "agent"
     privileged = False
     needs_images = True
+    identity: dict | None = None  # a learned agent's checkpoint (stage, step, ckpt_id); None for fixed agents
 
     def setup(self, style: float | None = None) -> None:
         self.style = style

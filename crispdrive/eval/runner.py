@@ -264,7 +264,7 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
         raise ValueError(f"mode={mode!r}; allowed: bench2drive, corrected")
     if workers < 1:
         raise ValueError(f"--workers {workers} must be >= 1")
-    make_agent(agent)  # validate the agent spec before any work
+    checkpoint = make_agent(agent).identity  # validates the agent spec before any work
     style_list = [parse_style(s) for s in styles] if styles else [(None, None)]
     sim = sim or SimConfig()
     out = Path(out)
@@ -276,13 +276,18 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
         if prev["crispdrive"].get("agent") != agent or prev["crispdrive"].get("bench") != bench.name:
             raise ValueError(f"{results_path} holds results of agent {prev['crispdrive'].get('agent')!r} on "
                              f"{prev['crispdrive'].get('bench')!r}; choose another --out for {agent!r}")
+        before = prev["crispdrive"].get("agent_checkpoint")
+        if before is not None and checkpoint is not None and before != checkpoint:
+            raise ValueError(f"{results_path} holds results of {agent!r} at checkpoint {before}; {agent!r} now loads "
+                             f"{checkpoint} (trained since): choose another --out, or delete {results_path}")
         records = prev["_checkpoint"]["records"]
     done = {record_key(r) for r in records}
     jobs = [EvalJob(agent, r, lbl, s, sim, str(out / "videos") if video else None, max_steps)
             for lbl, s in style_list for r in bench.routes if (r.route_id, lbl) not in done]
     total = len(bench.routes) * len(style_list)
     header = {"format": RESULTS_FORMAT, "version": RESULTS_VERSION, "agent": agent, "bench": bench.name,
-              "bench_version": bench.version, "styles": [l for l, _ in style_list], "mode": mode}
+              "bench_version": bench.version, "styles": [l for l, _ in style_list], "mode": mode,
+              "agent_checkpoint": checkpoint}
 
     def flush() -> None:
         for i, r in enumerate(records):

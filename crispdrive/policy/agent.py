@@ -63,6 +63,8 @@ class PolicyAgent(Agent):
             ac, cfg, meta = load_policy(run_dir, stage)
             check_world_model(meta, self.model.cfg, f"the {meta.get('stage', stage)} policy of {run_dir}")
             self.stage = meta.get("stage", stage)
+            # which checkpoint drives: an evaluation resumes only on results of this one (crispdrive.eval.runner)
+            self.identity = {"stage": self.stage, "step": int(meta["step"]), "ckpt_id": meta.get("ckpt_id")}
         else:
             self.stage = stage
         self.ac, self.cfg = ac.eval(), cfg

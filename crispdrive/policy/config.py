@@ -115,6 +115,16 @@ class PolicyConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], what: str = "a policy config") -> "PolicyConfig":
+        """The config a checkpoint stored; a clear error for fields this version does not know."""
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ValueError(f"{what} has options this version of crispdrive does not know: {bad} (written by "
+                             "another version; train again, or use the version that wrote it)")
+        return cls(**d)
+
     def override(self, **kw: Any) -> "PolicyConfig":
         known = {f.name for f in fields(self)}
         bad = set(kw) - known
@@ -122,6 +132,10 @@ class PolicyConfig:
             raise ValueError(f"unknown policy options {sorted(bad)}; known: {sorted(known)}")
         return replace(self, **kw)
 
+
+# The fields that define the policy's network and its input: GRPO takes them from its PPO policy, and a checkpoint is
+# resumed only with the same values (crispdrive.policy.lineage.check_same_network).
+NETWORK_FIELDS = ("policy_input", "obs_measurements", "context", "hidden", "layers", "d_style")
 
 PRESETS: dict[str, PolicyConfig] = {
     "debug": PolicyConfig(hidden=32, d_style=8, context=4, batch=32, minibatches=2, epochs=2, updates=3,

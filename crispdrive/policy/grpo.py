@@ -10,7 +10,9 @@ policy (pi_old, refreshed every update) minus beta_KL * KL(pi_theta || pi_ref), 
 critic is not updated. Groups whose K returns are all equal carry no preference and are counted (`zero_var_groups`).
 
 Rollouts run in `workers` spawned processes; a worker that dies (segfault, OOM kill) is replaced and its whole group
-is run again — never dropped (`restarts` counts it).
+is run again — never dropped (`restarts` counts it over the run; an update gives up after `max_restarts` crashes in a
+row, a sign of a fault that recurs rather than a stray kill). With workers = 1 the rollouts run in this process: no
+isolation, but the stage resumes from its last checkpoint (`--resume`).
 
 The agent runs on either world-model architecture (crispdrive.policy.agent); the PPO policy must have been trained
 on the architecture of the run's world model (refused otherwise).
@@ -37,8 +39,9 @@ from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
 from .actor_critic import ActorCritic, style_tensor
-from .config import PolicyConfig
+from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
+from .lineage import check_ppo_lineage, check_same_network, ppo_identity, world_model_identity
 from .ppo import CODE_VERSION, check_world_model, load_policy, policy_wm_architecture
 from .style import StyleSpace
 
@@ -77,7 +80,7 @@ def run_rollout(task: RolloutTask) -> dict:
 
     if task.run_dir not in _PARTS:
         _PARTS[task.run_dir] = load_parts(Path(task.run_dir))
-    cfg = PolicyConfig(**task.policy_cfg)
+    cfg = PolicyConfig.from_dict(task.policy_cfg)
     ac = ActorCritic(task.d_feature, cfg.hidden, cfg.layers, cfg.d_style)
     ac.load_state_dict(torch.load(io.BytesIO(task.policy_state), weights_only=True))
     agent = PolicyAgent(task.run_dir, ac=ac, cfg=cfg, sample=True, record=True, seed=task.sample_seed,
@@ -101,7 +104,8 @@ def run_rollout(task: RolloutTask) -> dict:
 
 
 class RolloutPool:
-    """`workers` spawned processes (or this process when workers == 1) that run groups and survive crashes."""
+    """`workers` spawned processes (or this process when workers == 1) that run groups and survive crashes: a crash
+    re-runs the groups it hit on a new pool; `max_restarts` crashes within one `run_groups` call give up."""
 
     def __init__(self, workers: int, max_restarts: int = 3):
         self.workers, self.max_restarts, self.restarts = workers, max_restarts, 0
@@ -117,6 +121,7 @@ class RolloutPool:
             return [[run_rollout(t) for t in g] for g in groups]
         results: list[list[dict] | None] = [None] * len(groups)
         pending = list(range(len(groups)))
+        crashes = 0
         while pending:
             futs = {g: [self.pool.submit(run_rollout, t) for t in groups[g]] for g in pending}
             failed = []
@@ -127,8 +132,11 @@ class RolloutPool:
                     failed.append(g)
             if failed:  # a worker died: new pool, the whole group again
                 self.restarts += 1
-                if self.restarts > self.max_restarts:
-                    raise RuntimeError(f"rollout workers crashed {self.restarts} times; giving up")
+                crashes += 1
+                if crashes > self.max_restarts:
+                    raise RuntimeError(f"rollout workers crashed {crashes} times in a row within one update "
+                                       f"({self.restarts} over the run); giving up — the fault recurs (memory? the "
+                                       "simulator?); the stage resumes from its last checkpoint")
                 self.pool.shutdown(wait=False, cancel_futures=True)
                 self.pool = self._new()
             pending = failed
@@ -187,9 +195,6 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     return out
 
 
-INHERITED_FIELDS = ("policy_input", "obs_measurements", "context", "hidden", "layers", "d_style")
-
-
 def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes, d_feature: int, sim: SimConfig,
                   crash_marker: str | None = None) -> tuple[list[list[RolloutTask]], list[float]]:
     rng = np.random.default_rng([cfg.seed, update, 11])
@@ -208,14 +213,14 @@ def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes
 def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progress: bool = True,
              sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
     """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
-    (`INHERITED_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
+    (`NETWORK_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
     from ..utils.checkpoint import latest_meta
     from ..world_model.train import check_world_model_styles, load_world_model_config
 
     run_dir = Path(run_dir)
     check_world_model_styles(run_dir / "world_model")
     ref, ppo_cfg, ppo_meta = load_policy(run_dir, "ppo")
-    cfg = cfg.override(**{k: getattr(ppo_cfg, k) for k in INHERITED_FIELDS})
+    cfg = cfg.override(**{k: getattr(ppo_cfg, k) for k in NETWORK_FIELDS})
     wm_cfg = load_world_model_config(run_dir / "world_model")
     check_world_model(ppo_meta, wm_cfg, f"the PPO policy of {run_dir}")
     for p in ref.parameters():
@@ -233,12 +238,16 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     if resume:
         found = latest_meta(ckpt, CODE_VERSION)
         if found is not None:
-            check_world_model(found[1], wm_cfg, f"the GRPO checkpoint {found[0]}")
+            what = f"the GRPO checkpoint {found[0]}"
+            check_world_model(found[1], wm_cfg, what)
+            check_ppo_lineage(found[1], run_dir, what)
+            check_same_network(found[1].get("config", {}), cfg, what)
     start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     sim = sim or _sim_of_run(run_dir)
     d_feature = int(ppo_meta["d_feature"])
     meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"],
+            "ppo": ppo_identity(run_dir), "world_model": world_model_identity(run_dir),
             "wm_architecture": policy_wm_architecture(ppo_meta)}
     slog = StageLog(out_dir / "tb", "grpo", cfg.grpo_updates, start, "GRPO (closed loop)", "update", progress)
     pool = RolloutPool(cfg.workers)

@@ -229,7 +229,9 @@ def kl_estimator_k3(logp_new: Tensor, logp_ref: Tensor) -> Tensor:
 
         k3 = exp(log rho) - log rho - 1  >= 0,   E_{a ~ pi_new}[k3] = KL(pi_new || pi_ref)
 
-    It is unbiased (E[rho] = 1) and never negative, with lower variance than -log rho. Computed as
+    It is unbiased (E[rho] = 1) and never negative, with lower variance than -log rho. Unbiased only for actions drawn
+    from pi_new: GRPO draws them from the rollout policy pi_old, so from the second epoch of an update (pi_new !=
+    pi_old) the estimate is biased — as in DeepSeekMath's GRPO, which uses it the same way. Computed as
     expm1(log rho) - log rho for accuracy near 0. For a BetaAction policy the exact alternative is
     BetaAction.kl(ref), which has no sampling noise; either can be passed as kl_to_ref to grpo_loss.
     Returns a tensor of the inputs' (common) shape.

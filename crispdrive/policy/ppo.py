@@ -9,7 +9,8 @@ batch — trajectory-level returns without GRPO's per-group normalisation).
 Any world model with the policy interface runs here (the two-branch `WorldModel`, or the single-branch
 `SingleBranchWorldModel` of "Base WM + PPO", whose policy reads [h; z]); a policy checkpoint records the architecture
 of the world model it was trained on (`wm_architecture`; absent in older checkpoints: two_branch) and is refused by a
-world model of the other one.
+world model of the other one. It also records the world-model checkpoint it was trained on, and is refused once the
+run's world model has been trained since (crispdrive.policy.lineage).
 
 Run directory: RUN/policy/{config.json, ckpt/, tb/, metrics.json}. Exact resume as in the world-model stage: the
 randomness of update k is a function of (seed, k) only.
@@ -27,11 +28,12 @@ import torch
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
-from ..world_model.train import AnyWorldModel, check_world_model_styles, load_world_model
+from ..world_model.train import AnyWorldModel, check_world_model_styles, load_world_model, load_world_model_config
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .inputs import D_MEAS
+from .lineage import check_ppo_lineage, check_same_network, check_world_model_lineage, world_model_identity
 from .losses import (clip_expert_labels, expert_action_nll, gae, normalise_advantages, ppo_policy_loss,
                      value_loss)
 from .style import StyleSpace
@@ -154,7 +156,10 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
 
         found = latest_meta(ckpt, CODE_VERSION)
         if found is not None:
-            check_world_model(found[1], model.cfg, f"the PPO checkpoint {found[0]}")
+            what = f"the PPO checkpoint {found[0]}"
+            check_world_model(found[1], model.cfg, what)
+            check_world_model_lineage(found[1], run_dir, what)
+            check_same_network(found[1].get("config", {}), cfg, what)
     start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, latents, cfg.context, progress=progress,
@@ -164,7 +169,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     space = StyleSpace()
     total = cfg.ppo_updates
     slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress)
-    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": _wm_identity(wm_dir), "d_feature": ac.d_feature,
+    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": world_model_identity(run_dir), "d_feature": ac.d_feature,
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
     bc_pool = starts.expert_steps(cfg.bc_min_speed, cfg.bc_keep_starts).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
@@ -211,13 +216,9 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     return metrics
 
 
-def _wm_identity(wm_dir: Path) -> dict:
-    latest = json.loads((wm_dir / "ckpt" / "latest.json").read_text())
-    return {"step": latest["step"], "stem": latest["stem"]}
-
-
 def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic, PolicyConfig, dict]:
-    """The newest policy of RUN: the GRPO one when there is one (stage="newest"), else PPO; or stage="ppo"/"grpo"."""
+    """The newest policy of RUN: the GRPO one when there is one (stage="newest"), else PPO; or stage="ppo"/"grpo".
+    A policy whose world model (or, for GRPO, whose PPO initialisation) has been trained since is refused."""
     run_dir = Path(run_dir)
     order = {"newest": ["grpo", "policy"], "grpo": ["grpo"], "ppo": ["policy"]}
     if stage not in order:
@@ -228,8 +229,14 @@ def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic
         found = latest_meta(run_dir / sub / "ckpt", CODE_VERSION)
         if found is None:
             continue
-        _, meta = found
-        cfg = PolicyConfig(**meta["config"])
+        stem, meta = found
+        what = f"the {'GRPO' if sub == 'grpo' else 'PPO'} policy {stem}"
+        cfg = PolicyConfig.from_dict(meta["config"], what)
+        if (run_dir / "world_model" / "ckpt" / "latest.json").exists():
+            check_world_model(meta, load_world_model_config(run_dir / "world_model"), what)
+        check_world_model_lineage(meta, run_dir, what)
+        if sub == "grpo":
+            check_ppo_lineage(meta, run_dir, what)
         ac = ActorCritic(int(meta["d_feature"]), cfg.hidden, cfg.layers, cfg.d_style)
         load_checkpoint(run_dir / sub / "ckpt", ac, CODE_VERSION)
         return ac.eval(), cfg, meta

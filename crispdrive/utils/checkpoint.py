@@ -2,7 +2,8 @@
 
     DIR/step-XXXXXXX.safetensors   module weights (safetensors)
     DIR/step-XXXXXXX.opt.pt        optimiser state(s)
-    DIR/step-XXXXXXX.json          metadata: resolved config, code version, step, anything the stage adds
+    DIR/step-XXXXXXX.json          metadata: resolved config, code version, step, a unique `ckpt_id`, anything the
+                                   stage adds (a later stage records the `ckpt_id` it was trained from)
     DIR/latest.json                pointer to the newest complete checkpoint, written last
 
 Every file goes through `atomic_write_bytes`, and `latest.json` is replaced only after the checkpoint's files are
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import io
 import json
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +36,34 @@ def save_checkpoint(ckpt_dir: Path | str, module: nn.Module, optimisers: dict[st
     buf = io.BytesIO()
     torch.save({k: o.state_dict() for k, o in optimisers.items()}, buf)
     atomic_write_bytes(stem.with_suffix(".opt.pt"), buf.getvalue())
-    atomic_write_bytes(stem.with_suffix(".json"),
-                       json.dumps({**meta, "step": step, "code_version": code_version}, indent=1).encode())
-    atomic_write_bytes(ckpt_dir / "latest.json", json.dumps({"step": step, "stem": stem.name}).encode())
+    ckpt_id = uuid.uuid4().hex  # tells two checkpoints of the same step apart (a stage trained again from scratch)
+    atomic_write_bytes(stem.with_suffix(".json"), json.dumps(
+        {**meta, "step": step, "code_version": code_version, "ckpt_id": ckpt_id}, indent=1).encode())
+    atomic_write_bytes(ckpt_dir / "latest.json",
+                       json.dumps({"step": step, "stem": stem.name, "ckpt_id": ckpt_id}).encode())
     return stem
+
+
+def checkpoint_identity(ckpt_dir: Path | str) -> dict | None:
+    """{"step", "stem", "ckpt_id"} of the newest checkpoint in DIR (ckpt_id None when written before ids existed);
+    None when DIR has none. What a later stage records to know what it was trained from."""
+    latest = Path(ckpt_dir) / "latest.json"
+    if not latest.exists():
+        return None
+    d = json.loads(latest.read_text())
+    return {"step": int(d["step"]), "stem": d["stem"], "ckpt_id": d.get("ckpt_id")}
+
+
+def same_checkpoint(recorded: dict | None, now: dict | None) -> bool:
+    """Whether a recorded identity names the checkpoint `now`; ids are compared when both have one, else the step and
+    file name (identities written before ids existed). A missing record (older runs) is not a mismatch."""
+    if recorded is None:
+        return True
+    if now is None:
+        return False
+    if recorded.get("ckpt_id") and now.get("ckpt_id"):
+        return recorded["ckpt_id"] == now["ckpt_id"]
+    return int(recorded["step"]) == int(now["step"]) and recorded.get("stem", now["stem"]) == now["stem"]
 
 
 def latest_meta(ckpt_dir: Path | str, code_version: str) -> tuple[Path, dict] | None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -102,9 +103,10 @@ def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optim
     buf = io.BytesIO()
     torch.save(opt.state_dict(), buf)
     _atomic_bytes(stem.with_suffix(".opt.pt"), buf.getvalue())
-    _atomic_bytes(stem.with_suffix(".json"), json.dumps({**meta, "step": step, "code_version": CODE_VERSION},
-                                                        indent=1).encode())
-    _atomic_bytes(ckpt_dir / "latest.json", json.dumps({"step": step, "stem": stem.name}).encode())
+    ckpt_id = uuid.uuid4().hex  # the policy stages record it (crispdrive.utils.checkpoint.checkpoint_identity)
+    _atomic_bytes(stem.with_suffix(".json"), json.dumps(
+        {**meta, "step": step, "code_version": CODE_VERSION, "ckpt_id": ckpt_id}, indent=1).encode())
+    _atomic_bytes(ckpt_dir / "latest.json", json.dumps({"step": step, "stem": stem.name, "ckpt_id": ckpt_id}).encode())
     return stem
 
 

@@ -118,7 +118,9 @@ def test_salient_mse_and_the_weighted_loss():
     recon_leaf = out.recon.detach().requires_grad_(True)
     salient_mse(x, recon_leaf).backward()
     g = recon_leaf.grad.abs().sum(1)[0]
-    assert float(g[20:23, 10:14].min()) > 0 and float(g.sum() - g[20:23, 10:14].sum()) == 0.0
+    outside = g.clone()
+    outside[20:23, 10:14] = 0.0
+    assert float(g[20:23, 10:14].min()) > 0 and float(outside.abs().max()) == 0.0
     with pytest.raises(ValueError, match="salient_weight"):
         vae_loss(x, out, beta=1e-4, salient_weight=-1.0)
 
