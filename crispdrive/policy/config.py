@@ -40,6 +40,9 @@ class PolicyConfig:
     lr: float = 3e-4
     entropy_coef: float = 1e-3
     value_coef: float = 0.5
+    # PPO value clipping: the critic's change per update limited to +-value_clip (in return units) around its values
+    # at rollout time; 0 = an unclipped squared error (docs/design.md "Value clipping")
+    value_clip: float = 0.2
     grad_clip: float = 1.0
     updates: int = 300
     # "batch": advantages standardised per batch (classic PPO); "dreamer": divided by max(1, P95 - P5 of the
@@ -105,6 +108,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.bc_label_clip={self.bc_label_clip} must be in (0, 1]")
         if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
             raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
+        if not self.value_clip >= 0:
+            raise ValueError(f"PolicyConfig.value_clip={self.value_clip} must be >= 0 (0 = no value clipping)")
         if self.batch % self.minibatches:
             raise ValueError(f"PolicyConfig.batch={self.batch} must be divisible by minibatches={self.minibatches}")
 

@@ -102,7 +102,8 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             h = ac.policy_feature(flat["x"][j], flat["alpha"][j])
             d = ac.dist(h)
             pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps)
-            vl = value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.clip_eps)
+            vl = (value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.value_clip) if cfg.value_clip > 0
+                  else value_loss(ac.value(h), flat["ret"][j]))
             ent = d.entropy().mean()
             loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
             if bc is not None and bc_weight > 0:

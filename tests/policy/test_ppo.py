@@ -312,3 +312,28 @@ def test_expert_steps_are_imitated_in_the_style_their_expert_drove(wm_run):
     assert torch.equal(StartStates(None, torch.arange(2), context=1).imitation_styles(torch.arange(2), drawn), drawn)
     with pytest.raises(ValueError, match="bc_style='episode'"):
         PolicyConfig(bc_style="episode")
+
+
+def test_value_clipping_limits_how_far_the_critic_moves_in_one_update():
+    """Returns far above the critic's values: clipped, a sample stops pulling once its value is value_clip away from
+    its rollout-time value (others still move it through the shared network); unclipped (value_clip=0) the values
+    move several times further towards the returns."""
+    moved = {}
+    for clip in (0.2, 0.0):
+        torch.manual_seed(0)
+        ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
+        cfg = PolicyConfig(batch=64, minibatches=2, epochs=8, lr=1e-2, entropy_coef=0.0, value_clip=clip,
+                           adv_norm="batch")
+        ro = _rollout()
+        ro.rewards = ro.rewards + 20.0  # lambda-returns ~ 20 per step summed, far from the critic
+        with torch.no_grad():
+            h = ac.policy_feature(ro.inputs, ro.alpha_norm[None])
+            ro.values = ac.value(h)
+            ro.logp = ac.dist(h[:-1]).log_prob(ro.actions)
+        ppo_update(ac, torch.optim.Adam(ac.parameters(), lr=cfg.lr), ro, cfg, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            moved[clip] = float((ac.value(ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None]))
+                                 - ro.values[:-1]).mean())
+    assert 0 < moved[0.2] < 3.0 and moved[0.0] > 3 * moved[0.2], moved
+    with pytest.raises(ValueError, match="value_clip=-1"):
+        PolicyConfig(value_clip=-1)
