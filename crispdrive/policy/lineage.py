@@ -45,8 +45,9 @@ def check_world_model_lineage(meta: dict, run_dir: str | Path, what: str) -> Non
     """Refuse a policy checkpoint (`meta`, described by `what`) whose world model has been trained since."""
     recorded, now = meta.get("world_model"), world_model_identity(run_dir)
     if not same_checkpoint(recorded, now):
-        raise ValueError(f"{what} was trained on the world-model checkpoint {_name(recorded)}, but {run_dir}/world_model "
-                         f"now holds {_name(now)} (trained again or further since); train the policy again: "
+        raise ValueError(f"{what} was trained on the world-model checkpoint {_name(recorded)}, but "
+                         f"{run_dir}/world_model now holds {_name(now)} (trained again or further since); train the "
+                         "policy again: "
                          f"crispdrive train-policy --run {run_dir} --no-resume, then crispdrive finetune --no-resume")
 
 
