@@ -55,13 +55,12 @@ class PolicyAgent(Agent):
                  seed: int = 0, ac: ActorCritic | None = None, cfg: PolicyConfig | None = None,
                  parts: tuple | None = None):
         """`ac`/`cfg` give a policy in memory (GRPO workers); `parts` = (world model, VAE) already loaded."""
-        from .ppo import check_world_model, load_policy
+        from .ppo import load_policy
 
         run_dir = Path(run_dir)
         self.model, self.vae = parts if parts is not None else load_parts(run_dir)
         if ac is None:
-            ac, cfg, meta = load_policy(run_dir, stage)
-            check_world_model(meta, self.model.cfg, f"the {meta.get('stage', stage)} policy of {run_dir}")
+            ac, cfg, meta = load_policy(run_dir, stage)  # refuses another architecture or a stale checkpoint
             self.stage = meta.get("stage", stage)
             # which checkpoint drives: an evaluation resumes only on results of this one (crispdrive.eval.runner)
             self.identity = {"stage": self.stage, "step": int(meta["step"]), "ckpt_id": meta.get("ckpt_id")}

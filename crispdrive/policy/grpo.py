@@ -222,7 +222,6 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     ref, ppo_cfg, ppo_meta = load_policy(run_dir, "ppo")
     cfg = cfg.override(**{k: getattr(ppo_cfg, k) for k in NETWORK_FIELDS})
     wm_cfg = load_world_model_config(run_dir / "world_model")
-    check_world_model(ppo_meta, wm_cfg, f"the PPO policy of {run_dir}")
     for p in ref.parameters():
         p.requires_grad_(False)
     ac = copy.deepcopy(ref)
