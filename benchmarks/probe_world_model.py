@@ -34,13 +34,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from crispdrive.data.format import read_static, read_window, scan_episodes  # noqa: E402
+from crispdrive.data.format import read_static  # noqa: E402
 from crispdrive.eval.probes import lead_and_nearest, mlp_probe, ridge_probe  # noqa: E402
-from crispdrive.policy.imagination import StartStates  # noqa: E402
+from crispdrive.policy.imagination import StartStates, model_rate_sequences  # noqa: E402
 from crispdrive.world_model.latent_cache import build_latent_cache  # noqa: E402
 from crispdrive.world_model.losses import batch_measurements  # noqa: E402
 from crispdrive.world_model.measurements import MEAS_KEYS  # noqa: E402
-from crispdrive.world_model.train import load_world_model  # noqa: E402
+from crispdrive.world_model.train import frame_stride, load_world_model  # noqa: E402
 
 CONTEXT = 8
 
@@ -52,16 +52,18 @@ def probe_inputs(model, latent_dir: Path) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         feats = torch.cat([st.decision_features(model, idx[i:i + 1024], "features") for i in range(0, len(idx), 1024)])
     ys, lats, vs = [], [], []
-    for rec in (r for r in scan_episodes(latent_dir) if r.length >= CONTEXT):  # StartStates.build's order
-        w = read_window(rec.path, 0, rec.length, ["ego", "agents", "agents_mask", "lat_mean", *MEAS_KEYS])
+    keys = ["lat_mean", "ego", "agents", "agents_mask", *MEAS_KEYS]
+    # every phase of every episode at the model rate, in StartStates.build's order
+    for rec, _phase, w in model_rate_sequences(latent_dir, frame_stride(model), CONTEXT, keys):
+        n = len(w["lat_mean"])
         ys.append(lead_and_nearest(np.asarray(w["ego"]), np.asarray(w["agents"]), np.asarray(w["agents_mask"])))
         lat = torch.as_tensor(np.asarray(w["lat_mean"], np.float32))
-        lats.append(lat.reshape(rec.length, -1))
+        lats.append(lat.reshape(n, -1))
         ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()
         meas = batch_measurements({k: torch.as_tensor(np.asarray(w[k]))[None] for k in MEAS_KEYS})[0] \
             if model.cfg.use_measurements else None
         with torch.no_grad():
-            vs.append(model.encoder(lat, ext.expand(rec.length, *ext.shape), meas))
+            vs.append(model.encoder(lat, ext.expand(n, *ext.shape), meas))
     cat = lambda xs: torch.cat(xs)[idx]  # noqa: E731
     return {"measurements": st.meas[idx], "world-model features": feats, "encoder output v": cat(vs),
             "VAE latents": cat(lats), "y": torch.tensor(np.concatenate(ys)).float()[idx]}

@@ -66,10 +66,10 @@ class ExpertWithReadout(PrivilegedAgent):
     @torch.no_grad()
     def act_privileged(self, obs, world) -> np.ndarray:
         f, m = self.follower, self.model
-        f.act(obs)  # one filter step on this observation (its own action is discarded)
+        window = f.observe(obs)  # the world model's update on this observation (no policy)
         action = self.expert.act_privileged(obs, world)
-        f.prev_action = torch.as_tensor(np.asarray(action, np.float32))[None]
-        feat = m.decision_features(type(f.window[-1]).stack(f.window))[-1]
+        f.commit(torch.as_tensor(np.asarray(action, np.float32))[None])
+        feat = m.decision_features(type(window[-1]).stack(window))[-1]
         self.pred.append(float(m.road_head(m.policy_input(feat, "features"))[0, 0]) * LEAD_MAX)
         return action
 

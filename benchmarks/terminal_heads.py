@@ -3,7 +3,7 @@
     python benchmarks/terminal_heads.py --run RUN [--style 0.5] [--window 32]
 
 For every episode of RUN/world_model's latent cache whose last step is a collision, the posterior over the window of
-`--window` steps ending there is filtered and the heads are read at the collision step and 5 steps (0.5 s) before:
+`--window` steps ending there is filtered and the heads are read at the collision step and 0.5 s (model steps) before:
 the reward head at style s (its c_alpha), and sigma(continuation logit). For reference the table gives the recorded
 reward of that step (the simulator's default coefficients, `crispdrive.sim.reward`) and whether it is terminal.
 These are the model's own training episodes: a head that says ~0 and 1.00 here has not learned what a collision is.
@@ -24,7 +24,7 @@ from crispdrive.data.dataset import WindowDataset  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.policy.agent import check_style  # noqa: E402
 from crispdrive.policy.style import StyleSpace  # noqa: E402
-from crispdrive.world_model.train import load_world_model, step_keys  # noqa: E402
+from crispdrive.world_model.train import frame_stride, load_world_model, step_keys  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,17 +40,23 @@ def main(argv: list[str] | None = None) -> int:
     wm_dir = args.run / "world_model"
     model = load_world_model(wm_dir).eval()
     keys = sorted(set(step_keys(model.cfg)) | {"rt_collision", "reward", "is_terminal"})
-    ds = WindowDataset(wm_dir / "latents", seq_len=args.window, keys=keys, static_keys=["extrinsics"], stride=1)
+    # model steps (crispdrive.data.timescale), phase 0: the windows ending at each episode's last step
+    ds = WindowDataset(wm_dir / "latents", seq_len=args.window, keys=keys, static_keys=["extrinsics"], stride=1,
+                       frame_stride=frame_stride(model), pad_short=True)
+    back = max(1, int(round(0.5 * model.cfg.model_hz)))  # model steps in 0.5 s
     _, alpha_norm = style_tensor(StyleSpace(), style)
     rows = []
     try:
         ends = {}  # episode -> index of its last window (the one ending at the episode's last step)
         for i in range(len(ds)):
-            ends[ds.window_index(i)[0]] = i  # windows are in start order within an episode
+            if ds.window_phase(i) == 0:
+                ends[ds.window_index(i)[0]] = i  # windows are in start order within an episode
         with torch.no_grad():
             for e, i in sorted(ends.items()):
                 item = ds[i]
-                if not bool(item["rt_collision"][-1] > 0):
+                valid = item.get("_valid")
+                last = int(valid.sum()) - 1 if valid is not None else len(item["is_terminal"]) - 1
+                if last < back or not bool((item["rt_collision"][last] > 0).any()):
                     continue
                 batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
                 feats = model.decision_features(model.observe_batch(batch))
@@ -58,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                 c_alpha = model.style_embedding(alpha_norm[None]).expand(feats.shape[0], -1)
                 r = model.reward(feats, c_alpha).numpy()
                 cont = torch.sigmoid(model.cont(feats)).numpy()
-                rows.append((ds.episode_path(e).name, float(item["reward"][-1]), bool(item["is_terminal"][-1]),
-                             float(r[-1]), float(cont[-1]), float(r[-6]), float(cont[-6])))
+                rows.append((ds.episode_path(e).name, float(item["reward"][last]), bool(item["is_terminal"][last]),
+                             float(r[last]), float(cont[last]), float(r[last - back]), float(cont[last - back])))
     finally:
         ds.close()
     print(f"{len(rows)} collision endings in {wm_dir}/latents; heads at style {style:g}")

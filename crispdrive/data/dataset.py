@@ -5,6 +5,13 @@
   one window ending exactly at the episode's last step when the stride does not land there, so every step — in
   particular the rare ``is_last``/``is_terminal`` ones — is covered. Episodes shorter than ``seq_len`` are skipped
   and counted (``skipped_short``).
+* Model rate (``frame_stride`` k > 1, ``crispdrive.data.timescale``): an item holds ``seq_len`` *model* steps, k
+  control steps apart, of one phase of an episode; each key is read by its rule (observations sampled, flags any,
+  ``prev_action`` averaged, the raw reward quantities as (seq_len, k) sub-steps with ``_substep_valid``). The index
+  holds every phase of every episode, so all recorded frames serve as observations.
+* ``pad_short``: an episode (phase) shorter than ``seq_len`` steps gives one window padded by repeating its last
+  step, and every item carries ``_valid`` (seq_len,) bool marking the real steps (the losses weight by it). Without
+  it such episodes are skipped, as before.
 * Memory: decompressed chunks live in a per-process LRU cache bounded by ``cache_bytes``; at most
   ``max_open_files`` zip files are open per process, opened lazily. Nothing open is pickled, and a forked worker
   drops whatever it inherited, so ``DataLoader(num_workers=N)`` is safe. Total cache memory is at most
@@ -31,6 +38,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from .timescale import STEP_VALID, interval_starts, model_grid, to_model_steps
 from .format import (
     CorruptEpisodeWarning,
     DatasetFormatError,
@@ -139,15 +147,23 @@ class WindowDataset(Dataset):
         stride: distance between window starts (default ``max(1, seq_len // 2)``).
         static_keys: per-episode static arrays (e.g. ``extrinsics``) to add to every item.
         max_open_files: zip files kept open per process.
-        with_index: add ``_episode`` and ``_start`` (int64 scalars) to each item.
+        with_index: add ``_episode`` and ``_start`` (int64 scalars) to each item (``_start``: the window's first
+            control step).
+        frame_stride: control steps per model step (``crispdrive.data.timescale``); 1 = every control step.
+        pad_short: keep episodes shorter than ``seq_len`` (model) steps as one padded window with ``_valid``.
     """
 
     def __init__(self, root: os.PathLike | str, seq_len: int, keys: Sequence[str] | None = None, *,
                  min_length: int | None = None, scenarios: Iterable[str] | None = None,
                  cache_bytes: int = DEFAULT_CACHE_BYTES, stride: int | None = None,
-                 static_keys: Sequence[str] = (), max_open_files: int = 8, with_index: bool = False):
+                 static_keys: Sequence[str] = (), max_open_files: int = 8, with_index: bool = False,
+                 frame_stride: int = 1, pad_short: bool = False):
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len}")
+        if int(frame_stride) < 1:
+            raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+        self.frame_stride = int(frame_stride)
+        self.pad_short = bool(pad_short)
         self.root = Path(root)
         self.seq_len = int(seq_len)
         self.stride = int(stride) if stride is not None else max(1, self.seq_len // 2)
@@ -159,7 +175,8 @@ class WindowDataset(Dataset):
         open_dataset(self.root)
         records = scan_episodes(self.root)
         self.n_files = len(records)
-        need = max(self.seq_len, int(min_length or 0))
+        # control steps an episode needs: seq_len model steps of one phase, unless short episodes are padded
+        need = max(1 if self.pad_short else (self.seq_len - 1) * self.frame_stride + 1, int(min_length or 0))
         wanted = None if scenarios is None else {str(s) for s in scenarios}
         self.skipped_scenario = 0
         self.skipped_short = 0
@@ -185,6 +202,8 @@ class WindowDataset(Dataset):
             raise ValueError(f"static_keys {sorted(clash)} clash with step keys of the same name")
         if self.with_index and {"_episode", "_start"} & (set(self.keys) | set(self.static_keys)):
             raise ValueError("with_index=True adds '_episode' and '_start', which clash with stored keys")
+        if self.pad_short and STEP_VALID in set(self.keys) | set(self.static_keys):
+            raise ValueError(f"pad_short=True adds {STEP_VALID!r}, which clashes with a stored key")
         kept, absent = [], set()
         for r in selected:
             lacks = {k for k in self.keys if k not in r.steps} | {k for k in self.static_keys if k not in r.static}
@@ -222,13 +241,21 @@ class WindowDataset(Dataset):
         self._paths: list[str] = [os.fspath(r.path) for r in kept]
         self._lengths = np.array([r.length for r in kept], dtype=np.int64)
         self.scenario_names: list[str | None] = [r.scenario for r in kept]
-        eps, starts = [], []
+        eps, starts, phases = [], [], []
+        k, L = self.frame_stride, self.seq_len
         for e, T in enumerate(self._lengths.tolist()):
-            s = np.arange(0, T - self.seq_len + 1, self.stride, dtype=np.int64)
-            if s[-1] != T - self.seq_len:
-                s = np.append(s, T - self.seq_len)
-            eps.append(np.full(len(s), e, dtype=np.int32))
-            starts.append(s.astype(np.int32))
+            for p in range(min(k, T)) if k > 1 else (0,):
+                n = len(model_grid(T, k, p)) if k > 1 else T  # model steps of this phase
+                if n >= L:
+                    s = np.arange(0, n - L + 1, self.stride, dtype=np.int64)
+                    if s[-1] != n - L:
+                        s = np.append(s, n - L)
+                else:  # only with pad_short (or min_length below seq_len with stride 1): one padded window
+                    s = np.zeros(1, np.int64)
+                eps.append(np.full(len(s), e, dtype=np.int32))
+                starts.append(s.astype(np.int32))
+                phases.append(np.full(len(s), p, dtype=np.int16))
+        self._phase = np.concatenate(phases)
         self._ep = np.concatenate(eps)
         self._start = np.concatenate(starts)
         self._probe = _probe_step(len(self._ep))
@@ -284,8 +311,12 @@ class WindowDataset(Dataset):
         return Path(self._paths[e])
 
     def window_index(self, i: int) -> tuple[int, int]:
-        """(episode, start) of item ``i``."""
+        """(episode, start) of item ``i`` (start in model steps of its phase, ``window_phase``)."""
         return int(self._ep[i]), int(self._start[i])
+
+    def window_phase(self, i: int) -> int:
+        """The phase (first control step mod frame_stride) of item ``i``."""
+        return int(self._phase[i])
 
     def summary(self) -> str:
         return (f"{len(self)} windows x {self.seq_len} steps from {self.num_episodes} episodes in {self.root} "
@@ -313,7 +344,7 @@ class WindowDataset(Dataset):
         self._readers[e] = r
         return r
 
-    def _read(self, e: int, start: int) -> dict[str, np.ndarray]:
+    def _read(self, e: int, start: int, phase: int = 0) -> dict[str, np.ndarray]:
         reader = self._reader(e)
 
         def get_chunk(key: str, c: int) -> np.ndarray:
@@ -330,7 +361,22 @@ class WindowDataset(Dataset):
                 self._cache.put(ck, arr)
             return arr
 
-        out = assemble_window(reader.header, get_chunk, start, self.seq_len, self.keys, self._paths[e])
+        T, k = int(self._lengths[e]), self.frame_stride
+        if k == 1:
+            grid = np.arange(start, min(T, start + self.seq_len), dtype=np.int64)
+            lo, n = int(grid[0]), len(grid)
+            out = assemble_window(reader.header, get_chunk, lo, n, self.keys, self._paths[e])
+        else:
+            full = model_grid(T, k, phase)
+            grid = full[start:start + self.seq_len]
+            lo = int(interval_starts(full)[start])
+            raw = assemble_window(reader.header, get_chunk, lo, int(grid[-1]) - lo + 1, self.keys, self._paths[e])
+            out = to_model_steps(raw, lo, grid, interval_starts(full)[start:start + self.seq_len], k)
+        if self.pad_short:
+            m = len(grid)
+            if m < self.seq_len:
+                out = {key: np.concatenate([a, np.repeat(a[-1:], self.seq_len - m, axis=0)]) for key, a in out.items()}
+            out[STEP_VALID] = np.arange(self.seq_len) < m
         for k in self.static_keys:
             ck = (e, "\0static", k)
             arr = self._cache.get(ck)
@@ -340,11 +386,11 @@ class WindowDataset(Dataset):
             out[k] = arr.copy()
         return out
 
-    def _try_read(self, e: int, start: int) -> dict[str, np.ndarray] | None:
+    def _try_read(self, e: int, start: int, phase: int = 0) -> dict[str, np.ndarray] | None:
         if e in self._bad_files:
             return None
         try:
-            return self._read(e, start)
+            return self._read(e, start, phase)
         except (EpisodeCorruptError, DatasetFormatError, OSError, KeyError) as exc:
             # KeyError: the file was replaced by one without the indexed keys
             reason = exc.reason if isinstance(exc, EpisodeCorruptError) else f"{type(exc).__name__}: {exc}"
@@ -366,13 +412,15 @@ class WindowDataset(Dataset):
             raise IndexError(f"index {i} out of range for dataset of {n} windows")
         for k in range(n):
             j = (i + k * self._probe) % n
-            e, start = int(self._ep[j]), int(self._start[j])
-            arrays = self._try_read(e, start)
+            e, start, phase = int(self._ep[j]), int(self._start[j]), int(self._phase[j])
+            arrays = self._try_read(e, start, phase)
             if arrays is not None:
                 item = {key: torch.from_numpy(_native(a)) for key, a in arrays.items()}
                 if self.with_index:
+                    first = start if self.frame_stride == 1 else int(model_grid(int(self._lengths[e]),
+                                                                                 self.frame_stride, phase)[start])
                     item["_episode"] = torch.tensor(e, dtype=torch.int64)
-                    item["_start"] = torch.tensor(start, dtype=torch.int64)
+                    item["_start"] = torch.tensor(first, dtype=torch.int64)
                 return item
         raise RuntimeError(f"no readable window left in {self.root}: every episode file is corrupt")
 

@@ -4,14 +4,16 @@ has the definitions and the caveats; in short:
 
 Rollouts. For each held-out episode (recorded with ``crispdrive collect --semantic``) and each of
 ``windows_per_episode`` seeded window starts s, the model observes ``context`` steps (s .. s+context-1; posterior),
-then imagines with the logged actions (prior only) up to the longest horizon H_max = round(max(horizons_s) * hz)
-steps (hz: the episodes' control rate, 10 Hz -> 100 steps at 10 s). Imagined step k (1-based) is compared with the
-real frame at s + context - 1 + k. Every camera's imagined latent map goes through the world model's VAE decoder
+then imagines with the logged actions (prior only) up to the longest horizon H_max = round(max(horizons_s) * model_hz)
+model steps (the world model's rate, ``WorldModelConfig.model_hz``: 2 Hz -> 20 steps at 10 s). Steps are model steps
+read from the control-rate episodes every ``stride`` = control_hz / model_hz control steps (crispdrive.data.timescale:
+the logged actions averaged over each interval); s is a control step, model step i of the window is control step
+s + i * stride, and imagined step k (1-based) is compared with the real frame of model step context - 1 + k. Every camera's imagined latent map goes through the world model's VAE decoder
 (``load_world_model_vae``: the pretrained VAE on the latent path, the jointly fine-tuned one on the pixel path);
 real frames are taken at the same VAE size S (area-downsampled). Episodes too short for context + H_max steps, or
 without semantic masks, are skipped and counted.
 
-Per horizon h (H = round(h * hz) steps), every number is computed on the band of the L = min(clip_len, H) imagined
+Per horizon h (H = round(h * model_hz) model steps), every number is computed on the band of the L = min(clip_len, H) imagined
 steps ending at H (steps H-L+1 .. H), all cameras, all windows:
 - FID: Fréchet distance of frame features, real vs imagined band frames (N = windows * cameras * L frames a side).
 - FVD: Fréchet distance of clip embeddings, one clip per (window, camera): the band as an L-frame clip.
@@ -51,6 +53,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..data.timescale import episode_control_hz, interval_starts, model_stride, to_model_steps
 from .frechet import frechet_features
 from .segmentation import AGENT, EXTRACTOR_LABEL, LANE_MARKING, SegNet, group_semantic, iou_counts, load_segmenter
 
@@ -174,14 +177,7 @@ def _check_horizons(horizons_s) -> list[float]:
 
 
 def _episode_hz(rec) -> float:
-    meta = rec.meta
-    sim = meta.get("sim_config")
-    if isinstance(sim, dict) and sim.get("control_hz"):
-        return float(sim["control_hz"])
-    cfg = meta.get("config")
-    if isinstance(cfg, dict) and cfg.get("hz"):
-        return float(cfg["hz"])
-    return DEFAULT_HZ
+    return episode_control_hz(rec.meta)
 
 
 def _interleave(recs: list) -> list:
@@ -224,7 +220,7 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
     prior samples) is a function of ``seed``. Returns a JSON-able dict (``format_table`` prints it)."""
     from ..data.format import read_static, read_window, scan_episodes
     from ..world_model.measurements import MEAS_KEYS
-    from ..world_model.train import load_world_model, load_world_model_vae
+    from ..world_model.train import load_world_model, load_world_model_config, load_world_model_vae
     from ..world_model.vae import prepare_images
 
     t_start = time.time()
@@ -261,20 +257,24 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
     if len(hz_all) != 1:
         raise ValueError(f"data_dir={os.fspath(data)!r}: episodes have different control rates {sorted(hz_all)} Hz")
     hz = hz_all.pop()
-    steps_h = [int(round(h * hz)) for h in hs]
+    model_hz = float(load_world_model_config(wm).model_hz)
+    stride = model_stride(hz, model_hz)
+    steps_h = [int(round(h * model_hz)) for h in hs]
     for h, k in zip(hs, steps_h):
         if k < 2:
-            raise ValueError(f"horizons_s: {h:g} s is {k} step(s) at {hz:g} Hz; each horizon needs >= 2 steps")
+            raise ValueError(f"horizons_s: {h:g} s is {k} step(s) at the world model's {model_hz:g} Hz; each horizon "
+                             "needs >= 2 steps")
     h_max = max(steps_h)
-    need = context + h_max
+    need_model = context + h_max  # model steps of a window
+    need = (need_model - 1) * stride + 1  # control steps they span
     with_sem = [r for r in recs if "semantic" in r.steps]
     if not with_sem:
         raise ValueError(f"data_dir={os.fspath(data)!r}: none of its {len(recs)} episodes holds semantic masks, which "
                          "NTA/NTL-IoU compare against; collect held-out data with crispdrive collect --semantic")
     long_enough = [r for r in with_sem if r.length >= need]
     if not long_enough:
-        raise ValueError(f"horizons_s: the longest horizon {max(hs):g} s is {h_max} steps at {hz:g} Hz; with "
-                         f"context={context} the episodes need >= {need} steps, but the longest episode with "
+        raise ValueError(f"horizons_s: the longest horizon {max(hs):g} s is {h_max} steps at {model_hz:g} Hz; with "
+                         f"context={context} the episodes need >= {need} control steps, but the longest episode with "
                          f"semantic masks in {os.fspath(data)} has {max(r.length for r in with_sem)} (shorten "
                          "horizons_s or context, or collect longer episodes)")
     chosen = _interleave(long_enough)
@@ -345,7 +345,11 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
         with torch.random.fork_rng(devices=fork_devices), torch.inference_mode():
             torch.manual_seed(seed)
             for r, s0 in windows:
-                w = read_window(r.path, s0, need, keys)
+                grid = s0 + stride * np.arange(need_model, dtype=np.int64)
+                starts = np.maximum(interval_starts(grid), 0)
+                starts[0] = max(0, s0 - stride + 1)
+                lo = int(starts[0])
+                w = to_model_steps(read_window(r.path, lo, int(grid[-1]) - lo + 1, keys), lo, grid, starts, stride)
                 ext = torch.as_tensor(read_static(r.path, ["extrinsics"])["extrinsics"]).float()[None].to(device)
                 # only the frames that are observed (context) or compared (bands) go through the VAE
                 enc_steps = list(range(context)) + [context + k for k in band_idx]
@@ -440,7 +444,8 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
     return {
         "version": OPENLOOP_VERSION,
         "world_model": os.fspath(wm), "checkpoint_step": int(ckpt.get("step", -1)), "recon_target": cfg.recon_target,
-        "data": os.fspath(data), "hz": hz, "context": context, "clip_len": clip_len,
+        "data": os.fspath(data), "hz": hz, "model_hz": model_hz, "stride": stride, "context": context,
+        "clip_len": clip_len,
         "windows_per_episode": windows_per_episode, "seed": seed, "vae_image_size": S, "mask_size": [H, W],
         "extractor": frame_fx.label, "fvd_extractor": fvd_label, "segmenter": f"{EXTRACTOR_LABEL}: {seg_src}",
         "episodes": {"found": len(recs), "without_semantic": len(recs) - len(with_sem),
@@ -466,7 +471,8 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
 def format_table(res: dict[str, Any]) -> str:
     """A small text table of ``openloop_metrics``' result (sample counts in brackets)."""
     lines = [f"open-loop rollouts: {res['episodes']['used']} episodes, {res['episodes']['windows']} windows, "
-             f"context {res['context']} steps, {res['hz']:g} Hz ({res['recon_target']} world model, step "
+             f"context {res['context']} model steps at {res.get('model_hz', res['hz']):g} Hz (episodes at "
+             f"{res['hz']:g} Hz) ({res['recon_target']} world model, step "
              f"{res['checkpoint_step']})",
              f"FID features: {res['extractor']}",
              f"FVD features: {res['fvd_extractor']}",

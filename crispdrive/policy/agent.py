@@ -2,8 +2,17 @@
 never from ground truth.
 
 At each control step it encodes the 6 camera images with the frozen image VAE, updates the world model's posterior
-(one recurrent step with the previous action), computes e~ over the causal prefix of its last `context` posterior
-states — the prefix length imagination trained on — and acts on [feature; c_alpha]. The style is set per episode
+and acts on [feature; c_alpha], e~ computed over the causal prefix of the last `context` posterior states — the
+prefix length imagination trained on.
+
+Model rate and control rate (docs/design.md "Time scale"): the world model steps every `stride` = control_hz /
+model_hz control steps (0.5 s at the paper's 2 Hz), while the car is controlled at 10 Hz. The agent keeps one
+filter per phase, `stride` of them interleaved: at control step t the filter of phase t mod stride takes its next
+model step, from its own state 0.5 s earlier, the new frames and the mean of the actions applied since — exactly
+the steps the world model was trained on (every phase of every episode, crispdrive.data.timescale) — and the policy
+acts on that filter's state. So every control step acts on a fresh observation (no 0.5 s hold: emergency braking
+reacts at 10 Hz), each action is the first of a plan the policy scores for a 0.5 s model step, and the next control
+step re-decides from the next filter (receding horizon). The style is set per episode
 (`setup(style)`), any s in [0, 1]. With `obs_measurements` the policy also reads the step's speed, command and
 target point directly (crispdrive.policy.inputs). Deterministic by default (the mode of the Beta policy); `sample=True` draws
 actions (GRPO rollouts) and `record=True` keeps what GRPO needs to recompute log-probabilities.
@@ -22,7 +31,7 @@ import torch
 
 from ..eval.agents import Agent, CameraObservation
 from ..world_model.measurements import measurement_vector
-from ..world_model.train import check_world_model_styles, load_world_model, load_world_model_vae
+from ..world_model.train import check_world_model_styles, frame_stride, load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
@@ -67,6 +76,7 @@ class PolicyAgent(Agent):
         else:
             self.stage = stage
         self.ac, self.cfg = ac.eval(), cfg
+        self.stride = frame_stride(self.model)
         self.name = f"policy:{run_dir.name}:{self.stage}"
         self.sample, self.record = sample, record
         self.space = StyleSpace()
@@ -81,13 +91,19 @@ class PolicyAgent(Agent):
 
     def reset(self, route_id: str, seed: int) -> None:
         self.first = True
-        self.window: list = []  # the model's ObservedStates / SingleObservedStates of the last `context` steps
+        self.t = 0  # control steps since the episode began
+        # per phase: the model's ObservedStates / SingleObservedStates of its last `context` model steps
+        self.slots: list[list | None] = [None] * self.stride
+        self.executed: list[torch.Tensor] = []  # the actions of the last `stride` control steps
         self.trace: dict[str, list] = {"inputs": [], "actions": [], "logp": []}
         if self.sample:
             self.generator.manual_seed(self.sample_seed * 1_000_003 + int(seed))
 
     @torch.no_grad()
-    def act(self, obs: CameraObservation) -> np.ndarray:
+    def observe(self, obs: CameraObservation) -> list:
+        """The world-model update of this control step: the filter of phase t mod stride takes its model step on
+        the observation. Returns that filter's window (its last `context` states, newest last). Call `commit` with
+        the action executed at this step before the next `observe`."""
         m, cfg = self.model, self.model.cfg
         imgs = np.asarray(obs.images)
         if imgs.ndim != 4 or imgs.shape[0] != cfg.num_cameras:
@@ -100,14 +116,30 @@ class PolicyAgent(Agent):
         target = torch.as_tensor(np.asarray(obs.target_point), dtype=torch.float32)[None]
         meas = measurement_vector(speed, command, target) if cfg.use_measurements else None
         v = m.encoder(lat, ext, meas)
-        if self.first:
-            state = m.filter_step(None, v, None)
-        else:
-            state = m.filter_step(self.window[-1], v, self.prev_action)
-        self.window = (self.window + [state])[-self.cfg.context:]
-        feat = m.policy_input(m.decision_features(type(state).stack(self.window))[-1], self.cfg.policy_input)
+        phase = self.t % self.stride
+        window = self.slots[phase]
+        if window is None:  # this phase's first model step: its interval holds the episode's first control step
+            window, state = [], m.filter_step(None, v, None)
+        else:  # the mean action applied since this phase's last model step (timescale rule "mean")
+            state = m.filter_step(window[-1], v, torch.stack(self.executed[-self.stride:]).mean(0))
+        window = (window + [state])[-self.cfg.context:]
+        self.slots[phase] = window
+        self._observed = observed_measurements(speed, command, target)
+        return window
+
+    def commit(self, action: torch.Tensor) -> None:
+        """The action (1, 2) executed at this control step; the filters average it into their next model step."""
+        self.executed = (self.executed + [torch.as_tensor(action, dtype=torch.float32).reshape(1, -1)])[-self.stride:]
+        self.t += 1
+        self.first = False
+
+    @torch.no_grad()
+    def act(self, obs: CameraObservation) -> np.ndarray:
+        m = self.model
+        window = self.observe(obs)
+        feat = m.policy_input(m.decision_features(type(window[-1]).stack(window))[-1], self.cfg.policy_input)
         if self.cfg.obs_measurements:
-            feat = with_observed(feat, observed_measurements(speed, command, target))
+            feat = with_observed(feat, self._observed)
         dist = self.ac.dist(self.ac.policy_feature(feat, self.alpha_norm[None]))
         if self.sample:
             a = _seeded_sample(dist, self.generator)
@@ -118,8 +150,7 @@ class PolicyAgent(Agent):
             self.trace["inputs"].append(feat[0].numpy().copy())
             self.trace["actions"].append(a[0].numpy().copy())
             self.trace["logp"].append(float(dist.log_prob(a)[0]))
-        self.prev_action = a
-        self.first = False
+        self.commit(a)
         return a[0].numpy().astype(np.float32)
 
 

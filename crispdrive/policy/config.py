@@ -32,6 +32,10 @@ class PolicyConfig:
     # how the observed start states are filtered: "samples" = the world model's training filter (recurrence driven by
     # posterior samples), "means" = the driving agent's filter (posterior means), docs/design.md
     start_states: str = "samples"
+    # weight each imagined step's actor, critic and entropy terms by the predicted probability that it is reached
+    # (the product of the predicted continuations before it): steps after a predicted end count for nothing
+    # (losses.continuation_weights; False = every step weighs 1)
+    weight_by_continuation: bool = True
     gamma: float = 0.99
     lam: float = 0.95
     clip_eps: float = 0.2
@@ -149,9 +153,10 @@ PRESETS: dict[str, PolicyConfig] = {
     # demo: the expert-action term and the observed measurements (not in the paper; docs/design.md, BENCHMARKS.md)
     "demo": PolicyConfig(batch=512, updates=100, bc_coef=1.0, bc_final=1.0, obs_measurements=True, grpo_updates=6,
                          groups_per_update=3, group_size=4, grpo_max_steps=200, checkpoint_every=25),
-    # The paper: 100,000 imagined episodes at tau = 6 (~100 updates of 1024), K = 6 closed-loop rollouts per group.
-    "paper": PolicyConfig(batch=1024, updates=100, grpo_updates=200, groups_per_update=8, group_size=6,
-                          grpo_max_steps=1000, workers=8),
+    # The paper: 100,000 imagined episodes at tau = 6 (~100 updates of 1024), K = 6 closed-loop rollouts per group,
+    # the policy reading h = [e~; c] (policy_input="e_tilde": the relevance decomposition is the policy's bottleneck).
+    "paper": PolicyConfig(policy_input="e_tilde", batch=1024, updates=100, grpo_updates=200, groups_per_update=8,
+                          group_size=6, grpo_max_steps=1000, workers=8),
 }
 
 

@@ -1,6 +1,7 @@
 """Imagined rollouts of the frozen world model for PPO (paper Sec. III-B-2, eq. conditioned_rollout).
 
-Start states: the world model is frozen, so the posterior state of every step of every training episode is computed
+Start states: the world model is frozen, so the posterior state of every model step of every phase of every training
+episode (crispdrive.data.timescale: the episodes read every control_hz / model_hz control steps) is computed
 once (`StartStates.build`) and rollouts start from states drawn from that table — with the `context` observed steps
 before each start, which open the causal prefix of e~ just as a driving agent's recent posterior states do.
 
@@ -22,10 +23,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.format import read_static, read_window, scan_episodes
+from ..data.format import read_static, scan_episodes
+from ..data.timescale import model_grid, read_model_steps
 from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
-from ..world_model.train import AnyWorldModel, step_keys
+from ..world_model.train import AnyWorldModel, frame_stride, step_keys
 from .actor_critic import ActorCritic, style_tensor
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
@@ -46,6 +48,30 @@ def _agent_filter(model: AnyWorldModel, batch: dict):
         st = model.filter_step(None if k == 0 or bool(is_first[0, k]) else st, v[:, k], prev_action[:, k])
         out.append(st)
     return type(st).stack(out).map(lambda x: x[:, 0])
+
+
+def model_rate_sequences(latent_dir: str | Path, stride: int, context: int, keys: list[str],
+                         extra: tuple[str, ...] = (), progress: bool = False, max_steps: int | None = None):
+    """(record, phase, model-rate steps) of every phase of every episode of `latent_dir` with at least `context`
+    model steps (crispdrive.data.timescale), in one fixed order — the order of `StartStates.build`'s states, so a
+    script can line its own per-step quantities up with them. `extra` keys are read where the episode has them."""
+    recs = [r for r in scan_episodes(latent_dir) if len(model_grid(r.length, stride)) >= context]
+    it = recs
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(recs, desc="start states", unit="episode")
+    total = 0
+    for rec in it:
+        if max_steps is not None and total >= max_steps:
+            break
+        want = list(keys) + [k for k in extra if k in rec.steps and k not in keys]
+        for phase in range(min(stride, rec.length)):
+            w = read_model_steps(rec.path, rec.length, want, stride, phase)
+            if len(w[want[0]]) < context:
+                continue
+            total += len(w[want[0]])
+            yield rec, phase, w
 
 
 @dataclass
@@ -86,46 +112,44 @@ class StartStates:
         on exactly the states it meets in closed loop (docs/design.md)."""
         if recurrence not in START_STATES:
             raise ValueError(f"start_states={recurrence!r}; allowed: {', '.join(START_STATES)}")
-        recs = [r for r in scan_episodes(latent_dir) if r.length >= context]
-        if not recs:
-            raise ValueError(f"{latent_dir}: no cached episode of at least context={context} steps")
+        stride = frame_stride(model)
         keys = [k for k in step_keys(model.cfg) if k.startswith(("lat_mean", "prev_action", "is_first"))] + \
             ["speed", "command", "target_point"]
-        states, actions, speed, meas, styles = [], [], [], [], []
-        valid, offset = [], 0
-        it = recs
-        if progress:
-            from tqdm import tqdm
-
-            it = tqdm(recs, desc="start states", unit="episode")
-        for rec in it:
-            if offset >= max_steps:
-                break
+        recs = [r for r in scan_episodes(latent_dir) if len(model_grid(r.length, stride)) >= context]
+        if not recs:
+            raise ValueError(f"{latent_dir}: no cached episode of at least context={context} model steps "
+                             f"({stride} control steps each)")
+        for rec in recs:
             missing = [k for k in keys if k not in rec.steps]
             if missing:
                 raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive collect); "
                                  "the policy's start states need them")
-            # the imitation label: the expert's decision before the collection noise (older data: the executed one)
-            label = "expert_action" if "expert_action" in rec.steps else "action"
-            w = read_window(rec.path, 0, rec.length, keys + [label])
+        states, actions, speed, meas, styles = [], [], [], [], []
+        valid, offset = [], 0
+        for rec, phase, w in model_rate_sequences(latent_dir, stride, context, keys, extra=("expert_action", "action"),
+                                                  progress=progress, max_steps=max_steps):
+            n = len(w["is_first"])
+            label = "expert_action" if "expert_action" in w else "action"
+            w.pop("action" if label == "expert_action" else "expert_action", None)
+            static = read_static(rec.path, ["extrinsics"])["extrinsics"]
             actions.append(torch.as_tensor(np.asarray(w.pop(label)), dtype=torch.float32))
             speed.append(torch.as_tensor(np.asarray(w["speed"]), dtype=torch.float32).reshape(-1))
             s = rec.meta.get("expert_style")
-            styles.append(torch.full((rec.length,), float("nan") if s is None else float(s)))
+            styles.append(torch.full((n,), float("nan") if s is None else float(s)))
             meas.append(observed_measurements(speed[-1], torch.as_tensor(np.asarray(w["command"])).reshape(-1),
                                               torch.as_tensor(np.asarray(w["target_point"]),
                                                               dtype=torch.float32).reshape(-1, 2)))
             if not model.cfg.use_measurements:
                 w = {k: v for k, v in w.items() if k not in ("speed", "command", "target_point")}
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
-            batch["extrinsics"] = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
+            batch["extrinsics"] = torch.as_tensor(static).float()[None]
             # The agent acts on posterior means (crispdrive.policy.agent); imagination starts from the same.
             if recurrence == "means":
                 states.append(_agent_filter(model, batch))
             else:
                 states.append(model.observed_states(model.observe_batch(batch)).map(lambda x: x[:, 0]))
-            valid.append(torch.arange(offset + context - 1, offset + rec.length))
-            offset += rec.length
+            valid.append(torch.arange(offset + context - 1, offset + n))
+            offset += n
         return cls(type(states[0]).cat(states), torch.cat(valid), context=context, actions=torch.cat(actions),
                    speed=torch.cat(speed), meas=torch.cat(meas), expert_style=torch.cat(styles))
 

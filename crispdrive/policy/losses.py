@@ -111,28 +111,48 @@ def _ratio_stats(ratio: Tensor, clip_eps: float) -> dict[str, float]:
         }
 
 
+def continuation_weights(continues: Tensor) -> Tensor:
+    """Weights (T, B) of the imagined steps 0..T-1: the predicted probability that step t is reached,
+    w_0 = 1, w_t = prod_{i<t} c_i, with c_i = continues[i] the probability the episode continues after step i —
+    so a step after a predicted collision counts for (almost) nothing (DreamerV3 weights its losses the same way)."""
+    fn = "continuation_weights"
+    _check_tensor(fn, "continues", continues)
+    if continues.dim() != 2:
+        raise ValueError(f"{fn}: continues must be (T, B), got {_shape(continues)}")
+    c = continues.detach()
+    return torch.cumprod(torch.cat([torch.ones_like(c[:1]), c[:-1]]), 0)
+
+
+def _weighted_mean(x: Tensor, weights: Tensor | None) -> Tensor:
+    return x.mean() if weights is None else (x * weights.detach()).mean()
+
+
 def ppo_policy_loss(
-    logp_new: Tensor, logp_old: Tensor, adv: Tensor, clip_eps: float
+    logp_new: Tensor, logp_old: Tensor, adv: Tensor, clip_eps: float, weights: Tensor | None = None
 ) -> tuple[Tensor, dict[str, float]]:
     """PPO clipped surrogate loss.
 
         r = exp(logp_new - logp_old)
-        L = -mean( min(r A, clip(r, 1 - eps, 1 + eps) A) )
+        L = -mean( w min(r A, clip(r, 1 - eps, 1 + eps) A) )
 
-    logp_old and adv are treated as constants. Inputs share any shape. stats: 'clip_frac' (fraction with
-    |r - 1| > eps) and 'approx_kl' (mean of (r - 1) - log r, an estimate of KL(old || new)).
+    logp_old, adv and the per-element weights w (default 1; `continuation_weights`) are treated as constants.
+    Inputs share any shape. stats: 'clip_frac' (fraction with |r - 1| > eps) and 'approx_kl' (mean of
+    (r - 1) - log r, an estimate of KL(old || new)).
     """
     surr, ratio = _ratio_surrogate("ppo_policy_loss", logp_new, logp_old, adv, clip_eps)
-    return -surr.mean(), _ratio_stats(ratio, clip_eps)
+    if weights is not None:
+        _check_same("ppo_policy_loss", "logp_new", logp_new, weights=weights)
+    return -_weighted_mean(surr, weights), _ratio_stats(ratio, clip_eps)
 
 
 def value_loss(
-    v_pred: Tensor, v_target: Tensor, v_old: Tensor | None = None, clip_eps: float | None = None
+    v_pred: Tensor, v_target: Tensor, v_old: Tensor | None = None, clip_eps: float | None = None,
+    weights: Tensor | None = None
 ) -> Tensor:
-    """Critic regression loss, L = 0.5 mean (v_pred - v_target)^2.
+    """Critic regression loss, L = 0.5 mean w (v_pred - v_target)^2 (w: per-element weights, default 1).
 
     With v_old and clip_eps (PPO value clipping): v_clip = v_old + clip(v_pred - v_old, -eps, eps) and
-    L = 0.5 mean max((v_pred - v_target)^2, (v_clip - v_target)^2). v_target and v_old are treated as constants.
+    L = 0.5 mean w max((v_pred - v_target)^2, (v_clip - v_target)^2). v_target and v_old are treated as constants.
     """
     fn = "value_loss"
     _check_tensor(fn, "v_pred", v_pred)
@@ -141,8 +161,10 @@ def value_loss(
         raise ValueError(f"{fn}: v_pred is empty")
     target = v_target.detach()
     err = (v_pred - target).pow(2)
+    if weights is not None:
+        _check_same(fn, "v_pred", v_pred, weights=weights)
     if v_old is None and clip_eps is None:
-        return 0.5 * err.mean()
+        return 0.5 * _weighted_mean(err, weights)
     if v_old is None or clip_eps is None:
         raise ValueError(f"{fn}: v_old and clip_eps must be given together (got v_old={v_old is not None}, "
                          f"clip_eps={clip_eps!r})")
@@ -150,7 +172,7 @@ def value_loss(
     _check_scalar(fn, "clip_eps", clip_eps, 0.0, math.inf, lo_open=True)
     old = v_old.detach()
     v_clip = old + (v_pred - old).clamp(-clip_eps, clip_eps)
-    return 0.5 * torch.maximum(err, (v_clip - target).pow(2)).mean()
+    return 0.5 * _weighted_mean(torch.maximum(err, (v_clip - target).pow(2)), weights)
 
 
 def normalise_advantages(adv: Tensor, eps: float = 1e-8) -> Tensor:

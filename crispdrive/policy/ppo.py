@@ -28,14 +28,15 @@ import torch
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
-from ..world_model.train import AnyWorldModel, check_world_model_styles, load_world_model, load_world_model_config
+from ..world_model.train import (AnyWorldModel, check_world_model_styles, load_world_model, load_world_model_config,
+                                 policy_latents)
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .inputs import D_MEAS
 from .lineage import check_ppo_lineage, check_same_network, check_world_model_lineage, world_model_identity
-from .losses import (clip_expert_labels, expert_action_nll, gae, normalise_advantages, ppo_policy_loss,
-                     value_loss)
+from .losses import (clip_expert_labels, continuation_weights, expert_action_nll, gae, normalise_advantages,
+                     ppo_policy_loss, value_loss)
 from .style import StyleSpace
 
 CODE_VERSION = "crispdrive-policy-1"
@@ -86,7 +87,10 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
     tau, b = ro.actions.shape[:2]
     flat = {"x": ro.inputs[:-1].reshape(tau * b, -1), "a": ro.actions.reshape(tau * b, -1),
             "logp": ro.logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1),
-            "v_old": ro.values[:-1].reshape(-1), "alpha": ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1)}
+            "v_old": ro.values[:-1].reshape(-1), "alpha": ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1),
+            # each imagined step weighted by the predicted chance it is reached (1 everywhere when switched off)
+            "w": (continuation_weights(ro.continues) if cfg.weight_by_continuation
+                  else torch.ones_like(ro.continues)).reshape(-1)}
     if cfg.variant != "trajectory_return":
         if cfg.adv_norm == "batch":
             flat["adv"] = normalise_advantages(flat["adv"])
@@ -101,10 +105,11 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             j = perm[i * mb:(i + 1) * mb]
             h = ac.policy_feature(flat["x"][j], flat["alpha"][j])
             d = ac.dist(h)
-            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps)
-            vl = (value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.value_clip) if cfg.value_clip > 0
-                  else value_loss(ac.value(h), flat["ret"][j]))
-            ent = d.entropy().mean()
+            w = flat["w"][j] if cfg.weight_by_continuation else None
+            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps, w)
+            vl = (value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.value_clip, w) if cfg.value_clip > 0
+                  else value_loss(ac.value(h), flat["ret"][j], weights=w))
+            ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
             loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
             if bc is not None and bc_weight > 0:
                 k = torch.randint(bc[0].shape[0], (mb,), generator=generator)
@@ -140,12 +145,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     model = load_world_model(wm_dir, device="cpu").eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    latents = wm_dir / "latents"
-    if not latents.is_dir():
-        raise ValueError(f"{latents}: no latent cache. PPO's start states are read from the latent cache the world "
-                         "model was trained on; a pixel-path world model (recon_target=pixels) has none yet — build "
-                         "one with crispdrive.world_model.latent_cache.build_latent_cache and the VAE of "
-                         "load_world_model_vae (not automated yet)")
+    # the latent cache the world model trained on; a pixel-path one's dataset encoded with its fine-tuned VAE
+    latents = policy_latents(wm_dir, progress=progress)
     out_dir = run_dir / "policy"
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)

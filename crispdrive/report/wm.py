@@ -71,12 +71,16 @@ def camera_strip(run: Path, data: Path | None, out_png: Path, horizon_s: float =
     if not (data / rec.path.name).is_file():
         raise Skip(f"--data {data}: has no episode {rec.path.name} (the run's world model was trained on another "
                    "dataset; pass the dataset it was trained on)")
-    hz = _control_hz(rec.meta)
+    from ..data.timescale import model_grid
+    from ..world_model.train import frame_stride
+
+    hz = float(model.cfg.model_hz)  # the strip's steps are world-model steps (crispdrive.data.timescale)
     horizon = max(1, int(round(horizon_s * hz)))
     every = max(1, int(round(every_s * hz)))
-    used = min(rec.length, context + horizon) - context
+    n_model = len(model_grid(rec.length, frame_stride(model)))
+    used = min(n_model, context + horizon) - context
     if used < 1:
-        raise Skip(f"episode {rec.path.name} has {rec.length} steps, too short for {context} context steps")
+        raise Skip(f"episode {rec.path.name} has {n_model} model steps, too short for {context} context steps")
     torch.manual_seed(seed)
     with torch.no_grad():
         if pixels:
@@ -145,8 +149,13 @@ def relevance_stats(att: np.ndarray, rho: np.ndarray | None, y: np.ndarray) -> d
 
 
 def _episode_inputs(model, vae, rec, pixels: bool):
-    """Latent maps (1, T, N, C, h, w) the model observes, and the rest of the episode's steps."""
+    """Latent maps (1, T, N, C, h, w) the model observes at its rate (phase 0, crispdrive.data.timescale), the rest
+    of the episode's model steps, and (the control-rate steps, the control step of each model step) for the BEV
+    replay."""
     import torch
+
+    from ..data.timescale import interval_starts, model_grid, to_model_steps
+    from ..world_model.train import frame_stride
 
     from ..data.format import read_static, read_window
     from ..world_model.latent_cache import encode_frames
@@ -163,14 +172,17 @@ def _episode_inputs(model, vae, rec, pixels: bool):
     missing = [k for k in keys if k not in have]
     if missing:
         raise Skip(f"{rec.path.name}: lacks {missing}")
-    w = read_window(rec.path, 0, rec.length, keys)
+    control = read_window(rec.path, 0, rec.length, keys)
+    stride = frame_stride(model)
+    grid = model_grid(rec.length, stride)
+    w = to_model_steps(control, 0, grid, interval_starts(grid), stride)
     if "lat_mean" in w:
         lat = torch.as_tensor(np.asarray(w["lat_mean"], np.float32))
     else:
         mean, _ = encode_frames(vae, np.asarray(w["images"]))
         lat = torch.as_tensor(mean)
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
-    return lat[None], ext, w
+    return lat[None], ext, w, (control, grid)
 
 
 def _posterior_relevance(model, lat, ext, w):
@@ -257,7 +269,7 @@ def relevance_scenes(run: Path, data: Path | None, max_scenes: int = 2, seed: in
                 continue
             w0 = None
             try:
-                lat, ext, w0 = _episode_inputs(model, vae, rec, pixels)
+                lat, ext, w0, (wc, grid) = _episode_inputs(model, vae, rec, pixels)
             except Skip:
                 continue
             try:  # the labels as the loss sees them: max-pooled to the latent map's grid when it is coarser
@@ -267,7 +279,7 @@ def relevance_scenes(run: Path, data: Path | None, max_scenes: int = 2, seed: in
                     .reshape(-1, g, g) > 0
             except ValueError:
                 continue  # label grid and latent map do not align
-            step = _pick_step(yd | yt, yt, min_step=CONTEXT * 2)
+            step = _pick_step(yd | yt, yt, min_step=CONTEXT * 2)  # a model step
             if step is None:
                 continue
             torch.manual_seed(seed)
@@ -276,9 +288,11 @@ def relevance_scenes(run: Path, data: Path | None, max_scenes: int = 2, seed: in
             y = (yd | yt).reshape(len(yd), -1)
             stats = relevance_stats(rel["attention"], rel["rho"], y)
             extent = float(((rec.meta.get("sim_config") or {}).get("relevance") or {}).get("grid_extent", 32.0))
-            bev, err = _replay_bev(rec, step, np.asarray(w0["action"]), np.asarray(w0["ego"]), extent)
+            # the BEV is replayed at the control rate, to the control step of the model step
+            bev, err = _replay_bev(rec, int(grid[step]), np.asarray(wc["action"]), np.asarray(wc["ego"]), extent)
             maps = {k: v[step].reshape(g, g) for k, v in rel.items() if v is not None}
-            scenes.append(RelevanceScene(scen, rec.seed, rec.path.name, step, _control_hz(rec.meta), bev, extent,
+            scenes.append(RelevanceScene(scen, rec.seed, rec.path.name, int(grid[step]), _control_hz(rec.meta), bev,
+                                         extent,
                                          maps, yd[step], yt[step], stats, err, cfg.relevance))
             break
     if not scenes:

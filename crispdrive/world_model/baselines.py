@@ -38,7 +38,7 @@ from .config import WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
-                     weighted_heads)
+                     step_mask, weighted_heads)
 from .measurements import D_MEAS
 from .road_users import D_ROAD, road_targets
 from .model import TensorFields, readout_width, with_readout
@@ -261,6 +261,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
+    mask = step_mask(batch)
     terms: dict[str, Tensor] = {}
     total = torch.zeros((), device=lat.device)
     for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
@@ -268,10 +269,10 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
             continue
         feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
         heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
-                           road)
+                           road, mask)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
-    kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats)
+    kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats, mask)
     terms["kl"] = kl
     total = total + cfg.beta_1 * kl
     terms["total"] = total

@@ -22,6 +22,10 @@ SALIENT_THRESHOLD = 0.08  # mean absolute colour difference from the row median 
 class WorldModelConfig:
     # which world model (ARCHITECTURES); checkpoints written before this field existed are two-branch
     architecture: str = "two_branch"
+    # time scale: the world model steps at model_hz (the paper's effective 2 Hz: tau = 6 imagined steps are 3 s, the
+    # m = 5 history 2.5 s), reading the control-rate episodes every control_hz / model_hz steps
+    # (crispdrive.data.timescale). model_hz = the control rate (10) is the world model at the control rate.
+    model_hz: float = 2.0
     # observation
     num_cameras: int = 6
     image_size: int = 64
@@ -107,8 +111,15 @@ class WorldModelConfig:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")
         if not 0 < self.vae_salient_threshold < 1:
             raise ValueError(f"WorldModelConfig.vae_salient_threshold={self.vae_salient_threshold!r} must be in (0, 1)")
+        if not (isinstance(self.model_hz, (int, float)) and math.isfinite(self.model_hz) and self.model_hz > 0):
+            raise ValueError(f"WorldModelConfig.model_hz={self.model_hz!r} must be a finite rate > 0 (Hz)")
         if not 1 <= self.num_cameras <= 8:
             raise ValueError(f"WorldModelConfig.num_cameras={self.num_cameras}: 1 to 8 cameras")
+
+    @property
+    def model_dt(self) -> float:
+        """Seconds of simulated time per world-model step."""
+        return 1.0 / self.model_hz
 
     @property
     def d_env(self) -> int:
@@ -140,11 +151,24 @@ PRESETS: dict[str, WorldModelConfig] = {
     "demo": WorldModelConfig(image_size=64, vae_base_ch=16, vae_steps=600, vae_batch=48, dec_ch=32, seq_len=32,
                              batch_size=8, steps=800, alpha_lead=1000.0, vae_salient_weight=1.0,
                              encoder_pool="gap_max"),
-    # The paper's settings for GPU users (batch 16, end-to-end pixel reconstruction, longer training, the paper's L_w).
+    # The paper's settings for GPU users: batch 16, end-to-end pixel reconstruction, longer training, 2-Hz model steps,
+    # and L_w as the paper writes it — plain KL (free_nats=0), heads on the refined priors z~ only
+    # (posterior_head_weight=0) — with one extra term: the ego-measurement reconstruction alpha_m (use_measurements;
+    # the speed / command / target point every Bench2Drive agent gets enter through the encoder, docs/design.md).
     "paper": WorldModelConfig(image_size=128, vae_base_ch=64, vae_steps=50_000, feat_ch=128, d_f=256, d_v=512, d_h_ego=256,
                               d_h_env=512, d_ego=64, d_reg=16, d_temporal=128, d_rel=128, head_hidden=512,
-                              recon_target="pixels", seq_len=64, batch_size=16, steps=200_000),
+                              recon_target="pixels", seq_len=64, batch_size=16, steps=200_000, free_nats=0.0,
+                              posterior_head_weight=0.0),
 }
+
+
+# Checkpoints written before `model_hz` existed stepped at the control rate of their data.
+LEGACY_MODEL_HZ = 10.0
+
+
+def config_from_record(record: dict[str, Any]) -> WorldModelConfig:
+    """The config a checkpoint stored (its `config` record); one without `model_hz` ran at the control rate."""
+    return WorldModelConfig(**{"model_hz": LEGACY_MODEL_HZ, **record})
 
 
 def get_preset(name: str) -> WorldModelConfig:

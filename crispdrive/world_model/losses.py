@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..policy.style import StyleSpace, reward_from_raw
+from ..data.timescale import STEP_VALID, SUBSTEP_VALID
 from ..sim.reward import RAW_NAMES
 from .measurements import measurement_vector
 from .relevance import relevance_bce
@@ -32,15 +33,30 @@ from .road_users import road_targets
 from .state import Gaussian
 
 
-def kl_with_free_nats(post: Gaussian, prior: Gaussian, free_nats: float) -> Tensor:
+def masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
+    """Mean of x (T, B) over the steps `mask` (T, B) marks real (padded windows, data.dataset pad_short); the plain
+    mean without a mask."""
+    if mask is None:
+        return x.mean()
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum().clamp(min=1.0)
+
+
+def step_mask(batch: dict) -> Tensor | None:
+    """(T, B) float weights of a batch's real steps (the dataset's `_valid`), None when the batch is not padded."""
+    v = batch.get(STEP_VALID)
+    return None if v is None else v.float().transpose(0, 1)
+
+
+def kl_with_free_nats(post: Gaussian, prior: Gaussian, free_nats: float, mask: Tensor | None = None) -> Tensor:
     """Mean over batch and time of max(KL(q || p), free_nats); KL summed over latent dimensions."""
     kl = post.kl(prior)
-    return torch.clamp(kl, min=free_nats).mean() if free_nats > 0 else kl.mean()
+    return masked_mean(torch.clamp(kl, min=free_nats) if free_nats > 0 else kl, mask)
 
 
-def mse(pred: Tensor, target: Tensor) -> Tensor:
+def mse(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
     """Squared error summed over all but the leading (time, batch) dims, averaged over those."""
-    return ((pred - target) ** 2).flatten(2).sum(-1).mean()
+    return masked_mean(((pred - target) ** 2).flatten(2).sum(-1), mask)
 
 
 def terminal_weights(cont: Tensor, terminal_weight: float) -> Tensor:
@@ -49,17 +65,19 @@ def terminal_weights(cont: Tensor, terminal_weight: float) -> Tensor:
     return 1.0 + (float(terminal_weight) - 1.0) * (1.0 - cont)
 
 
-def continuation_nll(logits: Tensor, cont: Tensor, terminal_weight: float = 1.0) -> Tensor:
+def continuation_nll(logits: Tensor, cont: Tensor, terminal_weight: float = 1.0, mask: Tensor | None = None) -> Tensor:
     """Binary cross-entropy of the continuation logits, terminal steps weighted by `terminal_weight` (1 = plain)."""
-    if terminal_weight == 1.0:
+    if terminal_weight == 1.0 and mask is None:
         return F.binary_cross_entropy_with_logits(logits, cont)
-    return F.binary_cross_entropy_with_logits(logits, cont, weight=terminal_weights(cont, terminal_weight))
+    nll = F.binary_cross_entropy_with_logits(logits, cont, reduction="none")
+    return masked_mean(nll if terminal_weight == 1.0 else terminal_weights(cont, terminal_weight) * nll, mask)
 
 
-def reward_mse(pred: Tensor, target: Tensor, cont: Tensor, terminal_weight: float = 1.0) -> Tensor:
+def reward_mse(pred: Tensor, target: Tensor, cont: Tensor, terminal_weight: float = 1.0,
+               mask: Tensor | None = None) -> Tensor:
     """Squared error of the reward head, terminal steps (where a collision's r_col lands) weighted alike."""
     err = (pred - target) ** 2
-    return err.mean() if terminal_weight == 1.0 else (terminal_weights(cont, terminal_weight) * err).mean()
+    return masked_mean(err if terminal_weight == 1.0 else terminal_weights(cont, terminal_weight) * err, mask)
 
 
 def label_grid(grid: Tensor, n_reg: int) -> Tensor:
@@ -129,26 +147,34 @@ def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
     alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32).to(device)
     alpha = alpha.to(device)  # drawn on the CPU (the generator's device), used where the batch is
     raw = {k: batch[f"rt_{k}"].float() for k in RAW_NAMES}
-    r_target = reward_from_raw(raw, alpha, style.shared).transpose(0, 1)
+    sub = batch.get(SUBSTEP_VALID)
+    if sub is None:  # one control step per model step
+        r_target = reward_from_raw(raw, alpha, style.shared)
+    else:  # (B, T, stride) control steps per model step: the reward of each, summed over the model step's interval
+        shape = sub.shape
+        r = reward_from_raw({k: v.reshape(shape[0], -1) for k, v in raw.items()}, alpha, style.shared)
+        r_target = (r.view(shape) * sub.to(r.dtype)).sum(-1)
+    r_target = r_target.transpose(0, 1)
     cont_target = (~batch["is_terminal"].bool()).float().transpose(0, 1)
     return alpha_norm, r_target, cont_target
 
 
 def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
-               cont_target: Tensor, meas: Tensor | None, road: Tensor | None = None) -> dict[str, Tensor]:
+               cont_target: Tensor, meas: Tensor | None, road: Tensor | None = None,
+               mask: Tensor | None = None) -> dict[str, Tensor]:
     """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
     continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
     auxiliary lead / nearest road-user readout. Shared by every world model with these heads."""
     t, b = feats.shape[:2]
     w_term = float(model.cfg.terminal_weight)
     lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
-    out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target),
-           "reward": reward_mse(model.reward(feats, c_alpha), r_target, cont_target, w_term),
-           "cont": continuation_nll(model.cont(feats), cont_target, w_term)}
+    out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target, mask),
+           "reward": reward_mse(model.reward(feats, c_alpha), r_target, cont_target, w_term, mask),
+           "cont": continuation_nll(model.cont(feats), cont_target, w_term, mask)}
     if meas is not None:
-        out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1))
+        out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1), mask)
     if road is not None:
-        out["lead"] = mse(model.road_head(feats), road)
+        out["lead"] = mse(model.road_head(feats), road, mask)
     return out
 
 
@@ -183,6 +209,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
     y = relevance_targets(batch, cfg.relevance_labels, cfg.n_reg, generator) if cfg.relevance == "decomposed" else None
+    mask = step_mask(batch)
     terms: dict[str, Tensor] = {}
     total = torch.zeros((), device=lat.device)
     for path, weight in (("post", cfg.posterior_head_weight), ("prior", cfg.prior_head_weight)):
@@ -192,15 +219,16 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
         heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
-                           road)
+                           road, mask)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
         if y is not None and dec.rho is not None:
-            l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1))
+            rel_mask = None if mask is None else mask[..., None].expand_as(dec.rho).flatten(0, 1)
+            l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1), rel_mask)
             terms[f"{path}/relevance"] = l_rel
             total = total + weight * cfg.beta_rel * l_rel
-    kl_ego = kl_with_free_nats(traj.post_ego, traj.prior_ego, cfg.free_nats)
-    kl_env = kl_with_free_nats(traj.post_env, traj.prior_env, cfg.free_nats)
+    kl_ego = kl_with_free_nats(traj.post_ego, traj.prior_ego, cfg.free_nats, mask)
+    kl_env = kl_with_free_nats(traj.post_env, traj.prior_env, cfg.free_nats, mask)
     terms["kl_ego"], terms["kl_env"] = kl_ego, kl_env
     total = total + cfg.beta_1 * kl_ego + cfg.beta_2 * kl_env
     terms["total"] = total

@@ -175,7 +175,8 @@ class WorldModel(nn.Module):
             po_ego, po_env = self.rssm.posterior(h_ego, h_env, v[:, k])
             zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
             ref = self.temporal(zp_ego, zp_env, buf, mask)
-            buf, mask = self.history.push(buf, mask, torch.cat([zp_ego, zp_env], -1))
+            # the history holds raw prior *means*, in training as in imagination and driving (docs/design.md)
+            buf, mask = self.history.push(buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
             z_ego, z_env = po_ego.rsample(), po_env.rsample()
             for name, val in (("h_ego", h_ego), ("h_env", h_env), ("post_ego", po_ego), ("post_env", po_env),
                               ("prior_ego", pr_ego), ("prior_env", pr_env), ("z_ego", z_ego), ("z_env", z_env),
@@ -290,7 +291,7 @@ class WorldModel(nn.Module):
             pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
             zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
             ref = self.temporal(zp_ego, zp_env, buf, mask)
-            buf, mask = self.history.push(buf, mask, torch.cat([zp_ego, zp_env], -1))
+            buf, mask = self.history.push(buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
             z_ego, z_env = ref.z_ego, ref.z_env
             seq_ego.append(z_ego), seq_env.append(z_env), seq_he.append(h_ego), seq_hv.append(h_env)
             if policy is not None:

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.format import read_static, read_window, scan_episodes
+from ..data.format import read_static, scan_episodes
 from ..sim.render_bev import tile_images
 from .losses import batch_measurements
 from .measurements import MEAS_KEYS
@@ -94,14 +94,20 @@ def pixel_rollout_strip(model: WorldModel, vae: ImageVAE, data_dir: str | Path, 
     if not recs:
         raise ValueError(f"{data_dir}: no episodes to draw")
     rec = max(recs, key=lambda r: r.length)
-    length = min(rec.length, context + horizon)
+    from ..data.timescale import model_grid, read_model_steps
+    from .train import frame_stride
+
+    stride = frame_stride(model)
+    n_model = len(model_grid(rec.length, stride))
+    context = max(1, min(context, n_model - 1))  # a short episode: fewer observed steps, still a rollout
+    length = min(n_model, context + horizon)
     horizon = length - context
     if horizon < 1:
         raise ValueError(f"episode {rec.path.name} is too short for {context} context steps")
     cfg = model.cfg
     keys = ["images", "prev_action", "is_first"] + (list(MEAS_KEYS) if cfg.use_measurements else [])
     device = next(model.parameters()).device
-    w = read_window(rec.path, 0, length, keys)
+    w = read_model_steps(rec.path, rec.length, keys, stride, 0, 0, length)
     batch = {k: torch.as_tensor(np.asarray(v))[None].to(device) for k, v in w.items()}
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None].to(device)
     path = PixelRecon(vae)

@@ -37,11 +37,13 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ..data.dataset import WindowDataset
+from ..data.format import scan_episodes
+from ..data.timescale import DEFAULT_CONTROL_HZ, episode_control_hz, model_stride
 from ..policy.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
 from ..utils.atomic import atomic_write_bytes as _atomic_bytes
 from .baselines import SingleBranchWorldModel, single_branch_loss
-from .config import WorldModelConfig
+from .config import LEGACY_MODEL_HZ, WorldModelConfig, config_from_record
 from .losses import world_model_loss
 from .measurements import MEAS_KEYS
 from .model import WorldModel
@@ -62,11 +64,30 @@ def step_keys(cfg: WorldModelConfig) -> list[str]:
     return keys + (list(MEAS_KEYS) if cfg.use_measurements else []) + (list(ROAD_KEYS) if cfg.alpha_lead > 0 else [])
 
 
-def make_world_model(cfg: WorldModelConfig, latent_hw: int) -> AnyWorldModel:
-    """The world model class `cfg.architecture` names."""
-    if cfg.architecture == "single_branch":
-        return SingleBranchWorldModel(cfg, latent_hw)
-    return WorldModel(cfg, latent_hw)
+def make_world_model(cfg: WorldModelConfig, latent_hw: int, control_hz: float = DEFAULT_CONTROL_HZ) -> AnyWorldModel:
+    """The world model class `cfg.architecture` names, for data recorded at `control_hz`."""
+    model = SingleBranchWorldModel(cfg, latent_hw) if cfg.architecture == "single_branch" else WorldModel(cfg, latent_hw)
+    model.control_hz = float(control_hz)
+    return model
+
+
+def frame_stride(model: AnyWorldModel) -> int:
+    """Control steps per world-model step of `model` (its data's control rate over cfg.model_hz)."""
+    return model_stride(getattr(model, "control_hz", DEFAULT_CONTROL_HZ), model.cfg.model_hz)
+
+
+def data_stride(data_dir: str | Path, cfg: WorldModelConfig) -> tuple[int, float]:
+    """(control steps per model step, control rate) of the episodes of `data_dir` read at cfg.model_hz; the
+    episodes must share one control rate."""
+    rates = {episode_control_hz(r.meta) for r in scan_episodes(data_dir)}
+    if len(rates) > 1:
+        raise ValueError(f"{data_dir}: episodes recorded at different control rates {sorted(rates)} Hz; the world "
+                         "model reads one")
+    hz = rates.pop() if rates else DEFAULT_CONTROL_HZ
+    try:
+        return model_stride(hz, cfg.model_hz), hz
+    except ValueError as exc:
+        raise ValueError(f"model_hz={cfg.model_hz:g} for {data_dir} (recorded at {hz:g} Hz): {exc}") from None
 
 
 def _loss_fn(cfg: WorldModelConfig):
@@ -123,7 +144,7 @@ def load_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optim
     if meta.get("code_version") != CODE_VERSION:
         raise ValueError(f"checkpoint {stem} is from model version {meta.get('code_version')!r}; this code reads "
                          f"{CODE_VERSION!r} (start a new run directory)")
-    for name, default in (("architecture", "two_branch"), ("recon_target", "latent")):
+    for name, default in (("architecture", "two_branch"), ("recon_target", "latent"), ("model_hz", LEGACY_MODEL_HZ)):
         saved = meta.get("config", {}).get(name, default)
         if saved != getattr(model.cfg, name):
             raise ValueError(f"checkpoint {stem} was trained with {name}={saved!r}, this run has "
@@ -188,7 +209,11 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=step_keys(cfg), static_keys=["extrinsics"])
+    stride, control_hz = data_stride(latent_dir, cfg)
+    # every phase of every episode at the model rate; episodes shorter than a window are padded, not dropped (the
+    # ones that end early in a collision)
+    ds = WindowDataset(latent_dir, seq_len=cfg.seq_len, keys=step_keys(cfg), static_keys=["extrinsics"],
+                       frame_stride=stride, pad_short=True)
     if len(ds) == 0:
         raise ValueError(f"{latent_dir}: no window of {cfg.seq_len} steps (episodes too short or no episodes)")
     vae = None
@@ -205,7 +230,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
                              f"channels; the config expects {cfg.num_cameras} x {cfg.vae_latent_ch}")
         recon, latent_hw = LatentRecon(), lat_shape[-1]
     torch.manual_seed(cfg.seed)
-    model = make_world_model(cfg, latent_hw=latent_hw).to(device)
+    model = make_world_model(cfg, latent_hw=latent_hw, control_hz=control_hz).to(device)
     params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_dir = out_dir / "ckpt"
@@ -215,11 +240,13 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     style = StyleSpace()
-    meta_extra = {"style_space": style.record()}  # what the reward head learns; the policy stages check it
+    # what the reward head learns (the policy stages check it), and the data's control rate (the agent's stride)
+    meta_extra = {"style_space": style.record(), "control_hz": control_hz}
     if vae is not None:
         from .vae import read_vae_info
 
         meta_extra["vae_init"] = {"path": str(Path(vae_path).resolve()), "digest": read_vae_info(vae_path).digest}
+        meta_extra["data_dir"] = str(Path(latent_dir).resolve())  # the policy stages encode it (policy_latents)
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(out_dir / "tb"))
@@ -325,7 +352,7 @@ def check_world_model_styles(wm_dir: str | Path) -> None:
 
 def load_world_model_config(wm_dir: str | Path) -> WorldModelConfig:
     """The config of the newest checkpoint of RUN/world_model (without loading the weights)."""
-    return WorldModelConfig(**_newest_checkpoint(Path(wm_dir))[1]["config"])
+    return config_from_record(_newest_checkpoint(Path(wm_dir))[1]["config"])
 
 
 def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> AnyWorldModel:
@@ -333,9 +360,10 @@ def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> 
     (two_branch) or a SingleBranchWorldModel (single_branch)."""
     wm_dir = Path(wm_dir)
     stem, meta = _newest_checkpoint(wm_dir)
-    cfg = WorldModelConfig(**meta["config"])
+    cfg = config_from_record(meta["config"])
     weights = load_file(str(stem.with_suffix(".safetensors")))
-    model = make_world_model(cfg, latent_hw=_latent_hw(weights, cfg))
+    model = make_world_model(cfg, latent_hw=_latent_hw(weights, cfg),
+                             control_hz=float(meta.get("control_hz", DEFAULT_CONTROL_HZ)))
     load_checkpoint(wm_dir / "ckpt", model)
     return model.to(device)
 
@@ -354,6 +382,30 @@ def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu")
     vae = ImageVAE.from_config(info.config)
     vae.load_state_dict(tensors)
     return vae.to(device).eval()
+
+
+def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progress: bool = False) -> Path:
+    """The latent cache the policy stages read start states from: RUN/world_model/latents on the latent path; on
+    the pixel path (the `paper` preset) the training dataset encoded once with the newest checkpoint's jointly
+    fine-tuned VAE, into RUN/world_model/latents-step-XXXXXXX (built on first use, resumable, refused when stale)."""
+    from .latent_cache import build_latent_cache, check_cache
+
+    wm_dir = Path(wm_dir)
+    stem, meta = _newest_checkpoint(wm_dir)
+    if meta.get("config", {}).get("recon_target", "latent") != "pixels":
+        latents = wm_dir / "latents"
+        if not latents.is_dir():
+            raise ValueError(f"{latents}: no latent cache (run crispdrive train-world-model)")
+        return latents
+    data = meta.get("data_dir")
+    if not data or not Path(data).is_dir():
+        raise ValueError(f"the pixel-path world model {stem} records no readable training dataset "
+                         f"(data_dir={data!r}); PPO's start states are encoded from it")
+    vae_file = stem.parent / meta.get("vae_file", stem.name + VAE_SUFFIX)
+    out = wm_dir / f"latents-{stem.name}"
+    build_latent_cache(data, vae_file, out, device=device, progress=progress)
+    check_cache(out, vae_file, data)
+    return out
 
 
 def _latent_hw(weights: dict, cfg: WorldModelConfig) -> int:

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.format import read_static, read_window, scan_episodes
+from ..data.format import read_static, scan_episodes
+from ..data.timescale import model_grid, read_model_steps
 from ..sim.render_bev import tile_images
 from .latent_cache import decode_latents
 from .model import WorldModel
@@ -18,18 +19,24 @@ from .model import WorldModel
 def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str | Path, out_png: str | Path,
                   context: int = 5, horizon: int = 30, cameras: tuple[int, ...] = (0, 3), every: int = 3) -> Path:
     """PNG: for each chosen camera, three rows over time — real frames, posterior reconstructions (context) then
-    imagined frames (prior only, logged actions) — every `every` steps."""
+    imagined frames (prior only, logged actions) — every `every` model steps (`context`, `horizon` in model steps;
+    the episodes read at the world model's rate, crispdrive.data.timescale)."""
     recs = scan_episodes(latent_dir)
     if not recs:
         raise ValueError(f"{latent_dir}: no cached episodes to draw")
     rec = max(recs, key=lambda r: r.length)
-    length = min(rec.length, context + horizon)
+    from .train import frame_stride
+
+    stride = frame_stride(model)
+    n_model = len(model_grid(rec.length, stride))
+    context = max(1, min(context, n_model - 1))  # a short episode: fewer observed steps, still a rollout
+    length = min(n_model, context + horizon)
     horizon = length - context
     if horizon < 1:
         raise ValueError(f"episode {rec.path.name} is too short for {context} context steps")
     keys = ["lat_mean", "prev_action", "is_first"] + (["speed", "command", "target_point"]
                                                       if model.cfg.use_measurements else [])
-    w = read_window(rec.path, 0, length, keys)
+    w = read_model_steps(rec.path, rec.length, keys, stride, 0, 0, length)
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
     prev = torch.as_tensor(w["prev_action"]).float()[None]
     model.eval()
@@ -43,7 +50,7 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     model.train()
     lat_all = torch.cat([recon, pred]).numpy()
     pix = decode_latents(vae, lat_all)  # (length, N, H, W, 3)
-    real = read_window(Path(data_dir) / rec.path.name, 0, length, ["images"])["images"]
+    real = read_model_steps(Path(data_dir) / rec.path.name, rec.length, ["images"], stride, 0, 0, length)["images"]
     steps = list(range(0, length, every))
     rows = []
     for cam in cameras:

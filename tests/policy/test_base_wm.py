@@ -65,11 +65,11 @@ def test_start_states_of_the_single_branch_model(base_run):
     model = load_world_model(base_run / "world_model")
     st = StartStates.build(model, base_run / "world_model" / "latents", context=4)
     assert isinstance(st.states, SingleObservedStates) and st.h.shape[1] == model.rssm.d_h
-    from crispdrive.data.format import scan_episodes
+    from .conftest import expected_starts, sequence_lengths
 
-    n0, n1 = (r.length for r in scan_episodes(base_run / "world_model" / "latents"))
-    assert set(st.valid.tolist()) == set(range(3, n0)) | set(range(n0 + 3, n0 + n1))
-    idx = torch.tensor([3, n0 + n1 - 1])
+    lengths = sequence_lengths(model, base_run / "world_model" / "latents", 4)
+    assert set(st.valid.tolist()) == expected_starts(lengths, 4)
+    idx = torch.tensor([3, sum(lengths) - 1])
     traj = st.gather(idx)
     assert traj.h.shape == (4, 2, model.rssm.d_h) and torch.equal(traj.z[-1], st.z[idx])
     feats = st.decision_features(model, idx, "features")
@@ -110,7 +110,7 @@ def test_grpo_and_the_camera_only_agent_on_the_single_branch_model(base_ppo):
     route = RouteSpec("t/HardBrake/1000000", "HardBrake", 1_000_000)
     agent.setup(0.3)
     first = run_route(agent, route, sim, 0.3, max_steps=6)
-    assert len(first.speed) == 6 and len(agent.window) == agent.cfg.context
+    assert len(first.speed) == 6 and [len(w) for w in agent.slots] == [2, 1, 1, 1, 1]  # 6 steps over 5 phases
     again = run_route(agent, route, sim, 0.3, max_steps=6)
     assert np.allclose(again.speed, first.speed)  # deterministic per route
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from crispdrive.data.format import read_window, scan_episodes
+from crispdrive.data.format import scan_episodes
 from crispdrive.policy.config import get_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS, observed_measurements, with_observed
@@ -46,8 +46,11 @@ def test_start_states_hold_the_logged_measurements(wm_run):
     lat = wm_run / "world_model" / "latents"
     st = StartStates.build(model, lat, context=4)
     rec = scan_episodes(lat)[0]
-    w = read_window(rec.path, 0, rec.length, ["speed", "command", "target_point"])
-    k = 3
+    from crispdrive.data.timescale import read_model_steps
+    from crispdrive.world_model.train import frame_stride
+
+    w = read_model_steps(rec.path, rec.length, ["speed", "command", "target_point"], frame_stride(model), 0)
+    k = 3  # model step 3 of the first sequence (phase 0 of the first episode)
     expect = observed_measurements(torch.tensor(np.asarray(w["speed"][k], np.float32)).reshape(1),
                                    torch.tensor(np.asarray(w["command"][k])).reshape(1),
                                    torch.tensor(np.asarray(w["target_point"][k], np.float32))[None])

@@ -319,3 +319,28 @@ def test_clip_expert_labels_bounds_and_bad_clip():
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(ValueError, match="clip"):
             clip_expert_labels(a, bad)
+
+
+def test_continuation_weights_are_the_chance_each_step_is_reached():
+    from crispdrive.policy.losses import continuation_weights
+
+    c = torch.tensor([[1.0, 0.5], [0.0, 0.5], [1.0, 1.0]])
+    w = continuation_weights(c)
+    assert w.tolist() == [[1.0, 1.0], [1.0, 0.5], [0.0, 0.25]]
+    with pytest.raises(ValueError, match=r"\(T, B\)"):
+        continuation_weights(torch.ones(3))
+
+
+def test_steps_after_a_predicted_end_do_not_move_the_policy():
+    """A zero weight removes a step from the surrogate and the critic loss; the rest are unchanged."""
+    from crispdrive.policy.losses import ppo_policy_loss, value_loss
+
+    logp = torch.zeros(4, requires_grad=True)
+    adv = torch.tensor([1.0, -2.0, 3.0, 100.0])
+    w = torch.tensor([1.0, 1.0, 1.0, 0.0])
+    loss, _ = ppo_policy_loss(logp, torch.zeros(4), adv, 0.2, w)
+    loss.backward()
+    assert logp.grad[3] == 0 and logp.grad[0] != 0
+    v = torch.zeros(4, requires_grad=True)
+    value_loss(v, torch.tensor([1.0, 1.0, 1.0, 50.0]), weights=w).backward()
+    assert v.grad[3] == 0 and v.grad[0] != 0

@@ -42,12 +42,13 @@ def test_train_policy_runs_and_resumes_exactly(wm_run, tmp_path):
 def test_start_states_never_cross_episodes(wm_run):
     model = load_world_model(wm_run / "world_model")
     st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
-    from crispdrive.data.format import scan_episodes
+    from .conftest import expected_starts, sequence_lengths
 
-    n0, n1 = (r.length for r in scan_episodes(wm_run / "world_model" / "latents"))
-    # Starts 3..n0-1 and n0+3..n0+n1-1, never n0..n0+2 (their context would reach into the first episode).
-    assert set(st.valid.tolist()) == set(range(3, n0)) | set(range(n0 + 3, n0 + n1))
-    last = n0 + n1 - 1
+    lengths = sequence_lengths(model, wm_run / "world_model" / "latents", 4)
+    assert len(lengths) == 2 * 5  # two episodes, five 2-Hz phases each
+    # each sequence's starts from its 4th step on: never one whose context reaches into the previous sequence
+    assert set(st.valid.tolist()) == expected_starts(lengths, 4)
+    last = sum(lengths) - 1
     traj = st.gather(torch.tensor([3, last]))
     assert traj.z_ego.shape[:2] == (4, 2)
     assert torch.equal(traj.z_ego[-1, 1], st.z_ego[last]) and torch.equal(traj.z_ego[0, 0], st.z_ego[0])
@@ -197,15 +198,19 @@ def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run
     filter_step on posterior means), not the sample-driven training filter."""
     import numpy as np
 
-    from crispdrive.data.format import read_static, read_window, scan_episodes
+    from crispdrive.data.format import read_static, scan_episodes
+    from crispdrive.data.timescale import read_model_steps
     from crispdrive.world_model.measurements import measurement_vector
+    from crispdrive.world_model.train import frame_stride
 
     model = load_world_model(wm_run / "world_model").eval()
     lat_dir = wm_run / "world_model" / "latents"
     means = StartStates.build(model, lat_dir, context=4, recurrence="means")
     samples = StartStates.build(model, lat_dir, context=4)
     rec = sorted(scan_episodes(lat_dir), key=lambda r: r.path.name)[0]
-    w = read_window(rec.path, 0, rec.length, ["lat_mean", "prev_action", "speed", "command", "target_point"])
+    # the first sequence: phase 0 of the first episode, at the model rate
+    w = read_model_steps(rec.path, rec.length, ["lat_mean", "prev_action", "speed", "command", "target_point"],
+                         frame_stride(model), 0)
     ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()[None]
     st = None
     with torch.no_grad():
@@ -239,14 +244,16 @@ def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
     `action`."""
     import numpy as np
 
-    from crispdrive.data.format import read_window, scan_episodes
+    from crispdrive.data.format import scan_episodes
+    from crispdrive.data.timescale import read_model_steps
+    from crispdrive.world_model.train import frame_stride
 
     model = load_world_model(wm_run / "world_model")
     lat = wm_run / "world_model" / "latents"
     st = StartStates.build(model, lat, context=4)
     rec = scan_episodes(lat)[0]
-    w = read_window(rec.path, 0, rec.length, ["action", "expert_action"])
-    n = rec.length - 1
+    w = read_model_steps(rec.path, rec.length, ["action", "expert_action"], frame_stride(model), 0)  # at each step
+    n = len(w["action"]) - 1
     assert torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["expert_action"][:n])))
     assert not torch.equal(st.actions[:n], torch.as_tensor(np.asarray(w["action"][:n])))
 
@@ -300,8 +307,11 @@ def test_expert_steps_are_imitated_in_the_style_their_expert_drove(wm_run):
     model = load_world_model(wm_run / "world_model")
     lat = wm_run / "world_model" / "latents"
     st = StartStates.build(model, lat, context=4)
-    recs = [r for r in scan_episodes(lat) if r.length >= 4]
-    want = torch.cat([torch.full((r.length,), float(r.meta["expert_style"])) for r in recs])
+    from crispdrive.policy.imagination import model_rate_sequences
+    from crispdrive.world_model.train import frame_stride
+
+    want = torch.cat([torch.full((len(w["is_first"]),), float(r.meta["expert_style"]))
+                      for r, _, w in model_rate_sequences(lat, frame_stride(model), 4, ["is_first"])])
     assert torch.equal(st.expert_style, want)
     idx = torch.tensor([0, len(want) - 1])
     drawn = torch.tensor([0.9, 0.1])

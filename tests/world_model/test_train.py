@@ -83,9 +83,9 @@ def test_nan_steps_are_skipped_and_counted(tmp_path, monkeypatch):
 
 
 def test_bad_settings(tmp_path):
-    cache = make_cache(tmp_path / "lat", T=6)
-    with pytest.raises(ValueError, match="shorter than 8 steps"):
-        train_dynamics(cache, tmp_path / "x", cfg(), torch.device("cpu"), progress=False)
+    cache = make_cache(tmp_path / "lat", T=6)  # short episodes are padded now (test_timescale), a bad rate is refused
+    with pytest.raises(ValueError, match="model_hz=3"):
+        train_dynamics(cache, tmp_path / "x", cfg(model_hz=3.0), torch.device("cpu"), progress=False)
     cache2 = make_cache(tmp_path / "lat2")
     with pytest.raises(ValueError, match="latent channels"):
         train_dynamics(cache2, tmp_path / "y", get_preset("debug").override(vae_latent_ch=8, seq_len=8, steps=1),
