@@ -12,6 +12,8 @@ Run directory layout (RUN is shared with the later stages):
     RUN/world_model/ckpt/step-XXXXXXX.*    checkpoints (safetensors weights, optimiser state, JSON metadata; on the
                                            pixel path also the fine-tuned VAE, step-XXXXXXX.vae.safetensors)
     RUN/world_model/ckpt/latest.json       pointer to the newest complete checkpoint (written last, atomically)
+                                           (the step JSON records every file's sha256, checked on each load:
+                                           crispdrive.utils.checkpoint, docs/reliability.md)
     RUN/world_model/tb/                    TensorBoard scalars
     RUN/world_model/metrics.json           final metrics;  RUN/world_model/images/*.png  pictures
 
@@ -27,19 +29,19 @@ after checkpoint k and resumed computes the same step k+1 as an uninterrupted ru
 from __future__ import annotations
 
 import json
-import os
 import time
-import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from ..data.dataset import WindowDataset
 from ..policy.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
-from ..utils.atomic import atomic_write_bytes as _atomic_bytes
+from ..utils.checkpoint import (FILES_KEY, CorruptCheckpointError, check_bytes, check_code_version, read_latest,
+                                read_meta, read_torch, read_weights, resolve_checkpoint, torch_bytes, weights_bytes,
+                                write_checkpoint)
 from .baselines import SingleBranchWorldModel, single_branch_loss
 from .config import WorldModelConfig
 from .losses import world_model_loss
@@ -86,63 +88,81 @@ def resolve_device(spec: str) -> torch.device:
 
 def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
                     vae=None) -> Path:
-    """Write checkpoint `step`; `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    stem = ckpt_dir / f"step-{step:07d}"
-    tmp = stem.with_name(f".{stem.name}.{os.getpid()}.safetensors")
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp),
-              metadata={"step": str(step), "code_version": CODE_VERSION})
-    os.replace(tmp, stem.with_suffix(".safetensors"))
+    """Write checkpoint `step` (crispdrive.utils.checkpoint.write_checkpoint: atomic files, their sha256 in the
+    step JSON, latest.json last); `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
+    files = {".safetensors": weights_bytes(model, {"step": str(step), "code_version": CODE_VERSION})}
     if vae is not None:
         from .vae import _weights_bytes, vae_digest
 
-        _atomic_bytes(stem.with_name(stem.name + VAE_SUFFIX), _weights_bytes(vae, step, vae_digest(vae)))
-        meta = {**meta, "vae_file": stem.name + VAE_SUFFIX}
-    import io
+        files[VAE_SUFFIX] = _weights_bytes(vae, step, vae_digest(vae))
+        meta = {**meta, "vae_file": f"step-{step:07d}{VAE_SUFFIX}"}
+    files[".opt.pt"] = torch_bytes(opt.state_dict())
+    # the step JSON's ckpt_id: the policy stages record it (crispdrive.utils.checkpoint.checkpoint_identity)
+    return write_checkpoint(ckpt_dir, step, files, meta, CODE_VERSION)
 
-    buf = io.BytesIO()
-    torch.save(opt.state_dict(), buf)
-    _atomic_bytes(stem.with_suffix(".opt.pt"), buf.getvalue())
-    ckpt_id = uuid.uuid4().hex  # the policy stages record it (crispdrive.utils.checkpoint.checkpoint_identity)
-    _atomic_bytes(stem.with_suffix(".json"), json.dumps(
-        {**meta, "step": step, "code_version": CODE_VERSION, "ckpt_id": ckpt_id}, indent=1).encode())
-    _atomic_bytes(ckpt_dir / "latest.json", json.dumps({"step": step, "stem": stem.name, "ckpt_id": ckpt_id}).encode())
-    return stem
+
+@dataclass(frozen=True)
+class _Read:
+    """A world-model checkpoint read and verified: metadata, weights, optimiser state and VAE (when asked for)."""
+
+    meta: dict
+    weights: dict
+    opt: dict | None = None
+    vae: dict | None = None
+
+
+def _read(stem: Path, cfg: WorldModelConfig | None, opt: bool = False, vae: bool = False) -> _Read:
+    """Read checkpoint `stem` (every file's digest checked; CorruptCheckpointError naming a damaged one) and refuse
+    another code version, or (with `cfg`, the run's config) another architecture or recon_target."""
+    meta = read_meta(stem)
+    check_code_version(stem, meta, CODE_VERSION, "start a new run directory")
+    if cfg is not None:
+        for name, default in (("architecture", "two_branch"), ("recon_target", "latent")):
+            saved = meta.get("config", {}).get(name, default)
+            if saved != getattr(cfg, name):
+                raise ValueError(f"checkpoint {stem} was trained with {name}={saved!r}, this run has "
+                                 f"{name}={getattr(cfg, name)!r} (start a new run directory)")
+    weights = read_weights(stem, meta)
+    return _Read(meta, weights, read_torch(stem, meta) if opt else None,
+                 _read_checkpoint_vae(stem, meta)[0] if vae else None)
 
 
 def load_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer | None = None,
-                    vae=None) -> int:
-    """Load the newest complete checkpoint; returns its step (0 when there is none). With `vae` (pixel path), also
-    load the checkpoint's fine-tuned VAE into it."""
-    latest = ckpt_dir / "latest.json"
-    if not latest.exists():
+                    vae=None, resume: bool | None = None) -> int:
+    """Load the checkpoint `resolve_checkpoint` picks (crispdrive.utils.checkpoint: when resuming — `resume`,
+    by default whether `opt` is given — a corrupt newest checkpoint is skipped for the newest intact older one; for
+    use it is refused by name); returns its step (0 when there is none). With `vae` (pixel path), also load the
+    checkpoint's fine-tuned VAE into it."""
+    resume = opt is not None if resume is None else resume
+    found = resolve_checkpoint(ckpt_dir, lambda s: _read(s, model.cfg, opt is not None, vae is not None), resume)
+    if found is None:
         return 0
-    info = json.loads(latest.read_text())
-    stem = ckpt_dir / info["stem"]
-    meta = json.loads(stem.with_suffix(".json").read_text())
-    if meta.get("code_version") != CODE_VERSION:
-        raise ValueError(f"checkpoint {stem} is from model version {meta.get('code_version')!r}; this code reads "
-                         f"{CODE_VERSION!r} (start a new run directory)")
-    for name, default in (("architecture", "two_branch"), ("recon_target", "latent")):
-        saved = meta.get("config", {}).get(name, default)
-        if saved != getattr(model.cfg, name):
-            raise ValueError(f"checkpoint {stem} was trained with {name}={saved!r}, this run has "
-                             f"{name}={getattr(model.cfg, name)!r} (start a new run directory)")
-    model.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))))
+    return _restore(found[1], model, opt, vae)
+
+
+def _restore(ck: _Read, model: AnyWorldModel, opt: torch.optim.Optimizer | None, vae) -> int:
+    model.load_state_dict(ck.weights)
     if vae is not None:
-        vae.load_state_dict(_read_checkpoint_vae(stem, meta)[0])
+        vae.load_state_dict(ck.vae)
     if opt is not None:
-        opt.load_state_dict(torch.load(stem.with_suffix(".opt.pt"), weights_only=False))
-    return int(info["step"])
+        opt.load_state_dict(ck.opt)
+    return int(ck.meta["step"])
 
 
 def _read_checkpoint_vae(stem: Path, meta: dict) -> tuple[dict, object]:
+    """The fine-tuned VAE of a pixel-path checkpoint: its file's sha256 checked against the step JSON, then read by
+    `vae._read_weights` (which checks the VAE's own config+weights digest)."""
     from .vae import _read_weights
 
     name = meta.get("vae_file")
     if not name:
         raise ValueError(f"checkpoint {stem} holds no VAE (not a recon_target='pixels' checkpoint)")
-    return _read_weights(stem.parent / name)
+    path = stem.parent / name
+    if path.is_file():
+        check_bytes(path, path.read_bytes(), meta.get(FILES_KEY, {}).get(name))
+    elif not path.exists():
+        raise CorruptCheckpointError(f"checkpoint file {path} is missing (incomplete checkpoint)")
+    return _read_weights(path)
 
 
 def _batch(ds: WindowDataset, idx: np.ndarray, device: torch.device) -> dict:
@@ -209,9 +229,12 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     ckpt_dir = out_dir / "ckpt"
-    if resume and (ckpt_dir / "latest.json").exists():  # resuming on other reward weights would mix two targets
-        check_style_space(_newest_checkpoint(out_dir)[1].get("style_space"), f"the world-model checkpoint in {out_dir}")
-    start = load_checkpoint(ckpt_dir, model, opt, vae=vae) if resume else 0
+    start = 0
+    if resume:  # a corrupt newest checkpoint is skipped for the newest intact older one (resolve_checkpoint)
+        found = resolve_checkpoint(ckpt_dir, lambda s: _read(s, cfg, opt=True, vae=vae is not None), fallback=True)
+        if found is not None:  # resuming on other reward weights would mix two targets
+            check_style_space(found[1].meta.get("style_space"), f"the world-model checkpoint {found[0]}")
+            start = _restore(found[1], model, opt, vae)
     # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     style = StyleSpace()
@@ -311,11 +334,12 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
 
 
 def _newest_checkpoint(wm_dir: Path) -> tuple[Path, dict]:
-    latest = wm_dir / "ckpt" / "latest.json"
-    if not latest.exists():
+    """(stem, metadata) of the newest checkpoint of RUN/world_model (its weights are not read)."""
+    latest = read_latest(wm_dir / "ckpt")
+    if latest is None:
         raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
-    stem = wm_dir / "ckpt" / json.loads(latest.read_text())["stem"]
-    return stem, json.loads(stem.with_suffix(".json").read_text())
+    stem = wm_dir / "ckpt" / latest["stem"]
+    return stem, read_meta(stem)
 
 
 def check_world_model_styles(wm_dir: str | Path) -> None:
@@ -330,13 +354,16 @@ def load_world_model_config(wm_dir: str | Path) -> WorldModelConfig:
 
 def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> AnyWorldModel:
     """The newest checkpoint of RUN/world_model as the model class its config's `architecture` names: a WorldModel
-    (two_branch) or a SingleBranchWorldModel (single_branch)."""
+    (two_branch) or a SingleBranchWorldModel (single_branch). A corrupt newest checkpoint is refused by name (the
+    message names an older intact step, if any), never replaced by an older one (resolve_checkpoint)."""
     wm_dir = Path(wm_dir)
-    stem, meta = _newest_checkpoint(wm_dir)
-    cfg = WorldModelConfig(**meta["config"])
-    weights = load_file(str(stem.with_suffix(".safetensors")))
-    model = make_world_model(cfg, latent_hw=_latent_hw(weights, cfg))
-    load_checkpoint(wm_dir / "ckpt", model)
+    found = resolve_checkpoint(wm_dir / "ckpt", lambda s: _read(s, None), fallback=False)
+    if found is None:
+        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
+    ck = found[1]
+    cfg = WorldModelConfig(**ck.meta["config"])
+    model = make_world_model(cfg, latent_hw=_latent_hw(ck.weights, cfg))
+    _restore(ck, model, None, None)
     return model.to(device)
 
 
