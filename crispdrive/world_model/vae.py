@@ -41,6 +41,12 @@ Checkpoints of ``pretrain_vae(out_path="run/vae.safetensors")``::
 Each file is written atomically (temporary file, fsync, rename) in the order train.pt, safetensors, json. Resume uses
 only ``.train.pt``, which is self-consistent by construction, so a kill at any point resumes exactly.
 
+Integrity. ``load_vae`` / ``read_vae_info`` recompute ``vae_digest`` (config + weights) and compare it with the one in
+the file's metadata; ``.train.pt`` records ``state_digest`` of its whole contents (weights, Adam state, step, ...),
+checked on resume with the weights' ``digest`` (states written before ``state_digest`` existed: the weights only). A
+damaged file is refused with ``VAECorruptError`` (a ``crispdrive.utils.checkpoint.CorruptCheckpointError``) naming
+it; there is no older VAE checkpoint to fall back to (docs/reliability.md).
+
 Randomness. Every training step ``k`` draws its frames and its reparameterisation noise from generators derived from
 ``SeedSequence([seed, k])``; the model is initialised from ``seed``. The training state is therefore (weights, Adam
 state, step): a resumed run computes exactly the same next-step loss as an uninterrupted one, and no global RNG state
@@ -70,6 +76,7 @@ from torch import Tensor, nn
 
 from ..data.dataset import DEFAULT_CACHE_BYTES, WindowDataset
 from ..utils.atomic import atomic_write_bytes as _atomic_write
+from ..utils.checkpoint import CorruptCheckpointError, state_digest
 from .config import SALIENT_THRESHOLD
 from .state import Gaussian
 
@@ -82,6 +89,7 @@ __all__ = [
     "VAELoss",
     "ImageVAE",
     "VAECheckpointError",
+    "VAECorruptError",
     "VAECheckpointInfo",
     "CheckpointPaths",
     "FrameSampler",
@@ -396,6 +404,10 @@ class VAECheckpointError(ValueError):
     """A VAE checkpoint is missing, unreadable, inconsistent, or incompatible with the requested run."""
 
 
+class VAECorruptError(VAECheckpointError, CorruptCheckpointError):
+    """A VAE file is unreadable, truncated or does not match its recorded digest (a corrupted file)."""
+
+
 @dataclass(frozen=True)
 class CheckpointPaths:
     weights: Path  # <stem>.safetensors
@@ -465,7 +477,7 @@ def _read_weights(path: os.PathLike | str) -> tuple[dict[str, Tensor], VAECheckp
             meta = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # safetensors raises its own error types
-        raise VAECheckpointError(f"VAE weights {path} are unreadable ({type(e).__name__}: {e})") from e
+        raise VAECorruptError(f"VAE weights {path} are unreadable ({type(e).__name__}: {e})") from e
     if meta.get("format") != VAE_FORMAT:
         raise VAECheckpointError(f"{path} is not a crispdrive image-VAE checkpoint (metadata format="
                                  f"{meta.get('format')!r})")
@@ -476,10 +488,10 @@ def _read_weights(path: os.PathLike | str) -> tuple[dict[str, Tensor], VAECheckp
         config = VAEConfig.from_json(json.loads(meta["config"]))
         step = int(meta["step"])
     except (KeyError, ValueError, TypeError) as e:
-        raise VAECheckpointError(f"{path} has malformed metadata ({type(e).__name__}: {e})") from e
+        raise VAECorruptError(f"{path} has malformed metadata ({type(e).__name__}: {e})") from e
     digest = vae_digest(tensors, config)
     if meta.get("digest") != digest:
-        raise VAECheckpointError(f"VAE weights {path} do not match their recorded digest (corrupt file?)")
+        raise VAECorruptError(f"VAE weights {path} do not match their recorded digest (corrupt file?)")
     return tensors, VAECheckpointInfo(path=path, config=config, step=step, digest=digest)
 
 
@@ -618,6 +630,7 @@ def _save_checkpoint(paths: CheckpointPaths, model: ImageVAE, opt: torch.optim.O
     state = {"format": VAE_FORMAT, "format_version": VAE_FORMAT_VERSION, "step": int(step),
              "config": model.config.to_json(), "train": settings.to_json(), "skipped_steps": int(skipped),
              "digest": digest, "model": _tensors_cpu(model.state_dict()), "optimizer": opt.state_dict()}
+    state["state_digest"] = state_digest(state)  # of everything above; checked on resume (_load_train_state)
     buf = io.BytesIO()
     torch.save(state, buf)
     _atomic_write(paths.train_state, buf.getvalue())
@@ -637,11 +650,29 @@ def _load_train_state(paths: CheckpointPaths, device: torch.device | str) -> dic
     try:
         state = torch.load(paths.train_state, map_location=device, weights_only=True)
     except Exception as e:
-        raise VAECheckpointError(f"training state {paths.train_state} is unreadable ({type(e).__name__}: {e}); "
-                                 f"pass resume=False to start over") from e
+        raise VAECorruptError(f"training state {paths.train_state} is unreadable ({type(e).__name__}: {e}); "
+                              f"pass resume=False to start over") from e
     if not isinstance(state, dict) or state.get("format") != VAE_FORMAT:
         raise VAECheckpointError(f"{paths.train_state} is not a crispdrive VAE training state")
+    check_train_state(state, paths.train_state)
     return state
+
+
+def check_train_state(state: dict[str, Any], path: Path) -> None:
+    """Refuse a training state whose contents do not match the digests written with them: `state_digest` (of the
+    whole state; absent in states written before it existed) and the weights' `digest`."""
+    recorded = state.get("state_digest")
+    if recorded is not None and recorded != state_digest({k: v for k, v in state.items() if k != "state_digest"}):
+        raise VAECorruptError(f"training state {path} does not match its recorded digest (corrupted); pass "
+                              "resume=False to start over")
+    try:
+        weights_ok = state.get("digest") is None or \
+            state["digest"] == vae_digest(state["model"], VAEConfig.from_json(state["config"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise VAECorruptError(f"training state {path} is incomplete or garbled ({type(e).__name__}: {e})") from e
+    if not weights_ok:
+        raise VAECorruptError(f"training state {path}: its weights do not match their recorded digest (corrupted); "
+                              "pass resume=False to start over")
 
 
 def pretrain_vae(dataset_dir: os.PathLike | str, out_path: os.PathLike | str, steps: int, batch_size: int = 96,

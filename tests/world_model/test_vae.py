@@ -150,6 +150,7 @@ def test_a_vae_from_before_the_salient_term_resumes(dataset, tmp_path):
     state_path = checkpoint_paths(out).train_state
     state = torch.load(state_path, weights_only=False)
     del state["train"]["salient_weight"], state["train"]["salient_threshold"]
+    del state["state_digest"]  # nor the digest of the whole state, which came later still
     torch.save(state, state_path)
     rest = pretrain_vae(dataset, out, steps=4, resume=True, **kw)
     assert rest["start_step"] == 2 and rest["losses"] == full["losses"][2:]
