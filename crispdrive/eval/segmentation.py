@@ -27,6 +27,8 @@ a cosine learning-rate decay, and augmentations — horizontal flips, a brightne
 training distribution. Every draw is a function of ``seed``. About one episode in ten (at least one when there are
 two or more) is held out for the validation IoUs recorded in the meta. The result is written atomically as
 ``PATH.safetensors`` (weights; the meta JSON in the file's metadata) and ``PATH.json`` (the same meta, for people).
+The meta records a digest of the weights (dtype, shape and bytes of each tensor); ``load_segmenter`` recomputes it
+and refuses a file that does not match or does not parse (``SegmenterCorruptError``, a ``CorruptCheckpointError``).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from torch import Tensor, nn
 
 from ..sim.scene import Semantic
 from ..utils.atomic import atomic_write_bytes
+from ..utils.checkpoint import CorruptCheckpointError
 
 __all__ = [
     "SEG_FORMAT",
@@ -59,6 +62,7 @@ __all__ = [
     "SEMANTIC_TO_CLASS",
     "SegmenterConfig",
     "SegmenterFileError",
+    "SegmenterCorruptError",
     "SegNet",
     "group_semantic",
     "iou_counts",
@@ -227,6 +231,10 @@ class SegmenterFileError(ValueError):
     """A segmenter file is missing, unreadable or of another format / version."""
 
 
+class SegmenterCorruptError(SegmenterFileError, CorruptCheckpointError):
+    """A segmenter file is unreadable, truncated or does not match its recorded weight digest."""
+
+
 def _paths(path: os.PathLike | str) -> tuple[Path, Path]:
     p = Path(path)
     if p.suffix != ".safetensors":
@@ -278,7 +286,7 @@ def load_segmenter(path: os.PathLike | str, device: torch.device | str = "cpu") 
             raw = f.metadata() or {}
             state = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # safetensors raises its own error types
-        raise SegmenterFileError(f"segmenter {p} is unreadable ({type(e).__name__}: {e})") from e
+        raise SegmenterCorruptError(f"segmenter {p} is unreadable ({type(e).__name__}: {e})") from e
     if raw.get("format") != SEG_FORMAT:
         raise SegmenterFileError(f"{p} is not a crispdrive segmenter (metadata format={raw.get('format')!r})")
     if raw.get("format_version") != str(SEG_FORMAT_VERSION):
@@ -288,12 +296,12 @@ def load_segmenter(path: os.PathLike | str, device: torch.device | str = "cpu") 
         meta = json.loads(raw["meta"])
         cfg = SegmenterConfig(**meta["config"])
     except (KeyError, TypeError, ValueError) as e:
-        raise SegmenterFileError(f"{p} has malformed metadata ({type(e).__name__}: {e})") from e
+        raise SegmenterCorruptError(f"{p} has malformed metadata ({type(e).__name__}: {e})") from e
     if tuple(meta.get("class_names", ())) != CLASS_NAMES:
         raise SegmenterFileError(f"{p} predicts classes {meta.get('class_names')}; this crispdrive uses "
                                  f"{list(CLASS_NAMES)} (retrain it)")
     if meta.get("digest") != _digest(state):
-        raise SegmenterFileError(f"segmenter weights {p} do not match their recorded digest (corrupt file?)")
+        raise SegmenterCorruptError(f"segmenter weights {p} do not match their recorded digest (corrupt file?)")
     net = SegNet(cfg, meta)
     try:
         net.load_state_dict(state, strict=True)
