@@ -36,7 +36,7 @@ import torch
 from ..sim.config import SimConfig
 from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
-from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
@@ -214,7 +214,6 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
              sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
     """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
     (`NETWORK_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
-    from ..utils.checkpoint import latest_meta
     from ..world_model.train import check_world_model_styles, load_world_model_config
 
     run_dir = Path(run_dir)
@@ -234,14 +233,15 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     out_dir = run_dir / "grpo"
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "ckpt"
-    if resume:
-        found = latest_meta(ckpt, CODE_VERSION)
-        if found is not None:
-            what = f"the GRPO checkpoint {found[0]}"
-            check_world_model(found[1], wm_cfg, what)
-            check_ppo_lineage(found[1], run_dir, what)
-            check_same_network(found[1].get("config", {}), cfg, what)
-    start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    start = 0
+    # A corrupt newest checkpoint is skipped for the newest intact older one (crispdrive.utils.checkpoint).
+    found = find_checkpoint(ckpt, CODE_VERSION, resume=True) if resume else None
+    if found is not None:
+        what = f"the GRPO checkpoint {found.stem}"
+        check_world_model(found.meta, wm_cfg, what)
+        check_ppo_lineage(found.meta, run_dir, what)
+        check_same_network(found.meta.get("config", {}), cfg, what)
+        start = restore(found, ac, {"opt": opt})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     sim = sim or _sim_of_run(run_dir)
     d_feature = int(ppo_meta["d_feature"])

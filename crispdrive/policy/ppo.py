@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..utils.checkpoint import load_checkpoint, save_checkpoint
+from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
 from ..world_model.train import AnyWorldModel, check_world_model_styles, load_world_model, load_world_model_config
@@ -152,16 +152,15 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     ac = build_actor_critic(model, cfg).to(device)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr, eps=1e-5)
     ckpt = out_dir / "ckpt"
-    if resume:
-        from ..utils.checkpoint import latest_meta
-
-        found = latest_meta(ckpt, CODE_VERSION)
-        if found is not None:
-            what = f"the PPO checkpoint {found[0]}"
-            check_world_model(found[1], model.cfg, what)
-            check_world_model_lineage(found[1], run_dir, what)
-            check_same_network(found[1].get("config", {}), cfg, what)
-    start, _ = load_checkpoint(ckpt, ac, CODE_VERSION, {"opt": opt}) if resume else (0, {})
+    start = 0
+    # A corrupt newest checkpoint is skipped for the newest intact older one (crispdrive.utils.checkpoint).
+    found = find_checkpoint(ckpt, CODE_VERSION, resume=True) if resume else None
+    if found is not None:
+        what = f"the PPO checkpoint {found.stem}"
+        check_world_model(found.meta, model.cfg, what)
+        check_world_model_lineage(found.meta, run_dir, what)
+        check_same_network(found.meta.get("config", {}), cfg, what)
+        start = restore(found, ac, {"opt": opt})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, latents, cfg.context, progress=progress,
                                recurrence=cfg.start_states).to(device)
@@ -219,19 +218,18 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
 
 def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic, PolicyConfig, dict]:
     """The newest policy of RUN: the GRPO one when there is one (stage="newest"), else PPO; or stage="ppo"/"grpo".
-    A policy whose world model (or, for GRPO, whose PPO initialisation) has been trained since is refused."""
+    A policy whose world model (or, for GRPO, whose PPO initialisation) has been trained since is refused, and so is
+    a corrupt newest checkpoint (by name, with the older intact step if any; never silently an older one)."""
     run_dir = Path(run_dir)
     order = {"newest": ["grpo", "policy"], "grpo": ["grpo"], "ppo": ["policy"]}
     if stage not in order:
         raise ValueError(f"stage={stage!r}; use newest, ppo or grpo")
-    from ..utils.checkpoint import latest_meta
-
     for sub in order[stage]:
-        found = latest_meta(run_dir / sub / "ckpt", CODE_VERSION)
+        found = find_checkpoint(run_dir / sub / "ckpt", CODE_VERSION, resume=False)
         if found is None:
             continue
-        stem, meta = found
-        what = f"the {'GRPO' if sub == 'grpo' else 'PPO'} policy {stem}"
+        meta = found.meta
+        what = f"the {'GRPO' if sub == 'grpo' else 'PPO'} policy {found.stem}"
         cfg = PolicyConfig.from_dict(meta["config"], what)
         if (run_dir / "world_model" / "ckpt" / "latest.json").exists():
             check_world_model(meta, load_world_model_config(run_dir / "world_model"), what)
@@ -239,7 +237,7 @@ def load_policy(run_dir: str | Path, stage: str = "newest") -> tuple[ActorCritic
         if sub == "grpo":
             check_ppo_lineage(meta, run_dir, what)
         ac = ActorCritic(int(meta["d_feature"]), cfg.hidden, cfg.layers, cfg.d_style)
-        load_checkpoint(run_dir / sub / "ckpt", ac, CODE_VERSION)
+        restore(found, ac)
         return ac.eval(), cfg, meta
     raise ValueError(f"{run_dir}: no policy checkpoint (run crispdrive train-policy --run {run_dir} first)")
 
