@@ -238,9 +238,9 @@ def resolve_checkpoint(ckpt_dir: Path | str, read: Callable[[Path], T], fallback
             skipped.append(str(e))
             continue
         if not fallback:
-            raise CorruptCheckpointError(f"{first}. An older intact checkpoint exists: {stem} (step "
-                                         f"{int(stem.name[5:])}); resuming the training continues from it and "
-                                         "rewrites the newer steps") from None
+            raise CorruptCheckpointError(f"{first}. {'An older' if newest else 'An'} intact checkpoint exists: "
+                                         f"{stem} (step {int(stem.name[5:])}); resuming the training continues from "
+                                         "it and rewrites the newer steps") from None
         warnings.warn(f"resuming from {stem}: skipped the newer corrupt checkpoint(s): " + "; ".join(skipped),
                       CheckpointFallbackWarning, stacklevel=3)
         return stem, found
