@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -11,8 +12,10 @@ import torch
 from crispdrive.data.format import Episode, write_episode
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.config import get_preset
-from crispdrive.world_model.train import load_checkpoint, resolve_device, train_dynamics
+from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
+from crispdrive.world_model.train import load_checkpoint, load_world_model, resolve_device, train_dynamics
 
+from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate
 from .synthetic import road_records
 
 N_CAM, C, HW = 6, 4, 4
@@ -61,6 +64,37 @@ def test_train_resume_is_exact(tmp_path):
     assert latest["step"] == 4
     assert (tmp_path / "b" / "config.json").exists() and (tmp_path / "b" / "metrics.json").exists()
     assert any((tmp_path / "b" / "tb").iterdir())
+    # A corrupt newest checkpoint: resume falls back to step 2 and recomputes the uninterrupted run's steps 3-4.
+    final = load_world_model(tmp_path / "a").state_dict()
+    flip_tensor_bytes(tmp_path / "b" / "ckpt" / "step-0000004.safetensors")
+    with pytest.warns(CheckpointFallbackWarning, match="step-0000002: skipped .*step-0000004.safetensors"):
+        again = train_dynamics(cache, tmp_path / "b", cfg(), torch.device("cpu"), progress=False, checkpoint_every=2)
+    assert again["new_steps"] == 2
+    for k, v in load_world_model(tmp_path / "b").state_dict().items():
+        assert torch.allclose(v, final[k], atol=1e-6), k
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A world-model run directory with checkpoints at steps 2 and 4."""
+    root = tmp_path_factory.mktemp("trained")
+    train_dynamics(make_cache(root / "lat"), root / "w", cfg(), torch.device("cpu"), progress=False,
+                   checkpoint_every=2)
+    return root / "w"
+
+
+@pytest.mark.parametrize("damage", [flip_tensor_bytes, truncate, flip_header_byte])
+def test_a_corrupt_checkpoint_is_refused_by_name(trained, tmp_path, damage):
+    """Loading for use never takes the older intact checkpoint silently: it names the damaged file and that step."""
+    shutil.copytree(trained, tmp_path / "w")
+    damage(tmp_path / "w" / "ckpt" / "step-0000004.safetensors")
+    with pytest.raises(CorruptCheckpointError, match=r"step-0000004.safetensors (does not match its recorded "
+                                                     r"sha256|is \d+ bytes).*older intact checkpoint exists: "
+                                                     r".*step-0000002 \(step 2\)"):
+        load_world_model(tmp_path / "w")
+    (tmp_path / "w" / "ckpt" / "latest.json").write_text("not json")
+    with pytest.raises(CorruptCheckpointError, match="latest.json is not valid JSON"):
+        load_world_model(tmp_path / "w")
 
 
 def test_nan_steps_are_skipped_and_counted(tmp_path, monkeypatch):
