@@ -377,7 +377,8 @@ def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu")
     stem, meta = _newest_checkpoint(wm_dir)
     if meta.get("config", {}).get("recon_target", "latent") != "pixels":
         return load_vae(wm_dir / "vae" / "vae.safetensors", device)
-    tensors, info = _read_checkpoint_vae(stem, meta)
+    # the newest checkpoint's VAE, refused by name when damaged (resolve_checkpoint, as load_world_model)
+    tensors, info = resolve_checkpoint(wm_dir / "ckpt", lambda s: _read_checkpoint_vae(s, read_meta(s)), False)[1]
     vae = ImageVAE.from_config(info.config)
     vae.load_state_dict(tensors)
     return vae.to(device).eval()

@@ -28,6 +28,7 @@ from crispdrive.eval.segmentation import (
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.sim.scene import SEMANTIC_PALETTE, Semantic
 
+from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate
 from ..world_model.synthetic import road_records
 
 
@@ -163,3 +164,15 @@ def test_train_and_load_errors(tmp_path):
     good = tmp_path / "good.safetensors"
     save_segmenter(SegNet(SegmenterConfig(image_size=16, width=4)), good)
     assert load_segmenter(good).config.width == 4
+
+
+@pytest.mark.parametrize("damage, match", [(flip_tensor_bytes, "do not match their recorded digest"),
+                                           (truncate, "unreadable"), (flip_header_byte, "unreadable")])
+def test_a_damaged_segmenter_file_is_refused_by_name(tmp_path, damage, match):
+    from crispdrive.utils.checkpoint import CorruptCheckpointError
+
+    path = tmp_path / "seg.safetensors"
+    save_segmenter(SegNet(SegmenterConfig(image_size=16, width=4)), path)
+    damage(path)
+    with pytest.raises(CorruptCheckpointError, match=f"{path}.*{match}|{match}.*{path}"):
+        load_segmenter(path)

@@ -13,6 +13,7 @@ from crispdrive.data.dataset import WindowDataset
 from crispdrive.data.format import Episode, write_episode
 from crispdrive.policy.style import StyleSpace
 from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.config import get_preset
 from crispdrive.world_model.losses import world_model_loss
 from crispdrive.world_model.model import WorldModel
@@ -27,6 +28,7 @@ from crispdrive.world_model.train import (
 )
 from crispdrive.world_model.vae import load_vae, pretrain_vae
 
+from ..utils.corrupt import flip_tensor_bytes
 from .synthetic import road_records
 
 N_CAM, S = 6, 32
@@ -145,6 +147,15 @@ def test_pixel_train_resume_is_exact(raw, tmp_path):
     # A latent-path model does not silently load a pixel-path checkpoint.
     with pytest.raises(ValueError, match="recon_target='pixels'"):
         load_checkpoint(ckpt, WorldModel(cfg(recon_target="latent"), tuned.config.latent_size))
+    # A corrupt fine-tuned VAE file: refused by name for use; resume falls back to step 2 and recomputes the same.
+    flip_tensor_bytes(ckpt / "step-0000004.vae.safetensors")
+    with pytest.raises(CorruptCheckpointError, match=r"step-0000004.vae.safetensors does not match its recorded "
+                                                     r"sha256.*older intact checkpoint exists: .*step-0000002"):
+        load_world_model_vae(tmp_path / "b")
+    with pytest.warns(CheckpointFallbackWarning, match="step-0000002: skipped .*step-0000004.vae.safetensors"):
+        assert train_dynamics(data, tmp_path / "b", cfg(), CPU, **kw)["new_steps"] == 2
+    torch.testing.assert_close(load_world_model_vae(tmp_path / "b").encoder[0].weight,
+                               load_world_model_vae(tmp_path / "a").encoder[0].weight, rtol=1e-5, atol=1e-6)
 
 
 def test_bad_pixel_settings(raw, tmp_path):

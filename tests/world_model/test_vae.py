@@ -272,6 +272,38 @@ def test_resume_after_a_kill_between_checkpoints(dataset, tmp_path, monkeypatch)
     assert rest["start_step"] == 6 and rest["losses"] == full["losses"][6:] and rest["digest"] == full["digest"]
 
 
+def test_a_damaged_vae_or_training_state_is_refused_by_name(dataset, tmp_path):
+    from crispdrive.utils.checkpoint import CorruptCheckpointError
+
+    from ..utils.corrupt import flip_bytes, flip_tensor_bytes, truncate
+
+    kw = dict(batch_size=8, lr=1e-3, seed=3, checkpoint_every=2, **TINY)
+    out = tmp_path / "vae.safetensors"
+    pretrain_vae(dataset, out, steps=2, resume=False, **kw)
+    paths = checkpoint_paths(out)
+    weights, state = out.read_bytes(), paths.train_state.read_bytes()
+    flip_tensor_bytes(out)
+    with pytest.raises(CorruptCheckpointError, match=f"VAE weights {out} do not match their recorded digest"):
+        load_vae(out)
+    truncate(out)
+    with pytest.raises(CorruptCheckpointError, match=f"VAE weights {out} are unreadable"):
+        read_vae_info(out)
+    out.write_bytes(weights)
+    # 64 bytes inside a tensor of the training state (torch.load itself does not notice them).
+    t = torch.load(paths.train_state, weights_only=True)["model"]["encoder.0.weight"]
+    at = state.find(t.numpy().tobytes()[:32])
+    assert at > 0
+    flip_bytes(paths.train_state, at)
+    with pytest.raises(CorruptCheckpointError, match=f"training state {paths.train_state} does not match its "
+                                                     "recorded digest"):
+        pretrain_vae(dataset, out, steps=4, resume=True, **kw)
+    truncate(paths.train_state)
+    with pytest.raises(CorruptCheckpointError, match=f"training state {paths.train_state} is unreadable"):
+        pretrain_vae(dataset, out, steps=4, resume=True, **kw)
+    paths.train_state.write_bytes(state)
+    assert pretrain_vae(dataset, out, steps=4, resume=True, **kw)["start_step"] == 2
+
+
 def test_frame_sampler_draws_distinct_cameras(dataset):
     s = FrameSampler(dataset)
     assert s.n_cam == 6 and (s.height, s.width) == (32, 32)
