@@ -246,7 +246,7 @@ def resolve_checkpoint(ckpt_dir: Path | str, read: Callable[[Path], T], fallback
         return stem, found
     raise CorruptCheckpointError(f"{first}" + (f"; and no older checkpoint in {ckpt_dir} is intact" if len(skipped) > 1
                                                else f"; no older checkpoint in {ckpt_dir}") +
-                                 " (start this stage over: --no-resume)") from None
+                                 " (train the stage that wrote it again: --no-resume)") from None
 
 
 # ------------------------------------------------------------------------------------------------------- writing

@@ -13,6 +13,9 @@ from crispdrive.policy.agent import PolicyAgent, check_style
 from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.grpo import finetune, group_advantages, grpo_step
 from crispdrive.policy.ppo import load_policy, train_policy
+from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
+
+from ..utils.corrupt import flip_tensor_bytes, truncate
 
 CPU = torch.device("cpu")
 
@@ -88,6 +91,25 @@ def test_finetune_writes_a_grpo_policy_with_the_ppo_critic(ppo_run):
     assert meta["stage"] == "grpo"
     for k, v in ppo.critic.state_dict().items():
         assert torch.equal(v, grpo.critic.state_dict()[k])
+
+
+def test_grpo_resume_falls_back_past_a_corrupt_checkpoint(ppo_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(ppo_run / "world_model", run / "world_model")
+    shutil.copytree(ppo_run / "policy", run / "policy")
+    cfg = get_preset("debug").override(grpo_updates=2, grpo_max_steps=5)  # a checkpoint every update
+    finetune(run, cfg, progress=False)
+    final = {k: v.clone() for k, v in load_policy(run)[0].state_dict().items()}
+    truncate(run / "grpo" / "ckpt" / "step-0000002.opt.pt")
+    load_policy(run)  # for use only the weights are read, and they are intact
+    with pytest.warns(CheckpointFallbackWarning, match="step-0000001: skipped .*step-0000002.opt.pt"):
+        assert finetune(run, cfg, progress=False)["new_updates"] == 1
+    for k, v in load_policy(run)[0].state_dict().items():
+        assert torch.allclose(v, final[k], atol=1e-6), k
+    flip_tensor_bytes(run / "grpo" / "ckpt" / "step-0000002.safetensors")
+    with pytest.raises(CorruptCheckpointError, match=r"grpo/ckpt/step-0000002.safetensors .*older intact "
+                                                     r"checkpoint exists: .*step-0000001"):
+        load_policy(run)  # the newest policy is refused, never the PPO one or GRPO step 1 instead
 
 
 def test_a_crashed_worker_is_replaced_and_its_group_rerun(ppo_run, tmp_path):

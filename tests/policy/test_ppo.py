@@ -13,7 +13,10 @@ from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.imagination import Rollout, StartStates
 from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
 from crispdrive.policy.style import StyleSpace
+from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.train import load_world_model
+
+from ..utils.corrupt import flip_tensor_bytes
 
 CPU = torch.device("cpu")
 
@@ -37,6 +40,32 @@ def test_train_policy_runs_and_resumes_exactly(wm_run, tmp_path):
     wa, wb = _weights(load_policy(a)[0]), _weights(load_policy(b)[0])
     for k in wa:
         assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+    # A corrupt newest checkpoint: refused for use (naming the intact step 2); resume falls back to step 2 and
+    # recomputes the uninterrupted run's updates 3-4.
+    flip_tensor_bytes(b / "policy" / "ckpt" / "step-0000004.safetensors")
+    with pytest.raises(CorruptCheckpointError, match=r"step-0000004.safetensors does not match its recorded sha256"
+                                                     r".*older intact checkpoint exists: .*step-0000002"):
+        load_policy(b)
+    with pytest.warns(CheckpointFallbackWarning, match="step-0000002: skipped .*step-0000004.safetensors"):
+        assert train_policy(b, cfg, CPU, progress=False)["new_updates"] == 2
+    wb = _weights(load_policy(b)[0])
+    for k in wa:
+        assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+
+
+def test_a_corrupt_world_model_is_refused_by_train_policy(wm_run, tmp_path, capsys):
+    """The finding of issue 22: 64 flipped bytes in a world-model tensor were trained on (exit 0)."""
+    from crispdrive.cli.main import main
+
+    run = tmp_path / "r"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    ckpt = run / "world_model" / "ckpt"
+    newest = ckpt / f"{json.loads((ckpt / 'latest.json').read_text())['stem']}.safetensors"
+    flip_tensor_bytes(newest)
+    assert main(["train-policy", "--run", str(run), "--preset", "debug", "--device", "cpu", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{newest} does not match its recorded sha256" in err
+    assert not (run / "policy" / "ckpt").exists()
 
 
 def test_start_states_never_cross_episodes(wm_run):
