@@ -244,9 +244,8 @@ def resolve_checkpoint(ckpt_dir: Path | str, read: Callable[[Path], T], fallback
         warnings.warn(f"resuming from {stem}: skipped the newer corrupt checkpoint(s): " + "; ".join(skipped),
                       CheckpointFallbackWarning, stacklevel=3)
         return stem, found
-    raise CorruptCheckpointError(f"{first}" + (f"; and no older checkpoint in {ckpt_dir} is intact" if len(skipped) > 1
-                                               else f"; no older checkpoint in {ckpt_dir}") +
-                                 " (train the stage that wrote it again: --no-resume)") from None
+    none = f"no older checkpoint in {ckpt_dir} is intact" if len(skipped) > 1 else f"no older checkpoint in {ckpt_dir}"
+    raise CorruptCheckpointError(f"{first}; {none} (train the stage that wrote it again: --no-resume)") from None
 
 
 # ------------------------------------------------------------------------------------------------------- writing

@@ -233,7 +233,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     if resume:  # a corrupt newest checkpoint is skipped for the newest intact older one (resolve_checkpoint)
         found = resolve_checkpoint(ckpt_dir, lambda s: _read(s, cfg, opt=True, vae=vae is not None), fallback=True)
         if found is not None:  # resuming on other reward weights would mix two targets
-            check_style_space(found[1].meta.get("style_space"), f"the world-model checkpoint {found[0]}")
+            check_style_space(found[1].meta.get("style_space"), f"the world-model checkpoint in {out_dir}")
             start = _restore(found[1], model, opt, vae)
     # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
