@@ -22,6 +22,14 @@ it overlaps. The zip CRC of each member is checked on every read, so bit rot is 
 Writes are atomic: the file is written to a ``.tmp-`` name in the same directory, fsynced, and ``os.replace``d to its
 final name, then the directory is fsynced. Readers only ever look at ``ep-*.zip`` names.
 
+One file per episode identity: an episode whose meta names a scenario and a seed is identified by
+(scenario, seed, ``expert_style``) (``episode_identity``). ``write_episode`` refuses, with a DuplicateEpisodeError
+naming the file already there, an episode whose identity the directory holds (it looks at the files named
+``ep-<scenario>-<seed>-*``, the names every writer gives unless ``name=`` overrides it); ``scan_episodes`` counts a
+repeated identity once (the first file by name) and names the other file in a DuplicateEpisodeWarning. The check is
+not atomic across processes: two writers of one directory are kept apart by the caller (``crispdrive collect`` ends
+its workers with it and skips the episodes a rerun finds).
+
 Dreamer convention for steps (index t): observation o_t, ``prev_action`` a_{t-1} (zeros at t=0), ``reward`` r_t for
 the transition into o_t (0 at t=0), ``is_first`` (t==0), ``is_last`` (t==T-1), ``is_terminal`` (a true terminal state,
 only where ``is_last``), and ``action`` a_t, the action taken at t.
@@ -64,6 +72,8 @@ __all__ = [
     "EpisodeValidationError",
     "EpisodeCorruptError",
     "CorruptEpisodeWarning",
+    "DuplicateEpisodeError",
+    "DuplicateEpisodeWarning",
     "Episode",
     "ArraySpec",
     "EpisodeHeader",
@@ -72,6 +82,7 @@ __all__ = [
     "EpisodeReader",
     "assemble_window",
     "open_dataset",
+    "update_dataset_info",
     "write_episode",
     "read_header",
     "read_episode",
@@ -80,6 +91,8 @@ __all__ = [
     "scan_episodes",
     "cleanup_partial",
     "episode_filename",
+    "episode_identity",
+    "find_episode",
     "synthetic_episode",
 ]
 
@@ -131,6 +144,19 @@ class EpisodeCorruptError(ValueError):
 
 class CorruptEpisodeWarning(UserWarning):
     """Emitted when a corrupt episode file is skipped (scan) or replaced (dataset reads)."""
+
+
+class DuplicateEpisodeError(FileExistsError):
+    """``write_episode`` refused an episode whose identity (``episode_identity``) the directory already holds."""
+
+    def __init__(self, message: str, identity: tuple, existing: Path):
+        super().__init__(message)
+        self.identity = identity
+        self.existing = existing
+
+
+class DuplicateEpisodeWarning(UserWarning):
+    """Emitted when ``scan_episodes`` finds two files of one episode identity and counts only the first."""
 
 
 # ---------------------------------------------------------------------------------------------------------- helpers
@@ -623,15 +649,73 @@ def open_dataset(root: os.PathLike | str, *, create: bool = False,
                        info=dict(d.get("info", {})))
 
 
-def episode_filename(episode: Episode) -> str:
-    """``ep-<scenario>-<seed>-<uuid8>.zip`` (scenario/seed sanitised; sorting is stable and groups by scenario)."""
-    scen = _sanitize_name_part(episode.meta.get("scenario"), "unknown")
-    seed = episode.meta.get("seed")
+def update_dataset_info(root: os.PathLike | str, info: Mapping[str, Any]) -> DatasetInfo:
+    """Replace the ``info`` of the ``dataset.json`` marker of an existing dataset (atomically)."""
+    root = Path(root)
+    open_dataset(root)
+    marker = root / DATASET_MARKER
+    d = json.loads(marker.read_text())
+    d["info"] = dict(info)
+    payload = (json.dumps(d, indent=2, default=_json_default) + "\n").encode()
+    _write_bytes_atomic(marker, lambda f: f.write(payload))
+    return open_dataset(root)
+
+
+def _name_stem(meta: Mapping[str, Any]) -> str:
+    """``ep-<scenario>-<seed>-``: the part of an episode's file name its meta fixes."""
+    scen = _sanitize_name_part(meta.get("scenario"), "unknown")
+    seed = meta.get("seed")
     if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
         seed_s = f"{int(seed):08d}" if int(seed) >= 0 else f"n{-int(seed):08d}"
     else:
         seed_s = _sanitize_name_part(seed, "noseed")
-    return f"{EPISODE_PREFIX}{scen}-{seed_s}-{uuid.uuid4().hex[:8]}{EPISODE_SUFFIX}"
+    return f"{EPISODE_PREFIX}{scen}-{seed_s}-"
+
+
+def episode_filename(episode: Episode) -> str:
+    """``ep-<scenario>-<seed>-<uuid8>.zip`` (scenario/seed sanitised; sorting is stable and groups by scenario)."""
+    return f"{_name_stem(episode.meta)}{uuid.uuid4().hex[:8]}{EPISODE_SUFFIX}"
+
+
+def episode_identity(meta: Mapping[str, Any]) -> tuple | None:
+    """(scenario, seed, expert_style) of an episode: what one directory holds at most once. None when the meta names
+    no scenario or no (integer or string) seed — such episodes are not checked."""
+    scen, seed, style = meta.get("scenario"), meta.get("seed"), meta.get("expert_style")
+    if scen is None or isinstance(seed, bool) or not isinstance(seed, (int, np.integer, str)):
+        return None
+    if style is not None and not isinstance(style, (int, float, np.number)):
+        return None
+    return (str(scen), int(seed) if isinstance(seed, (int, np.integer)) else seed,
+            None if style is None else float(style))
+
+
+def _describe_identity(identity: tuple) -> str:
+    scen, seed, style = identity
+    return f"{scen} seed {seed}" + ("" if style is None else f" style {style:g}")
+
+
+def find_episode(root: os.PathLike | str, meta: Mapping[str, Any]) -> Path | None:
+    """The episode file in ``root`` with the identity of ``meta`` (``episode_identity``), or None."""
+    identity = episode_identity(meta)
+    if identity is None:
+        return None
+    for path in sorted(Path(root).glob(_name_stem(meta) + "*" + EPISODE_SUFFIX)):
+        try:
+            other = read_header(path).meta
+        except (EpisodeCorruptError, DatasetFormatError, OSError):
+            continue  # not an episode readers count (scan_episodes warns about it)
+        if episode_identity(other) == identity:
+            return path
+    return None
+
+
+def _check_unique(root: Path, episode: Episode) -> None:
+    twin = find_episode(root, episode.meta)
+    if twin is not None:
+        identity = episode_identity(episode.meta)
+        raise DuplicateEpisodeError(
+            f"{root} already holds episode {_describe_identity(identity)} ({twin.name}); refusing to write it twice "
+            "(a rerun of crispdrive collect skips the episodes it finds)", identity, twin)
 
 
 def write_episode(root: os.PathLike | str, episode: Episode, *, chunk_len: int = DEFAULT_CHUNK_LEN,
@@ -639,7 +723,9 @@ def write_episode(root: os.PathLike | str, episode: Episode, *, chunk_len: int =
                   name: str | None = None, validate: bool = True) -> Path:
     """Validate and atomically write ``episode`` into dataset ``root`` (created if missing). Returns the final path.
 
-    ``name`` overrides the generated file name (must match ``ep-*.zip``). Raises if a file of that name exists.
+    ``name`` overrides the generated file name (must match ``ep-*.zip``). Raises FileExistsError if a file of that
+    name exists, DuplicateEpisodeError (a FileExistsError) if the directory holds an episode of the same identity
+    (``episode_identity``).
     """
     if validate:
         episode.validate()
@@ -655,6 +741,7 @@ def write_episode(root: os.PathLike | str, episode: Episode, *, chunk_len: int =
     final = root / fname
     if final.exists():
         raise FileExistsError(f"episode file {final} already exists")
+    _check_unique(root, episode)
 
     T = episode.length
     arrays = {k: np.asarray(v, order="C") for k, v in episode.steps.items()}
@@ -723,7 +810,8 @@ def scan_episodes(root: os.PathLike | str) -> list[EpisodeRecord]:
     """Headers of all complete episode files in ``root``, sorted by file name.
 
     The directory must be a dataset (``open_dataset``). Corrupt, truncated or other-version episode files are
-    reported with a CorruptEpisodeWarning naming the file and the reason, and skipped.
+    reported with a CorruptEpisodeWarning naming the file and the reason, and skipped. A file repeating the identity
+    (``episode_identity``) of an earlier one is reported with a DuplicateEpisodeWarning naming both, and skipped.
     """
     root = Path(root)
     open_dataset(root)
@@ -742,7 +830,21 @@ def scan_episodes(root: os.PathLike | str) -> list[EpisodeRecord]:
             continue
         records.append(EpisodeRecord(path=path, length=h.length, scenario=h.scenario, seed=h.seed, n_bytes=n_bytes,
                                      steps=h.steps, static=h.static, meta=h.meta))
-    return records
+    return _once_each(records, root)
+
+
+def _once_each(records: list[EpisodeRecord], root: Path) -> list[EpisodeRecord]:
+    """``records`` without the repeats of an episode identity (the first file by name is kept, with a warning)."""
+    first: dict[tuple, EpisodeRecord] = {}
+    kept: list[EpisodeRecord] = []
+    for r in records:
+        identity = episode_identity(r.meta)
+        if identity is None or first.setdefault(identity, r) is r:
+            kept.append(r)
+            continue
+        warnings.warn(f"{root}: {r.name} repeats episode {_describe_identity(identity)} of {first[identity].name}; "
+                      "counted once (delete one of the two files)", DuplicateEpisodeWarning, stacklevel=3)
+    return kept
 
 
 def cleanup_partial(root: os.PathLike | str, *, older_than_s: float = 0.0) -> list[Path]:

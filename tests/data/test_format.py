@@ -23,6 +23,8 @@ from crispdrive.data.format import (
     FORMAT_VERSION,
     CorruptEpisodeWarning,
     DatasetFormatError,
+    DuplicateEpisodeError,
+    DuplicateEpisodeWarning,
     Episode,
     EpisodeCorruptError,
     EpisodeReader,
@@ -349,6 +351,34 @@ def test_scan_records(tmp_path: Path) -> None:
     assert rec.path == path and rec.length == 33 and rec.scenario == "merge" and rec.seed == 4
     assert rec.n_bytes == path.stat().st_size and rec.keys == tuple(ep.steps)
     assert rec.meta["camera_names"] == ["cam0", "cam1"]
+
+
+# ------------------------------------------------------------------------------------------- one file per identity
+def test_duplicate_identity_is_refused_at_write_time(tmp_path: Path) -> None:
+    first = write_episode(tmp_path, synthetic_episode(5, seed=3, scenario="CutIn"))
+    with pytest.raises(DuplicateEpisodeError, match=f"CutIn seed 3 \\({first.name}\\)") as ei:
+        write_episode(tmp_path, synthetic_episode(7, seed=3, scenario="CutIn"))
+    assert ei.value.existing == first and isinstance(ei.value, FileExistsError)
+    styled = synthetic_episode(5, seed=3, scenario="CutIn")
+    styled.meta["expert_style"] = 0.25  # another style: another episode
+    write_episode(tmp_path, styled)
+    with pytest.raises(DuplicateEpisodeError, match="CutIn seed 3 style 0.25"):
+        write_episode(tmp_path, styled)
+    write_episode(tmp_path, synthetic_episode(5, seed=4, scenario="CutIn"))
+    assert fmt.find_episode(tmp_path, {"scenario": "CutIn", "seed": 3, "expert_style": None}) == first
+    assert len(scan_episodes(tmp_path)) == 3 and not list(tmp_path.glob(fmt.TMP_PREFIX + "*"))
+
+
+def test_scan_counts_a_repeated_identity_once(tmp_path: Path) -> None:
+    """A duplicate written around the check (an older crispdrive, a copy) is counted once, with a warning naming it."""
+    first = write_episode(tmp_path, synthetic_episode(5, seed=1, scenario="HardBrake"))
+    twin = tmp_path / (first.name[:-len(".zip")][:-8] + "zzzzzzzz.zip")
+    twin.write_bytes(first.read_bytes())
+    write_episode(tmp_path, synthetic_episode(5, seed=2, scenario="HardBrake"))
+    with pytest.warns(DuplicateEpisodeWarning, match=f"{twin.name} repeats episode HardBrake seed 1 of {first.name}"):
+        recs = scan_episodes(tmp_path)
+    assert [(r.scenario, r.seed) for r in recs] == [("HardBrake", 1), ("HardBrake", 2)]
+    assert recs[0].path == first
 
 
 # ---------------------------------------------------------------------------------------------------- atomic writes
