@@ -340,8 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"crispdrive {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"crispdrive {args.command}: interrupted; finished episodes are kept", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        from ..utils.workers import Interrupted
+
+        detail = str(e) if isinstance(e, Interrupted) and str(e) else "finished episodes are kept"
+        print(f"crispdrive {args.command}: interrupted; {detail}", file=sys.stderr)
         return 130
 
 

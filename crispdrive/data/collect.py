@@ -1,8 +1,17 @@
 """Data collection: the privileged expert drives scenario routes; each finished episode is written atomically.
 
 Jobs are (scenario, seed) pairs on training seeds, spread round-robin over scenario types. A rerun into the same
-directory skips the pairs already on disk (resumable); Ctrl-C or a kill leaves only complete episode files (the
-format writes through a temporary file and renames it).
+directory skips the episodes already on disk (resumable) and never writes one twice (the format refuses a second file
+of one (scenario, seed, style), see `crispdrive.data.format`); Ctrl-C or a kill leaves only complete episode files
+(the format writes through a temporary file and renames it).
+
+The directory's `dataset.json` records the settings that define its episodes (`collect_settings`: cameras, image
+size, semantic masks, the expert's noise and inattention, max_steps, ...; not the job list: episodes, scenarios,
+seed_start, workers). A rerun with other settings is refused before any work, naming each setting and both values.
+
+Workers (`crispdrive.utils.workers`) die with this process (a `kill -9` leaves none writing) and ignore Ctrl-C: the
+first Ctrl-C cancels the queued jobs, ends the workers (the episodes in flight are lost, never half-written) and
+raises `Interrupted`, whose message says how many episodes were written.
 
 `expert_styles="uniform"` has the expert drive each episode in its own style s ~ U[0, 1], drawn from the
 (scenario, seed) pair so a resumed or re-run collection draws the same; the episode's meta records it as
@@ -11,10 +20,9 @@ format writes through a temporary file and renames it).
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
 import zlib
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -24,7 +32,10 @@ from ..sim.config import SimConfig
 from ..sim.expert import Expert, ExpertConfig
 from ..sim.scenarios import parse_scenarios
 from ..sim.seeds import check_train_seed
-from .format import cleanup_partial, open_dataset, scan_episodes, write_episode
+from ..utils.settings import check_same_settings, normalise, with_defaults
+from ..utils.workers import Interrupted, stop_pool, worker_pool
+from .format import (cleanup_partial, episode_identity, open_dataset, scan_episodes, update_dataset_info,
+                     write_episode)
 
 EXPERT_STYLES = ("none", "uniform")
 
@@ -49,6 +60,8 @@ class CollectConfig:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
         if self.workers < 1:
             raise ValueError(f"workers={self.workers} must be >= 1")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps={self.max_steps} must be >= 1 (or None: drive each route to its end)")
         check_train_seed(self.seed_start)
 
 
@@ -117,13 +130,54 @@ def _worker(args):
     return run_episode(scenario, seed, cfg, out)
 
 
+# ------------------------------------------------------------------------------------------- the directory's settings
+JOB_FIELDS = ("episodes", "scenarios", "seed_start", "workers")  # which jobs run, and how: not what an episode holds
+SETTING_FLAGS = {"record_semantic": "--semantic", "max_steps": "--max-steps", "expert_styles": "--expert-styles",
+                 "sim.image_width": "--image-size", "sim.image_height": "--image-size", "sim.num_cameras": "--cameras",
+                 "sim.rig": "--rig", "expert.noise_std": "--noise", "expert.perturb_prob": "--perturb",
+                 "expert.brake_prob": "--brake-perturb", "expert.inattentive_prob": "--inattention"}
+
+
+def collect_settings(cfg: CollectConfig) -> dict:
+    """The settings that define a collection's episodes (everything but `JOB_FIELDS`), as recorded in JSON."""
+    return {k: v for k, v in normalise(asdict(cfg)).items() if k not in JOB_FIELDS}
+
+
+def check_collect_settings(out: Path, cfg: CollectConfig) -> None:
+    """Create `out` recording `cfg`, or check that the collection there was made with the same settings (a setting
+    an older crispdrive did not record counts as its default). ValueError naming each difference otherwise."""
+    info = open_dataset(out, create=True, info={"kind": "expert-episodes", "collect": asdict(cfg)}).info
+    recorded = info.get("collect")
+    if recorded is None:
+        n = len(scan_episodes(out))
+        if n:
+            raise ValueError(f"{out} holds {n} episodes whose collection settings are not recorded (its dataset.json "
+                             "has no 'collect' entry): choose another --out")
+        update_dataset_info(out, {**info, "kind": "expert-episodes", "collect": asdict(cfg)})
+        return
+    recorded = with_defaults({k: v for k, v in recorded.items() if k not in JOB_FIELDS},
+                             collect_settings(CollectConfig()))
+    check_same_settings(recorded, collect_settings(cfg), f"the collection in {out}", SETTING_FLAGS)
+
+
+# ------------------------------------------------------------------------------------------------------- collecting
+def job_identity(scenario: str, seed: int, cfg: CollectConfig) -> tuple:
+    """The identity (`crispdrive.data.format.episode_identity`) the episode of a job will have."""
+    return episode_identity({"scenario": scenario, "seed": seed, "expert_style": episode_style(scenario, seed, cfg)})
+
+
+def _on_disk(out: Path) -> set[tuple]:
+    return {episode_identity(r.meta) for r in scan_episodes(out)}
+
+
 def collect(out: str | Path, cfg: CollectConfig, progress: bool = True) -> list[dict]:
-    """Collect `cfg.episodes` episodes into `out`; returns one summary per episode written in this call."""
+    """Collect `cfg.episodes` episodes into `out`; returns one summary per episode written in this call. Ctrl-C
+    raises `Interrupted` (a KeyboardInterrupt) once the workers are gone; the finished episodes stay."""
     out = Path(out)
-    open_dataset(out, create=True, info={"kind": "expert-episodes", "collect": asdict(cfg)})
+    check_collect_settings(out, cfg)
     cleanup_partial(out)
-    done = {(r.scenario, r.seed) for r in scan_episodes(out)}
-    jobs = [j for j in job_list(cfg) if j not in done]
+    before = _on_disk(out)
+    jobs = [j for j in job_list(cfg) if job_identity(*j, cfg) not in before]
     results: list[dict] = []
     bar = None
     if progress:
@@ -131,23 +185,42 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True) -> list[
 
         bar = tqdm(total=len(jobs), desc="collect", unit="ep")
     try:
-        if cfg.workers == 1:
-            for scenario, seed in jobs:
-                results.append(run_episode(scenario, seed, cfg, str(out)))
-                if bar:
-                    bar.update(1)
-                    bar.set_postfix_str(f"{scenario} seed={seed}")
-        else:
-            ctx = mp.get_context("spawn")  # GL contexts must not be inherited through fork
-            with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as pool:
-                pending = {pool.submit(_worker, (s, sd, cfg, str(out))) for s, sd in jobs}
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        results.append(f.result())
-                        if bar:
-                            bar.update(1)
+        run = _run_serial if cfg.workers == 1 else _run_parallel
+        run(jobs, cfg, out, results, bar)
+    except KeyboardInterrupt:
+        raise Interrupted(_interrupted_message(out, before, len(jobs))) from None
     finally:
         if bar:
             bar.close()
     return results
+
+
+def _run_serial(jobs: list[tuple[str, int]], cfg: CollectConfig, out: Path, results: list[dict], bar) -> None:
+    for scenario, seed in jobs:
+        results.append(run_episode(scenario, seed, cfg, str(out)))
+        if bar:
+            bar.update(1)
+            bar.set_postfix_str(f"{scenario} seed={seed}")
+
+
+def _run_parallel(jobs: list[tuple[str, int]], cfg: CollectConfig, out: Path, results: list[dict], bar) -> None:
+    pool = worker_pool(cfg.workers)
+    try:
+        pending = {pool.submit(_worker, (s, sd, cfg, str(out))) for s, sd in jobs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                results.append(f.result())
+                if bar:
+                    bar.update(1)
+    except BaseException:  # Ctrl-C or a failed job: nothing queued runs, no worker outlives this call
+        stop_pool(pool)
+        cleanup_partial(out)  # the temporary files of the episodes that were in flight
+        raise
+    pool.shutdown()
+
+
+def _interrupted_message(out: Path, before: set[tuple], n_jobs: int) -> str:
+    new = len(_on_disk(out) - before)
+    return (f"{new} new episode{'s' if new != 1 else ''} written into {out}, {n_jobs - new} not collected "
+            "(a rerun with the same settings collects them)")

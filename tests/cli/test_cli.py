@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import json
-
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import imageio.v3 as iio
+import pytest
 
 from crispdrive.cli.main import main
 from crispdrive.data.format import scan_episodes
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_scenarios_lists_all(capsys):
@@ -27,6 +33,41 @@ def test_collect_two_workers(tmp_path, capsys):
     recs = scan_episodes(out)
     assert sorted(r.scenario for r in recs) == ["CutIn", "HardBrake"]
     assert all(r.length == 31 for r in recs)
+
+
+# what a Ctrl-C in a terminal does to a process whose SIGINT may have been ignored by whoever started it
+CTRL_C_ABLE = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "from crispdrive.cli.main import main; sys.exit(main(sys.argv[1:]))")
+
+
+@pytest.mark.skipif(not hasattr(os, "killpg"), reason="sends SIGINT to a process group")
+def test_ctrl_c_on_a_two_worker_collect_stops_promptly_and_keeps_the_finished(tmp_path):
+    out = tmp_path / "ds"
+    args = ["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "8", "--workers", "2", "--out", str(out),
+            "--image-size", "32", "--max-steps", "20", "--quiet"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", CTRL_C_ABLE, *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not any(out.glob("ep-*.zip")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)  # the terminal sends it to the whole process group: workers too
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    n = len(scan_episodes(out))
+    assert 1 <= n < 8 and took < 10, (n, took)  # the queue was cancelled, not run to its end
+    assert f"crispdrive collect: interrupted; {n} new episode{'s' if n > 1 else ''} written into {out}, " \
+           f"{8 - n} not collected" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not list(out.glob(".tmp-*"))
+    assert main(args) == 0  # the rerun collects the rest
+    assert len(scan_episodes(out)) == 8
 
 
 def test_snapshot_writes_png(tmp_path):

@@ -1,7 +1,17 @@
-"""Recorder and collection: expert episodes round-trip through the on-disk format; collection is resumable and
-keeps training seeds away from evaluation seeds."""
+"""Recorder and collection: expert episodes round-trip through the on-disk format; collection is resumable, refuses
+a rerun with other settings, keeps training seeds away from evaluation seeds, and leaves no worker behind when it is
+killed."""
 
 from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +25,7 @@ from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
 from crispdrive.sim.seeds import EVAL_SEEDS
 
 SMALL = SimConfig(image_width=32, image_height=32)
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +72,113 @@ def test_logged_terms_rescore_to_the_logged_reward(dataset):
     assert not np.allclose(sum(other[k] for k in TERM_NAMES), total)
 
 
-def test_rerun_resumes_without_duplicates(dataset):
-    out, _ = dataset
-    n = len(scan_episodes(out))
-    cfg = CollectConfig(episodes=4, scenarios=("HardBrake", "PedestrianCrossing", "StopSign"), sim=SMALL,
-                        max_steps=20)
-    new = collect(out, cfg, progress=False)
+def test_rerun_resumes_without_duplicates(tmp_path):
+    cfg = CollectConfig(episodes=3, scenarios=("HardBrake", "PedestrianCrossing", "StopSign"), sim=SMALL,
+                        max_steps=12)
+    collect(tmp_path, cfg, progress=False)
+    new = collect(tmp_path, replace(cfg, episodes=4, workers=2), progress=False)  # more jobs: same content
     assert [(r["scenario"], r["seed"]) for r in new] == [("HardBrake", 1)]
-    assert len(scan_episodes(out)) == n + 1
+    assert collect(tmp_path, cfg, progress=False) == []
+    assert len(scan_episodes(tmp_path)) == 4
+
+
+def test_rerun_with_other_settings_is_refused_naming_them(tmp_path):
+    cfg = CollectConfig(episodes=1, scenarios=("CutIn",), sim=SMALL, max_steps=5)
+    collect(tmp_path, cfg, progress=False)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(ValueError, match=r"--image-size \(sim.image_width\) 32 there, 64 now"):
+        collect(tmp_path, replace(cfg, episodes=2, sim=SimConfig()), progress=False)
+    with pytest.raises(ValueError, match="--max-steps 5 there, 6 now; rerun with the recorded settings"):
+        collect(tmp_path, replace(cfg, episodes=2, max_steps=6), progress=False)
+    with pytest.raises(ValueError, match=r"--semantic \(record_semantic\) false there, true now; --inattention "
+                                         r"\(expert.inattentive_prob\) 0.05 there, 0.0 now"):
+        collect(tmp_path, replace(cfg, record_semantic=True, expert=replace(cfg.expert, inattentive_prob=0.0)),
+                progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # refused before any work
+    with pytest.raises(ValueError, match="max_steps=0 must be >= 1"):
+        CollectConfig(max_steps=0)
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"  # a zombie runs no code; its new parent reaps it when it gets to it
+
+
+def _wait_for(cond, timeout: float, step: float = 0.1) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def collect_command(out: Path, episodes: int, max_steps: int) -> list[str]:
+    return [sys.executable, "-m", "crispdrive.cli.main", "collect", "--scenarios", "HardBrake,CutIn", "--episodes",
+            str(episodes), "--workers", "2", "--out", str(out), "--image-size", "32", "--max-steps", str(max_steps),
+            "--quiet"]
+
+
+def repo_env() -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_killed_collect_leaves_no_worker_and_a_rerun_no_duplicate(tmp_path):
+    """`kill -9` of a 2-worker collect: its workers die with it (none writes on), and a rerun gives exactly the
+    requested episodes, each (scenario, seed) once."""
+    out = tmp_path / "ds"
+    cmd = collect_command(out, episodes=8, max_steps=25)
+    proc = subprocess.Popen(cmd, env=repo_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_for(lambda: any(out.glob("ep-*.zip")), timeout=120), "no episode written"
+        workers = _children(proc.pid)
+        assert len(workers) >= 2  # the two workers (and multiprocessing's resource tracker)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    assert _wait_for(lambda: not any(_alive(w) for w in workers), timeout=5), \
+        [w for w in workers if _alive(w)]
+    left = sorted(out.glob("ep-*.zip"))
+    time.sleep(1.0)
+    assert sorted(out.glob("ep-*.zip")) == left  # nobody writes on
+    assert len(left) < 8
+    rerun = subprocess.run(cmd, env=repo_env(), capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"collected {8 - len(left)} new episodes" in rerun.stdout
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no duplicate (nor corrupt) file to warn about
+        recs = scan_episodes(out)
+    assert sorted((r.scenario, r.seed) for r in recs) == sorted(job_list(CollectConfig(
+        episodes=8, scenarios=("HardBrake", "CutIn"))))
+    assert len(list(out.glob("ep-*.zip"))) == 8 and not list(out.glob(".tmp-*"))
+
+
+def test_a_duplicate_written_by_a_worker_is_refused(tmp_path):
+    """The write-time check backs the resume's skip: an episode already in the directory is never written again."""
+    from crispdrive.data.format import DuplicateEpisodeError
+
+    cfg = CollectConfig(episodes=1, scenarios=("CutIn",), sim=SMALL, max_steps=5)
+    collect(tmp_path, cfg, progress=False)
+    with pytest.raises(DuplicateEpisodeError, match="already holds episode CutIn seed 0"):
+        run_episode("CutIn", 0, cfg, str(tmp_path))
+    assert len(list(tmp_path.glob("ep-*.zip"))) == 1
 
 
 def test_window_dataset_over_collected_data(dataset):
