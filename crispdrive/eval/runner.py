@@ -2,16 +2,22 @@
 the leaderboard checkpoint (`results.json`), `summary.json` and a per-route CSV. Resumable: finished routes are read
 back from `results.json` and skipped; the file is rewritten atomically after every route, so an interrupted run
 loses no finished route.
+
+`results.json` records the settings that define its routes' results (`run_settings`: agent, bench and version,
+scenarios, seeds, styles, max_steps, simulator/cameras). A rerun into the same directory with other settings is
+refused before any work, naming each setting with both values; a results file that records no settings (an older
+crispdrive) is refused too, since what it holds cannot be checked. With several workers
+(`crispdrive.utils.workers`) the workers die with this process, and Ctrl-C cancels the queued routes at once.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
-import multiprocessing as mp
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +28,8 @@ from .agents import Agent, CameraObservation, make_agent
 from .bench import Bench, RouteSpec
 from .diversity import paired_style_difference
 from ..utils.atomic import atomic_write_text as _atomic_write
+from ..utils.settings import check_same_settings
+from ..utils.workers import Interrupted, stop_pool, worker_pool
 from .log import RouteLog
 
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
@@ -255,6 +263,38 @@ def load_results(path: Path) -> dict:
     return data
 
 
+# ------------------------------------------------------------------------------------------- the run's settings
+SETTING_FLAGS = {"agent": "--agent", "bench": "--bench", "seeds": "--seeds", "styles": "--style",
+                 "max_steps": "--max-steps", "sim.image_width": "--image-size", "sim.image_height": "--image-size",
+                 "sim.num_cameras": "--cameras", "sim.rig": "--rig"}
+ROUTE_SET = ("bench", "bench_version", "scenarios", "seeds")  # what `routes` (a digest of the route ids) follows from
+
+
+def run_settings(agent: str, bench: Bench, style_labels: list[str | None], max_steps: int | None,
+                 sim: SimConfig) -> dict:
+    """The settings that define an evaluation directory's results (recorded in results.json, checked on a rerun)."""
+    ids = "\n".join(sorted(r.route_id for r in bench.routes))
+    return {"agent": agent, "bench": bench.name, "bench_version": bench.version,
+            "scenarios": list(dict.fromkeys(r.scenario for r in bench.routes)),
+            "seeds": sorted({int(r.seed) for r in bench.routes}),
+            "routes": hashlib.sha256(ids.encode()).hexdigest()[:16], "styles": list(style_labels),
+            "max_steps": max_steps, "sim": sim.to_dict()}
+
+
+def check_run_settings(prev: dict, settings: dict, results_path: Path) -> None:
+    """Refuse (ValueError naming each setting and both values) a rerun whose settings differ from those recorded."""
+    recorded = prev["crispdrive"].get("settings")
+    if recorded is None:
+        n = len(prev["_checkpoint"]["records"])
+        raise ValueError(f"{results_path} records no run settings (written by an older crispdrive): whether its {n} "
+                         "routes were driven with these seeds, --max-steps and camera settings cannot be checked; "
+                         "delete it to start over, or choose another --out")
+    same_set = all(recorded.get(k) == settings[k] for k in ROUTE_SET)
+    check_same_settings(recorded, settings, f"the evaluation in {results_path.parent}", SETTING_FLAGS,
+                        ignore=frozenset() if same_set else frozenset({"routes"}))
+
+
+# ---------------------------------------------------------------------------------------------------- evaluating
 def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None = None, workers: int = 1,
              sim: SimConfig | None = None, mode: str = "bench2drive", video: bool = False,
              max_steps: int | None = None, progress: bool = True) -> dict:
@@ -264,9 +304,12 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
         raise ValueError(f"mode={mode!r}; allowed: bench2drive, corrected")
     if workers < 1:
         raise ValueError(f"--workers {workers} must be >= 1")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"--max-steps {max_steps} must be >= 1 (or none: drive each route to its end)")
     checkpoint = make_agent(agent).identity  # validates the agent spec before any work
     style_list = [parse_style(s) for s in styles] if styles else [(None, None)]
     sim = sim or SimConfig()
+    settings = run_settings(agent, bench, [lbl for lbl, _ in style_list], max_steps, sim)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
@@ -280,6 +323,7 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
         if before is not None and checkpoint is not None and before != checkpoint:
             raise ValueError(f"{results_path} holds results of {agent!r} at checkpoint {before}; {agent!r} now loads "
                              f"{checkpoint} (trained since): choose another --out, or delete {results_path}")
+        check_run_settings(prev, settings, results_path)
         records = prev["_checkpoint"]["records"]
     done = {record_key(r) for r in records}
     jobs = [EvalJob(agent, r, lbl, s, sim, str(out / "videos") if video else None, max_steps)
@@ -287,12 +331,18 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     total = len(bench.routes) * len(style_list)
     header = {"format": RESULTS_FORMAT, "version": RESULTS_VERSION, "agent": agent, "bench": bench.name,
               "bench_version": bench.version, "styles": [l for l, _ in style_list], "mode": mode,
-              "agent_checkpoint": checkpoint}
+              "agent_checkpoint": checkpoint, "settings": settings}
 
     def flush() -> None:
         for i, r in enumerate(records):
             r["index"] = i
         _atomic_write(results_path, json.dumps(_checkpoint(records, total, header, mode), indent=1))
+
+    def add(rec: dict) -> None:
+        records.append(rec)
+        flush()
+        if bar:
+            bar.update(1)
 
     bar = None
     if progress:
@@ -300,24 +350,17 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
 
         bar = tqdm(total=total, initial=total - len(jobs), desc=f"evaluate {agent}", unit="route")
     t0 = time.time()
+    n_before = len(records)
     try:
         if workers == 1:
             for job in jobs:
-                records.append(_run_job(job))
-                flush()
-                if bar:
-                    bar.update(1)
+                add(_run_job(job))
         else:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread) as pool:
-                pending = {pool.submit(_run_job, j) for j in jobs}
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        records.append(f.result())
-                        flush()
-                        if bar:
-                            bar.update(1)
+            _run_parallel(jobs, workers, add)
+    except KeyboardInterrupt:
+        new = len(records) - n_before
+        raise Interrupted(f"{new} route{'s' if new != 1 else ''} finished in this run, {len(records)} of {total} kept "
+                          f"in {results_path} (a rerun with the same settings drives the rest)") from None
     finally:
         if bar:
             bar.close()
@@ -345,6 +388,20 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     _write_csv(out / "routes.csv", records)
     return summary
+
+
+def _run_parallel(jobs: list[EvalJob], workers: int, add) -> None:
+    pool = worker_pool(workers, initializer=_one_thread)
+    try:
+        pending = {pool.submit(_run_job, j) for j in jobs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                add(f.result())
+    except BaseException:  # Ctrl-C or a failed route: nothing queued runs, no worker outlives this call
+        stop_pool(pool)
+        raise
+    pool.shutdown()
 
 
 def _as_records(recs: list[dict]):

@@ -68,12 +68,26 @@ def test_only_privileged_agents_get_ground_truth():
     assert ExpertAgent.privileged and not LaneKeepAgent.privileged
 
 
-def test_evaluate_expert_is_resumable_and_writes_leaderboard_format(tmp_path):
+def test_evaluate_expert_is_resumable_and_writes_leaderboard_format(tmp_path, monkeypatch):
+    import crispdrive.eval.runner as runner
+    from crispdrive.utils.workers import Interrupted
+
     bench = get_bench("crisp-bench").with_seeds([EVAL_SEEDS.start])
     bench = type(bench)(bench.name, bench.version, bench.routes[:3])
     out = tmp_path / "ev"
-    s1 = evaluate("expert", type(bench)(bench.name, bench.version, bench.routes[:2]), out, sim=SMALL, progress=False)
-    assert s1["new_routes"] == 2
+    real, calls = runner._run_job, []
+
+    def ctrl_c_on_the_third(job):
+        calls.append(job)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(runner, "_run_job", ctrl_c_on_the_third)
+    with pytest.raises(Interrupted, match=r"2 routes finished in this run, 2 of 3 kept in .*results.json"):
+        evaluate("expert", bench, out, sim=SMALL, progress=False)
+    monkeypatch.undo()
+    assert len(json.loads((out / "results.json").read_text())["_checkpoint"]["records"]) == 2
     s2 = evaluate("expert", bench, out, sim=SMALL, progress=False)
     assert s2["new_routes"] == 1  # the two finished routes were kept, not re-run
     data = json.loads((out / "results.json").read_text())
@@ -165,3 +179,40 @@ def test_cli_evaluate_smoke(tmp_path, capsys):
     assert "DS" in out and "abilities" in out
     assert main(["evaluate", "--agent", "nobody", "--out", str(tmp_path / "x")]) == 2
     assert "unknown agent 'nobody'" in capsys.readouterr().err
+
+
+def test_rerun_with_other_settings_is_refused_naming_them(tmp_path, capsys):
+    """Seeds and max-steps: a rerun into an evaluation directory with other settings is refused before any work, and
+    the original command still resumes there."""
+    out = tmp_path / "E"
+    base = ["evaluate", "--agent", "expert", "--out", str(out), "--image-size", "32", "--quiet"]
+    first = base + ["--seeds", "1000000", "--max-steps", "3"]
+    assert main(first) == 0
+    capsys.readouterr()
+    before = (out / "results.json").read_text()
+    assert main(base + ["--seeds", "1000001", "--max-steps", "3"]) == 2
+    err = capsys.readouterr().err
+    assert f"the evaluation in {out} was made with other settings: --seeds 1000000 there, 1000001 now; rerun with " \
+           "the recorded settings to resume it, or choose another --out" in err, err
+    assert len(err.strip().splitlines()) == 1 and "routes" not in err
+    assert main(base + ["--seeds", "1000000"]) == 2  # the full run would have reused the cut routes
+    assert "--max-steps 3 there, none now" in capsys.readouterr().err
+    assert main(base + ["--seeds", "1000000", "--max-steps", "3", "--cameras", "4"]) == 2
+    assert "--cameras (sim.num_cameras) 6 there, 4 now" in capsys.readouterr().err
+    assert (out / "results.json").read_text() == before  # nothing was run or written
+    assert main(first) == 0  # the recorded settings: resumes (nothing left to drive)
+    assert json.loads((out / "summary.json").read_text())["new_routes"] == 0
+
+
+def test_results_without_recorded_settings_are_refused(tmp_path):
+    bench = get_bench("crisp-bench").with_seeds([EVAL_SEEDS.start])
+    bench = type(bench)(bench.name, bench.version, bench.routes[:1])
+    out = tmp_path / "old"
+    evaluate("constant", bench, out, sim=SMALL, max_steps=3, progress=False)
+    data = json.loads((out / "results.json").read_text())
+    del data["crispdrive"]["settings"]  # as an older crispdrive wrote it
+    (out / "results.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="records no run settings"):
+        evaluate("constant", bench, out, sim=SMALL, max_steps=3, progress=False)
+    with pytest.raises(ValueError, match="--max-steps 0 must be >= 1"):
+        evaluate("constant", bench, tmp_path / "zero", sim=SMALL, max_steps=0, progress=False)
