@@ -12,7 +12,9 @@ critic is not updated. Groups whose K returns are all equal carry no preference 
 Rollouts run in `workers` spawned processes; a worker that dies (segfault, OOM kill) is replaced and its whole group
 is run again — never dropped (`restarts` counts it over the run; an update gives up after `max_restarts` crashes in a
 row, a sign of a fault that recurs rather than a stray kill). With workers = 1 the rollouts run in this process: no
-isolation, but the stage resumes from its last checkpoint (`--resume`).
+isolation, but the stage resumes from its last checkpoint (`--resume`). The workers (`crispdrive.utils.workers`)
+die with this process and ignore Ctrl-C; a Ctrl-C (or an error) cancels the queued rollouts and ends the workers at
+once instead of waiting for the update's groups.
 
 The agent runs on either world-model architecture (crispdrive.policy.agent); the PPO policy must have been trained
 on the architecture of the run's world model (refused otherwise).
@@ -38,6 +40,7 @@ from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import load_checkpoint, save_checkpoint
 from ..utils.stage_log import StageLog
+from ..utils.workers import stop_pool, worker_pool
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
@@ -112,9 +115,7 @@ class RolloutPool:
         self.pool = self._new() if workers > 1 else None
 
     def _new(self) -> ProcessPoolExecutor:
-        import multiprocessing as mp
-
-        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+        return worker_pool(self.workers, initializer=_init_worker)
 
     def run_groups(self, groups: list[list[RolloutTask]]) -> list[list[dict]]:
         if self.pool is None:
@@ -145,6 +146,11 @@ class RolloutPool:
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown()
+
+    def stop(self) -> None:
+        """Cancel the queued rollouts and end the workers now (Ctrl-C, an error)."""
+        if self.pool is not None:
+            stop_pool(self.pool)
 
 
 def group_advantages(groups: list[list[dict]], gamma: float) -> tuple[list[np.ndarray], int]:
@@ -268,6 +274,9 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
+    except BaseException:
+        pool.stop()
+        raise
     finally:
         pool.close()
         slog.close()
