@@ -32,6 +32,14 @@ def _sim_config(args):
     return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size, rig=rig)
 
 
+def _check_counts(args, *flags: str, low: int = 1) -> None:
+    """Refuse a count below `low` given on the command line: ValueError naming the flag (main prints it, exit 2)."""
+    for flag in flags:
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value is not None and value < low:
+            raise ValueError(f"{flag} {value}: must be at least {low}")
+
+
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", type=int, default=6, help="number of cameras (6 = Bench2Drive rig; 1..8)")
     p.add_argument("--image-size", type=int, default=64, help="square camera resolution in pixels (even)")
@@ -51,6 +59,7 @@ def cmd_collect(args) -> int:
     from ..sim.expert import ExpertConfig
     from ..sim.scenarios import parse_scenarios
 
+    _check_counts(args, "--episodes", "--workers", "--max-steps")
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
@@ -98,6 +107,7 @@ def cmd_snapshot(args) -> int:
     from ..sim.scenarios import get_scenario
 
     get_scenario(args.scenario)
+    _check_counts(args, "--step", low=0)
     path = write_snapshot(args.scenario, args.seed, args.step, Path(args.out), args.image_size, args.cameras)
     print(f"wrote {path}")
     return 0
@@ -109,8 +119,10 @@ def cmd_demo(args) -> int:
     from ..sim.scenarios import SCENARIO_NAMES
     from .demo import run_demo
 
+    _check_counts(args, "--episodes", "--workers", "--max-steps")
     out = Path(args.out)
-    summary = run_demo(out, args.episodes or 4 * len(SCENARIO_NAMES), args.workers,
+    episodes = 4 * len(SCENARIO_NAMES) if args.episodes is None else args.episodes
+    summary = run_demo(out, episodes, args.workers,
                        parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
                        wm_overrides=_parse_overrides(args.set_wm), policy_overrides=_parse_overrides(args.set_policy),
                        progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
@@ -129,6 +141,7 @@ def cmd_evaluate(args) -> int:
     from ..eval.bench import get_bench, parse_seeds
     from ..eval.runner import evaluate
 
+    _check_counts(args, "--workers", "--max-steps")
     bench = get_bench(args.bench)
     seeds = parse_seeds(args.seeds)
     if seeds is not None:
@@ -201,6 +214,7 @@ def cmd_finetune(args) -> int:
     from ..policy.config import get_preset
     from ..policy.grpo import finetune
 
+    _check_counts(args, "--workers")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
     if args.workers is not None:
         cfg = cfg.override(workers=args.workers)

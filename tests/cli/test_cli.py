@@ -87,6 +87,22 @@ def test_bad_input_names_the_value(tmp_path, capsys):
     assert "9" in capsys.readouterr().err
 
 
+def test_non_positive_counts_are_refused_naming_the_flag(tmp_path, capsys):
+    for cmd, flag in (("demo", "--episodes"), ("demo", "--max-steps"), ("demo", "--workers"),
+                      ("collect", "--episodes"), ("collect", "--max-steps"), ("collect", "--workers"),
+                      ("evaluate", "--max-steps"), ("evaluate", "--workers"), ("finetune", "--workers")):
+        args = {"demo": ["demo", "--out", str(tmp_path / "demo")],
+                "collect": ["collect", "--episodes", "1", "--out", str(tmp_path / "c")],
+                "evaluate": ["evaluate", "--agent", "expert", "--out", str(tmp_path / "e")],
+                "finetune": ["finetune", "--run", str(tmp_path / "r")]}[cmd]
+        assert main(args + [flag, "0"]) == 2, (cmd, flag)
+        err = capsys.readouterr().err
+        assert err == f"crispdrive {cmd}: error: {flag} 0: must be at least 1\n", err
+    assert main(["snapshot", "--scenario", "HardBrake", "--out", str(tmp_path / "s.png"), "--step", "-1"]) == 2
+    assert "--step -1: must be at least 0" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before anything was made
+
+
 def test_demo_runs_the_whole_pipeline_at_debug_scale(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--preset", "debug", "--episodes", "2", "--max-steps", "30",
