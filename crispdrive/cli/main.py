@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.fn(args) or 0)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError) as e:  # FileExistsError: e.g. a duplicate episode
         print(f"crispdrive {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:

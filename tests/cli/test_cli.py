@@ -87,6 +87,18 @@ def test_bad_input_names_the_value(tmp_path, capsys):
     assert "9" in capsys.readouterr().err
 
 
+def test_a_duplicate_episode_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "ds"
+    args = ["collect", "--scenarios", "CutIn", "--episodes", "1", "--out", str(out), "--image-size", "32",
+            "--max-steps", "5", "--quiet"]
+    assert main(args) == 0
+    monkeypatch.setattr("crispdrive.data.collect._on_disk", lambda out: set())  # as if another writer raced this one
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"crispdrive collect: error: {out} already holds episode CutIn seed 0 (ep-CutIn-00000000-")
+    assert len(err.strip().splitlines()) == 1 and len(scan_episodes(out)) == 1
+
+
 def test_non_positive_counts_are_refused_naming_the_flag(tmp_path, capsys):
     for cmd, flag in (("demo", "--episodes"), ("demo", "--max-steps"), ("demo", "--workers"),
                       ("collect", "--episodes"), ("collect", "--max-steps"), ("collect", "--workers"),

@@ -67,7 +67,9 @@ def make_semantic_dataset(root, episodes=2, T=24, n_cam=6, size=32, seed=0, sema
         for k in RAW_NAMES:
             steps[f"rt_{k}"] = rng.random(T).astype(np.float32)
         ep = Episode(steps=steps, static={"extrinsics": rng.normal(size=(n_cam, 3, 4)).astype(np.float32)},
-                     meta={"scenario": f"Synthetic{e % 2}", "seed": e, "sim_config": {"control_hz": 10.0}})
+                     # one (scenario, seed) per episode, also across calls into one directory (one file each)
+                     meta={"scenario": f"Synthetic{e % 2}", "seed": seed * 1000 + e,
+                           "sim_config": {"control_hz": 10.0}})
         write_episode(root, ep)
     return root
 
