@@ -88,6 +88,11 @@ def raw(tmp_path_factory):
 def test_paper_preset_is_the_pixel_path(raw):
     paper = get_preset("paper")
     assert paper.recon_target == "pixels"
+    # the paper's L_w (plain KL, heads on the refined priors) and its policy input h = [e~; c]
+    from crispdrive.policy.config import get_preset as policy_preset
+
+    assert paper.free_nats == 0 and paper.posterior_head_weight == 0 and paper.alpha_lead == 0
+    assert policy_preset("paper").policy_input == "e_tilde" and policy_preset("paper").bc_coef == 0
     assert "images" in step_keys(paper) and "lat_mean" not in step_keys(paper)
     assert "lat_mean" in step_keys(get_preset("demo")) and "images" not in step_keys(get_preset("demo"))
     data, _ = raw
@@ -180,6 +185,13 @@ def test_train_world_model_pixels_end_to_end(raw, tmp_path):
     assert strip.ndim == 3 and strip.shape[0] > 4 * S
     again = train_world_model(data, tmp_path / "run", c, CPU, progress=False)  # resumes: nothing new to do
     assert again["steps"] == 3 and again["new_steps"] == 0
+    # the paper preset's next stage: PPO's start states from the dataset encoded with the fine-tuned VAE
+    from crispdrive.policy.config import get_preset as policy_preset
+    from crispdrive.policy.ppo import train_policy
+
+    pm = train_policy(tmp_path / "run", policy_preset("debug").override(updates=1), CPU, progress=False)
+    assert pm["updates"] == 1
+    assert (wm / "latents-step-0000003" / "dataset.json").is_file()
 
 
 def test_chunked_checkpointed_vae_gives_the_same_loss_and_gradients(raw):
