@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crispdrive.policy.actor_critic import ActorCritic
 from crispdrive.policy.config import get_preset as policy_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.ppo import build_actor_critic, ppo_update
 from crispdrive.policy.style import StyleSpace
 from crispdrive.world_model.config import get_preset as wm_preset
+from crispdrive.world_model.measurements import D_MEAS
 from crispdrive.world_model.model import ObservedStates, WorldModel
 from crispdrive.world_model.vae import ImageVAE
 
@@ -45,7 +45,7 @@ def synthetic_starts(model: WorldModel, n: int = 4096, context: int = 8) -> Star
         return torch.randn(n, d, generator=g)
 
     return StartStates(ObservedStates(r(c.d_h_ego), r(c.d_h_env), r(c.d_ego), r(c.d_env), r(c.d_ego), r(c.d_env)),
-                       torch.arange(context - 1, n), context)
+                       torch.arange(context - 1, n), context, meas=r(D_MEAS))
 
 
 def bench_imagination(batch: int, updates: int = 3) -> dict:
@@ -60,7 +60,8 @@ def bench_imagination(batch: int, updates: int = 3) -> dict:
     for k in range(updates + 1):
         gen = torch.Generator().manual_seed(k)
         t0 = time.perf_counter()
-        ro = imagine_batch(model, ac, starts, StyleSpace(), batch, cfg.horizon, cfg.policy_input, gen)
+        ro = imagine_batch(model, ac, starts, StyleSpace(), batch, cfg.horizon, cfg.policy_input, gen,
+                           cfg.obs_measurements)
         t1 = time.perf_counter()
         ppo_update(ac, opt, ro, cfg, gen)
         t2 = time.perf_counter()
@@ -80,7 +81,7 @@ def bench_latency(reps: int = 200) -> dict:
     torch.set_num_threads(1)
     model, vae = demo_parts()
     cfg = policy_preset("demo")
-    ac = ActorCritic(model.d_e, cfg.hidden, cfg.layers, cfg.d_style).eval()
+    ac = build_actor_critic(model, cfg).eval()
     agent = PolicyAgent("bench", ac=ac, cfg=cfg, parts=(model, vae), stage="bench")
     agent.setup(0.5)
     rig = CameraRig.bench2drive(64, 64)
