@@ -69,7 +69,7 @@ PRESETS: dict[str, ExperimentConfig] = {
     "debug": ExperimentConfig(wm_preset="debug", policy_preset="debug", episodes=4, collect_max_steps=40,
                               eval_scenarios=("HighwayMerge", "PedestrianCrossing"), eval_max_steps=20, workers=1,
                               openloop_episodes=2, openloop_train_episodes=2, segmenter_steps=5,
-                              horizons_s=(0.5, 1.0), latency_repeats=3, policy={"grpo_max_steps": 10}),
+                              horizons_s=(1.0, 1.5), latency_repeats=3, policy={"grpo_max_steps": 10}),
     # Minutes per row on 2 CPU cores: every table at demo scale in one sitting. A shorter world-model and policy
     # budget than `crispdrive demo` (which trains one system, not a dozen): 250 dynamics steps, 30 PPO updates,
     # 2 GRPO updates, one evaluation seed (15 routes x 3 styles), one training seed.

@@ -31,8 +31,10 @@ def env(tmp_path_factory):
     held = make_semantic_dataset(root / "held", episodes=3, T=T, n_cam=N_CAM, size=S, seed=1)
     runs = {}
     for tgt in ("latent", "pixels"):
+        # world models at the control rate (model_hz = 10: one model step per recorded step), so these short
+        # episodes hold long horizons; the 2-Hz reading is tested below (test_horizons_in_model_steps_at_2_hz)
         cfg = get_preset("debug").override(steps=2, vae_steps=2, seq_len=8, batch_size=2, recon_target=tgt,
-                                            num_cameras=N_CAM)
+                                            num_cameras=N_CAM, model_hz=10.0)
         train_world_model(train, root / f"run_{tgt}", cfg, torch.device("cpu"), progress=False)
         runs[tgt] = root / f"run_{tgt}"
     torch.manual_seed(0)
@@ -127,7 +129,7 @@ def test_bad_arguments_give_clear_errors(env, tmp_path):
     nosem = make_semantic_dataset(tmp_path / "nosem", episodes=1, T=T, n_cam=N_CAM, size=S, semantic=False)
     with pytest.raises(ValueError, match="--semantic"):
         openloop_metrics(run, nosem, seg, **KW)
-    with pytest.raises(ValueError, match=r"horizons_s: .*need >= 503 steps"):
+    with pytest.raises(ValueError, match=r"horizons_s: .*need >= 503 control steps"):
         openloop_metrics(run, held, seg, **{**KW, "horizons_s": (50,)})
     with pytest.raises(ValueError, match="horizons_s"):
         openloop_metrics(run, held, seg, **{**KW, "horizons_s": ()})
@@ -155,6 +157,22 @@ def test_bad_arguments_give_clear_errors(env, tmp_path):
     assert r["episodes"]["in_training_cache"] == 1 and r["episodes"]["used"] == 1
     with pytest.raises(ValueError, match="clip_embedding"):
         clip_embedding(np.zeros((2, 1, 3)))
+
+
+def test_horizons_in_model_steps_at_2_hz(env, tmp_path):
+    """At the paper's 2 Hz a horizon of h seconds is 2 h model steps, each 5 recorded steps apart."""
+    cfg = get_preset("debug").override(steps=2, vae_steps=2, seq_len=8, batch_size=2, num_cameras=N_CAM)
+    assert cfg.model_hz == 2.0
+    train_world_model(env["train"], tmp_path / "run2", cfg, torch.device("cpu"), progress=False)
+    held = make_semantic_dataset(tmp_path / "held", episodes=2, T=40, n_cam=N_CAM, size=S, seed=11)
+    res = openloop_metrics(tmp_path / "run2", held, env["seg"], horizons_s=(1.0, 2.0), context=3,
+                           windows_per_episode=1, progress=False)
+    assert (res["hz"], res["model_hz"], res["stride"]) == (10.0, 2.0, 5)
+    assert [h["steps"] for h in res["horizons"].values()] == [2, 4]
+    # context 3 + 4 imagined model steps span (7 - 1) * 5 + 1 = 31 recorded steps
+    assert res["episodes"]["min_length"] == 31 and res["episodes"]["used"] == 2
+    with pytest.raises(ValueError, match="need >= 46 control steps"):
+        openloop_metrics(tmp_path / "run2", held, env["seg"], horizons_s=(3.0,), context=4, progress=False)
 
 
 def test_skipped_episodes_are_counted(env, tmp_path):

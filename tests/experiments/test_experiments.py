@@ -141,7 +141,8 @@ def test_openloop_and_latency_columns_at_debug_scale(debug_experiment):
     doc = run_table(ws, TABLES["table5"], rows=["Gated cross-attention (ours)"], command="test", scale="debug")
     v = doc["rows"][0]["values"]
     assert v["Lat_step_ms"]["mean"] > 0
-    # debug horizons are 0.5 and 1 s: the 10 s columns stay empty, and say so by being None
+    # debug horizons are 1 and 1.5 s (2 and 3 model steps at 2 Hz within 40-step episodes): the 10 s columns stay
+    # empty, and say so by being None
     assert v["FID_10s"]["mean"] is None
     ol = json.loads(next((out / "units").glob("openloop-*.json")).read_text())
     assert ol["horizons"]["1s"]["fid"]["value"] >= 0 and "not Inception" in ol["extractor"]
