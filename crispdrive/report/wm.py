@@ -30,7 +30,9 @@ class Skip(Exception):
 
 
 def _control_hz(meta: dict) -> float:
-    return float((meta.get("sim_config") or {}).get("control_hz", 10.0))
+    from ..data.timescale import episode_control_hz
+
+    return episode_control_hz(meta)
 
 
 def _load(run: Path):
