@@ -369,9 +369,10 @@ class WindowDataset(Dataset):
         else:
             full = model_grid(T, k, phase)
             grid = full[start:start + self.seq_len]
-            lo = int(interval_starts(full)[start])
+            starts = interval_starts(full)[start:start + self.seq_len]
+            lo = int(starts[0])
             raw = assemble_window(reader.header, get_chunk, lo, int(grid[-1]) - lo + 1, self.keys, self._paths[e])
-            out = to_model_steps(raw, lo, grid, interval_starts(full)[start:start + self.seq_len], k)
+            out = to_model_steps(raw, lo, grid, starts, k)
         if self.pad_short:
             m = len(grid)
             if m < self.seq_len:

@@ -34,6 +34,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
+from .format import read_window
+
 __all__ = ["DEFAULT_CONTROL_HZ", "SUBSTEP_VALID", "STEP_VALID", "RULES", "aggregation", "model_stride", "model_grid",
            "interval_starts", "to_model_steps", "episode_control_hz", "read_model_steps"]
 
@@ -145,8 +147,6 @@ def read_model_steps(path, length: int, keys: Iterable[str], stride: int, phase:
                      start: int = 0, count: int | None = None) -> dict[str, np.ndarray]:
     """Model steps start .. start+count-1 (default: to the end) of one phase of the episode file at `path` of
     `length` control steps, every key by its rule."""
-    from .format import read_window
-
     grid = model_grid(length, stride, phase)
     count = len(grid) - start if count is None else int(count)
     if not (0 <= start and count >= 1 and start + count <= len(grid)):

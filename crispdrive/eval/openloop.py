@@ -346,7 +346,7 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
             torch.manual_seed(seed)
             for r, s0 in windows:
                 grid = s0 + stride * np.arange(need_model, dtype=np.int64)
-                starts = np.maximum(interval_starts(grid), 0)
+                starts = interval_starts(grid)  # (g_{i-1}, g_i]; the first interval is the stride before s0
                 starts[0] = max(0, s0 - stride + 1)
                 lo = int(starts[0])
                 w = to_model_steps(read_window(r.path, lo, int(grid[-1]) - lo + 1, keys), lo, grid, starts, stride)

@@ -90,7 +90,6 @@ class PolicyAgent(Agent):
         _, self.alpha_norm = style_tensor(self.space, self.style)
 
     def reset(self, route_id: str, seed: int) -> None:
-        self.first = True
         self.t = 0  # control steps since the episode began
         # per phase: the model's ObservedStates / SingleObservedStates of its last `context` model steps
         self.slots: list[list | None] = [None] * self.stride
@@ -131,7 +130,6 @@ class PolicyAgent(Agent):
         """The action (1, 2) executed at this control step; the filters average it into their next model step."""
         self.executed = (self.executed + [torch.as_tensor(action, dtype=torch.float32).reshape(1, -1)])[-self.stride:]
         self.t += 1
-        self.first = False
 
     @torch.no_grad()
     def act(self, obs: CameraObservation) -> np.ndarray:
