@@ -46,6 +46,21 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", default=None, help="JSON file of a custom camera rig (overrides --cameras/--image-size)")
 
 
+def _add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help=f"where the {what} run: local worker processes (default) or Ray actors (pip install "
+                        "'crispdrive[ray]'; docs/scaling-ray.md)")
+    p.add_argument("--ray-address", default=None,
+                   help="with --backend ray: the Ray cluster to join (HOST:PORT or auto; default: RAY_ADDRESS if set, "
+                        "else a local Ray on this machine)")
+
+
+def _backend(args):
+    from ..utils.backends import BackendSpec
+
+    return BackendSpec(args.backend, address=args.ray_address)
+
+
 def cmd_scenarios(args) -> int:
     from ..sim.scenarios import SCENARIO_TYPES
 
@@ -67,7 +82,7 @@ def cmd_collect(args) -> int:
                                             brake_prob=args.brake_perturb, inattentive_prob=args.inattention),
                         expert_styles=args.expert_styles)
     t0 = time.time()
-    results = collect(args.out, cfg, progress=not args.quiet)
+    results = collect(args.out, cfg, progress=not args.quiet, backend=_backend(args))
     steps = sum(r["steps"] for r in results)
     print(f"collected {len(results)} new episodes ({steps} steps) into {args.out} in {time.time() - t0:.1f} s")
     for r in results:
@@ -148,7 +163,8 @@ def cmd_evaluate(args) -> int:
         bench = bench.with_seeds(seeds)
     styles = [s for s in args.style.split(",")] if args.style else None
     summary = evaluate(args.agent, bench, args.out, styles=styles, workers=args.workers, sim=_sim_config(args),
-                       mode=args.mode, video=args.video, max_steps=args.max_steps, progress=not args.quiet)
+                       mode=args.mode, video=args.video, max_steps=args.max_steps, progress=not args.quiet,
+                       backend=_backend(args))
     ab = summary["abilities"]
     print(f"{args.agent} on {bench.name} ({summary['num_routes']} routes, {summary['mode']} mode): "
           f"DS {summary['driving_score']:.1f}  SR {summary['success_rate']:.1f} %  "
@@ -219,7 +235,7 @@ def cmd_finetune(args) -> int:
     if args.workers is not None:
         cfg = cfg.override(workers=args.workers)
     _check_run(args.run)
-    m = finetune(args.run, cfg, resume=args.resume, progress=not args.quiet)
+    m = finetune(args.run, cfg, resume=args.resume, progress=not args.quiet, backend=_backend(args))
     last = m.get("last") or {}
     print(f"policy fine-tuned by GRPO to update {m['updates']} ({cfg.groups_per_update} groups x K={cfg.group_size} "
           f"per update, beta_KL={cfg.beta_kl}): rollout DS {last.get('driving_score', float('nan')):.1f}, "
@@ -271,6 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
                         "episode; the policy's expert-action term imitates it in that style)")
     c.add_argument("--quiet", action="store_true")
+    _add_backend_args(c, "episodes")
     _add_sim_args(c)
     c.set_defaults(fn=cmd_collect)
 
@@ -297,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--video", action="store_true", help="write a GIF of cameras and BEV per route")
     e.add_argument("--max-steps", type=int, default=None, help="cut routes after this many steps (debug)")
     e.add_argument("--quiet", action="store_true")
+    _add_backend_args(e, "routes")
     _add_sim_args(e)
     e.set_defaults(fn=cmd_evaluate)
 
@@ -320,6 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("finetune", help="stage 2b: GRPO on parallel closed-loop rollouts from the PPO policy")
     _add_stage_args(f)
     f.add_argument("--workers", type=int, default=None, help="rollout worker processes (default: the preset's)")
+    _add_backend_args(f, "rollouts")
     f.set_defaults(fn=cmd_finetune)
 
     d = sub.add_parser("demo", help="run the main job at demo scale")
@@ -349,9 +368,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ..utils.backends import MissingExtraError
+
     try:
         return int(args.fn(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError) as e:  # FileExistsError: e.g. a duplicate episode
+    except (ValueError, FileNotFoundError, FileExistsError, MissingExtraError) as e:  # e.g. a duplicate episode
         print(f"crispdrive {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:

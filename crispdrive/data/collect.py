@@ -9,9 +9,11 @@ The directory's `dataset.json` records the settings that define its episodes (`c
 size, semantic masks, the expert's noise and inattention, max_steps, ...; not the job list: episodes, scenarios,
 seed_start, workers). A rerun with other settings is refused before any work, naming each setting and both values.
 
-Workers (`crispdrive.utils.workers`) die with this process (a `kill -9` leaves none writing) and ignore Ctrl-C: the
-first Ctrl-C cancels the queued jobs, ends the workers (the episodes in flight are lost, never half-written) and
-raises `Interrupted`, whose message says how many episodes were written.
+The jobs run on a backend (`crispdrive.utils.backends`: `local` worker processes, the default, or Ray actors with
+`backend="ray"`); either gives the same episodes. A worker that dies mid-episode is replaced and its episode driven
+again. The local workers die with this process (a `kill -9` leaves none writing) and ignore Ctrl-C: the first Ctrl-C
+cancels the queued jobs, ends the workers (the episodes in flight are lost, never half-written) and raises
+`Interrupted`, whose message says how many episodes were written.
 
 `expert_styles="uniform"` has the expert drive each episode in its own style s ~ U[0, 1], drawn from the
 (scenario, seed) pair so a resumed or re-run collection draws the same; the episode's meta records it as
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import time
 import zlib
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -33,7 +34,8 @@ from ..sim.expert import Expert, ExpertConfig
 from ..sim.scenarios import parse_scenarios
 from ..sim.seeds import check_train_seed
 from ..utils.settings import check_same_settings, normalise, with_defaults
-from ..utils.workers import Interrupted, stop_pool, worker_pool
+from ..utils.backends import BackendSpec, check_backend, make_backend
+from ..utils.workers import Interrupted
 from .format import (cleanup_partial, episode_identity, open_dataset, scan_episodes, update_dataset_info,
                      write_episode)
 
@@ -170,9 +172,12 @@ def _on_disk(out: Path) -> set[tuple]:
     return {episode_identity(r.meta) for r in scan_episodes(out)}
 
 
-def collect(out: str | Path, cfg: CollectConfig, progress: bool = True) -> list[dict]:
-    """Collect `cfg.episodes` episodes into `out`; returns one summary per episode written in this call. Ctrl-C
-    raises `Interrupted` (a KeyboardInterrupt) once the workers are gone; the finished episodes stay."""
+def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
+            backend: BackendSpec | str | None = None) -> list[dict]:
+    """Collect `cfg.episodes` episodes into `out` on `backend` (default local; `crispdrive.utils.backends`); returns
+    one summary per episode written in this call. Ctrl-C raises `Interrupted` (a KeyboardInterrupt) once the workers
+    are gone; the finished episodes stay."""
+    backend = check_backend(backend)
     out = Path(out)
     check_collect_settings(out, cfg)
     cleanup_partial(out)
@@ -185,39 +190,22 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True) -> list[
 
         bar = tqdm(total=len(jobs), desc="collect", unit="ep")
     try:
-        run = _run_serial if cfg.workers == 1 else _run_parallel
-        run(jobs, cfg, out, results, bar)
+        with make_backend(backend, cfg.workers, what="collection") as pool:
+            for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out)) for sc, sd in jobs]):
+                results.append(summary)
+                if bar:
+                    bar.update(1)
+                    bar.set_postfix_str(f"{summary['scenario']} seed={summary['seed']}")
     except KeyboardInterrupt:
+        cleanup_partial(out)  # the temporary files of the episodes that were in flight
         raise Interrupted(_interrupted_message(out, before, len(jobs))) from None
+    except BaseException:  # a failed job: nothing queued runs, no worker outlives this call
+        cleanup_partial(out)
+        raise
     finally:
         if bar:
             bar.close()
     return results
-
-
-def _run_serial(jobs: list[tuple[str, int]], cfg: CollectConfig, out: Path, results: list[dict], bar) -> None:
-    for scenario, seed in jobs:
-        results.append(run_episode(scenario, seed, cfg, str(out)))
-        if bar:
-            bar.update(1)
-            bar.set_postfix_str(f"{scenario} seed={seed}")
-
-
-def _run_parallel(jobs: list[tuple[str, int]], cfg: CollectConfig, out: Path, results: list[dict], bar) -> None:
-    pool = worker_pool(cfg.workers)
-    try:
-        pending = {pool.submit(_worker, (s, sd, cfg, str(out))) for s, sd in jobs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                results.append(f.result())
-                if bar:
-                    bar.update(1)
-    except BaseException:  # Ctrl-C or a failed job: nothing queued runs, no worker outlives this call
-        stop_pool(pool)
-        cleanup_partial(out)  # the temporary files of the episodes that were in flight
-        raise
-    pool.shutdown()
 
 
 def _interrupted_message(out: Path, before: set[tuple], n_jobs: int) -> str:

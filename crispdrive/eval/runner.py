@@ -6,8 +6,10 @@ loses no finished route.
 `results.json` records the settings that define its routes' results (`run_settings`: agent, bench and version,
 scenarios, seeds, styles, max_steps, simulator/cameras). A rerun into the same directory with other settings is
 refused before any work, naming each setting with both values; a results file that records no settings (an older
-crispdrive) is refused too, since what it holds cannot be checked. With several workers
-(`crispdrive.utils.workers`) the workers die with this process, and Ctrl-C cancels the queued routes at once.
+crispdrive) is refused too, since what it holds cannot be checked. The routes run on a backend
+(`crispdrive.utils.backends`: `local` worker processes, the default, or Ray actors with `backend="ray"`); either
+gives the same route records, and a worker that dies mid-route is replaced and its route driven again. The local
+workers die with this process, and Ctrl-C cancels the queued routes at once.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ import hashlib
 import json
 import math
 import time
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +30,8 @@ from .bench import Bench, RouteSpec
 from .diversity import paired_style_difference
 from ..utils.atomic import atomic_write_text as _atomic_write
 from ..utils.settings import check_same_settings
-from ..utils.workers import Interrupted, stop_pool, worker_pool
+from ..utils.backends import BackendSpec, check_backend, make_backend
+from ..utils.workers import Interrupted
 from .log import RouteLog
 
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
@@ -297,7 +299,9 @@ def check_run_settings(prev: dict, settings: dict, results_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------------- evaluating
 def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None = None, workers: int = 1,
              sim: SimConfig | None = None, mode: str = "bench2drive", video: bool = False,
-             max_steps: int | None = None, progress: bool = True) -> dict:
+             max_steps: int | None = None, progress: bool = True, backend: BackendSpec | str | None = None) -> dict:
+    """Drive every route of `bench` (in each style) with `agent` on `backend` (default local; `workers` workers)
+    and write results.json, summary.json and routes.csv under `out`; returns the summary."""
     from .metrics import aggregate
 
     if mode not in ("bench2drive", "corrected"):
@@ -306,6 +310,7 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
         raise ValueError(f"--workers {workers} must be >= 1")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"--max-steps {max_steps} must be >= 1 (or none: drive each route to its end)")
+    backend = check_backend(backend)
     checkpoint = make_agent(agent).identity  # validates the agent spec before any work
     style_list = [parse_style(s) for s in styles] if styles else [(None, None)]
     sim = sim or SimConfig()
@@ -352,11 +357,9 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     t0 = time.time()
     n_before = len(records)
     try:
-        if workers == 1:
-            for job in jobs:
-                add(_run_job(job))
-        else:
-            _run_parallel(jobs, workers, add)
+        with make_backend(backend, workers, initializer=_one_thread, what="evaluation") as pool:
+            for _, rec in pool.map_unordered(_run_job, jobs):
+                add(rec)
     except KeyboardInterrupt:
         new = len(records) - n_before
         raise Interrupted(f"{new} route{'s' if new != 1 else ''} finished in this run, {len(records)} of {total} kept "
@@ -388,20 +391,6 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     _write_csv(out / "routes.csv", records)
     return summary
-
-
-def _run_parallel(jobs: list[EvalJob], workers: int, add) -> None:
-    pool = worker_pool(workers, initializer=_one_thread)
-    try:
-        pending = {pool.submit(_run_job, j) for j in jobs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                add(f.result())
-    except BaseException:  # Ctrl-C or a failed route: nothing queued runs, no worker outlives this call
-        stop_pool(pool)
-        raise
-    pool.shutdown()
 
 
 def _as_records(recs: list[dict]):

@@ -9,12 +9,14 @@ every step's advantage. The actor and the style encoder are updated with the cli
 policy (pi_old, refreshed every update) minus beta_KL * KL(pi_theta || pi_ref), pi_ref the frozen PPO policy; the
 critic is not updated. Groups whose K returns are all equal carry no preference and are counted (`zero_var_groups`).
 
-Rollouts run in `workers` spawned processes; a worker that dies (segfault, OOM kill) is replaced and its whole group
-is run again — never dropped (`restarts` counts it over the run; an update gives up after `max_restarts` crashes in a
-row, a sign of a fault that recurs rather than a stray kill). With workers = 1 the rollouts run in this process: no
-isolation, but the stage resumes from its last checkpoint (`--resume`). The workers (`crispdrive.utils.workers`)
-die with this process and ignore Ctrl-C; a Ctrl-C (or an error) cancels the queued rollouts and ends the workers at
-once instead of waiting for the update's groups.
+Rollouts run on a backend (`crispdrive.utils.backends`): `workers` spawned processes (`local`, the default; with
+workers = 1 this process: no isolation, but the stage resumes from its last checkpoint, `--resume`) or `workers` Ray
+actors (`ray`). Each rollout is fixed by its task (scenario seed, style, sampling seed, the pi_old snapshot), so both
+backends give the same groups. A worker that dies (segfault, OOM kill) is replaced and every rollout it lost is run
+again — never dropped (`restarts` counts the crashes over the run; an update gives up after `max_restarts` crashes,
+a sign of a fault that recurs rather than a stray kill). The local workers die with this process and ignore Ctrl-C;
+a Ctrl-C (or an error) cancels the queued rollouts and ends the workers at once instead of waiting for the update's
+groups.
 
 The agent runs on either world-model architecture (crispdrive.policy.agent); the PPO policy must have been trained
 on the architecture of the run's world model (refused otherwise).
@@ -25,11 +27,8 @@ from __future__ import annotations
 import copy
 import io
 import json
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +39,7 @@ from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
-from ..utils.workers import stop_pool, worker_pool
+from ..utils.backends import DEFAULT_MAX_RESTARTS, Backend, BackendSpec, check_backend, make_backend
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
@@ -61,7 +60,6 @@ class RolloutTask:
     policy_cfg: dict
     d_feature: int
     sim: SimConfig
-    crash_marker: str | None = None  # tests: the first task that finds no marker file kills its worker
 
 
 _PARTS: dict[str, tuple] = {}
@@ -73,9 +71,6 @@ def _init_worker() -> None:
 
 def run_rollout(task: RolloutTask) -> dict:
     """One closed-loop rollout of the sampling policy; per-step policy inputs, actions, log-probs and rewards."""
-    if task.crash_marker is not None and not os.path.exists(task.crash_marker):
-        Path(task.crash_marker).write_text("crashed once")
-        os._exit(3)
     from ..eval.bench import RouteSpec
     from ..eval.criteria import score_route
     from ..eval.runner import run_route
@@ -107,50 +102,30 @@ def run_rollout(task: RolloutTask) -> dict:
 
 
 class RolloutPool:
-    """`workers` spawned processes (or this process when workers == 1) that run groups and survive crashes: a crash
-    re-runs the groups it hit on a new pool; `max_restarts` crashes within one `run_groups` call give up."""
+    """A group-shaped view of a backend: the K rollouts of every group as independent jobs, results regrouped."""
 
-    def __init__(self, workers: int, max_restarts: int = 3):
-        self.workers, self.max_restarts, self.restarts = workers, max_restarts, 0
-        self.pool = self._new() if workers > 1 else None
+    def __init__(self, workers: int, max_restarts: int = DEFAULT_MAX_RESTARTS, backend: BackendSpec | str | None = None):
+        self.backend: Backend = make_backend(backend, workers, initializer=_init_worker, max_restarts=max_restarts,
+                                             what="rollout")
 
-    def _new(self) -> ProcessPoolExecutor:
-        return worker_pool(self.workers, initializer=_init_worker)
+    @property
+    def restarts(self) -> int:
+        return self.backend.restarts
 
     def run_groups(self, groups: list[list[RolloutTask]]) -> list[list[dict]]:
-        if self.pool is None:
-            return [[run_rollout(t) for t in g] for g in groups]
-        results: list[list[dict] | None] = [None] * len(groups)
-        pending = list(range(len(groups)))
-        crashes = 0
-        while pending:
-            futs = {g: [self.pool.submit(run_rollout, t) for t in groups[g]] for g in pending}
-            failed = []
-            for g, fs in futs.items():
-                try:
-                    results[g] = [f.result() for f in fs]
-                except BrokenProcessPool:
-                    failed.append(g)
-            if failed:  # a worker died: new pool, the whole group again
-                self.restarts += 1
-                crashes += 1
-                if crashes > self.max_restarts:
-                    raise RuntimeError(f"rollout workers crashed {crashes} times in a row within one update "
-                                       f"({self.restarts} over the run); giving up — the fault recurs (memory? the "
-                                       "simulator?); the stage resumes from its last checkpoint")
-                self.pool.shutdown(wait=False, cancel_futures=True)
-                self.pool = self._new()
-            pending = failed
-        return results  # type: ignore[return-value]
+        flat = self.backend.map(run_rollout, [t for g in groups for t in g])
+        out, k = [], 0
+        for g in groups:
+            out.append(flat[k:k + len(g)])
+            k += len(g)
+        return out
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown()
+        self.backend.close()
 
     def stop(self) -> None:
         """Cancel the queued rollouts and end the workers now (Ctrl-C, an error)."""
-        if self.pool is not None:
-            stop_pool(self.pool)
+        self.backend.stop()
 
 
 def group_advantages(groups: list[list[dict]], gamma: float) -> tuple[list[np.ndarray], int]:
@@ -201,8 +176,8 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     return out
 
 
-def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes, d_feature: int, sim: SimConfig,
-                  crash_marker: str | None = None) -> tuple[list[list[RolloutTask]], list[float]]:
+def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes, d_feature: int,
+                  sim: SimConfig) -> tuple[list[list[RolloutTask]], list[float]]:
     rng = np.random.default_rng([cfg.seed, update, 11])
     groups, styles = [], []
     for g in range(cfg.groups_per_update):
@@ -210,18 +185,23 @@ def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes
         seed = int(rng.integers(0, 1_000_000))  # training seeds only (crispdrive.sim.seeds)
         s = float(rng.uniform(0.0, 1.0))
         groups.append([RolloutTask(str(run_dir), scenario, seed, s, int(rng.integers(2**31 - 1)), cfg.grpo_max_steps,
-                                   snapshot, cfg.to_dict(), d_feature, sim, crash_marker)
+                                   snapshot, cfg.to_dict(), d_feature, sim)
                        for _ in range(cfg.group_size)])
         styles.append(s)
     return groups, styles
 
 
 def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progress: bool = True,
-             sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None) -> dict:
+             sim: SimConfig | None = None, stop_after: int | None = None, crash_marker: str | None = None,
+             backend: BackendSpec | str | None = None) -> dict:
     """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
-    (`NETWORK_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network."""
+    (`NETWORK_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network. The
+    rollouts run on `backend` (default local); `crash_marker` (tests) kills the worker of the first rollout."""
     from ..world_model.train import check_world_model_styles, load_world_model_config
 
+    backend = check_backend(backend)
+    if crash_marker is not None:
+        backend = replace(backend, crash_marker=crash_marker)
     run_dir = Path(run_dir)
     check_world_model_styles(run_dir / "world_model")
     ref, ppo_cfg, ppo_meta = load_policy(run_dir, "ppo")
@@ -254,15 +234,15 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"],
             "ppo": ppo_identity(run_dir), "world_model": world_model_identity(run_dir),
             "wm_architecture": policy_wm_architecture(ppo_meta)}
+    pool = RolloutPool(cfg.workers, backend=backend)
     slog = StageLog(out_dir / "tb", "grpo", cfg.grpo_updates, start, "GRPO (closed loop)", "update", progress)
-    pool = RolloutPool(cfg.workers)
     history, t0, step, n_rollouts = [], time.time(), start, 0
     try:
         while step < cfg.grpo_updates:
             torch.manual_seed(cfg.seed * 7_919 + step)
             buf = io.BytesIO()
             torch.save(ac.state_dict(), buf)
-            groups, styles = sample_groups(cfg, step, run_dir, buf.getvalue(), d_feature, sim, crash_marker)
+            groups, styles = sample_groups(cfg, step, run_dir, buf.getvalue(), d_feature, sim)
             results = pool.run_groups(groups)
             stats = grpo_step(ac, ref, opt, results, styles, cfg)
             stats["restarts"] = pool.restarts

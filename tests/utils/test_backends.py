@@ -1,0 +1,105 @@
+"""The job backends (crispdrive.utils.backends): the local pool and Ray actors give the same results, a worker that
+dies mid-job is replaced and its job run again, and `--backend ray` without Ray names the extra."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import pytest
+
+from crispdrive.cli.main import main
+from crispdrive.data.collect import CollectConfig, collect
+from crispdrive.data.format import read_episode, scan_episodes
+from crispdrive.eval.bench import get_bench
+from crispdrive.eval.runner import evaluate
+from crispdrive.sim.config import SimConfig
+from crispdrive.utils.backends import BackendSpec, MissingExtraError, check_backend, make_backend
+
+SMALL = SimConfig(image_width=32, image_height=32)
+
+
+def test_backend_spec_refuses_unknown_names_and_a_stray_address():
+    with pytest.raises(ValueError, match=r"--backend 'dask'; allowed: local, ray"):
+        BackendSpec("dask")
+    with pytest.raises(ValueError, match=r"--ray-address 'auto' needs --backend ray"):
+        BackendSpec("local", address="auto")
+    with pytest.raises(ValueError, match=r"--workers 0: must be at least 1"):
+        make_backend("local", 0)
+
+
+def test_ray_backend_without_ray_names_the_extra(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    with pytest.raises(MissingExtraError, match=r"pip install 'crispdrive\[ray\]'"):
+        check_backend("ray")
+    assert check_backend("local").name == "local"  # the default needs nothing
+    out = tmp_path / "ds"
+    assert main(["collect", "--episodes", "1", "--out", str(out), "--backend", "ray", "--quiet"]) == 2
+    assert "crispdrive[ray]" in capsys.readouterr().err
+    assert not out.exists()  # refused before any work
+
+
+@pytest.mark.parametrize("name", ["local", "ray"])
+def test_a_worker_that_dies_is_replaced_and_its_job_run_again(name, request, tmp_path):
+    if name == "ray":
+        request.getfixturevalue("ray_local")
+    marker = tmp_path / "crashed"
+    jobs = list(range(6))
+    with make_backend(BackendSpec(name, crash_marker=str(marker)), 2) as backend:
+        assert backend.map(math.factorial, jobs) == [math.factorial(j) for j in jobs]  # in order, nothing dropped
+        assert marker.exists() and backend.restarts == 1
+        assert sorted(backend.map_unordered(math.factorial, [4, 5])) == [(0, 24), (1, 120)]  # the workers work on
+        with pytest.raises(ValueError, match="factorial"):  # a job's own error reaches the caller, not retried
+            backend.map(math.factorial, [3, -1])
+    marker.unlink()
+    with pytest.raises(RuntimeError, match=rf"job workers \({name} backend\) crashed 1 times"):
+        with make_backend(BackendSpec(name, crash_marker=str(marker)), 2, max_restarts=0) as backend:
+            backend.map(math.factorial, jobs)
+
+
+def _episodes(out):
+    """{file name: (meta without timings, steps, static)} of a collection."""
+    res = {}
+    for rec in scan_episodes(out):
+        ep = read_episode(rec.path)
+        res[rec.path.name] = (ep.meta, ep.steps, ep.static)
+    return res
+
+
+def test_collect_on_ray_writes_the_same_episodes_as_the_local_pool(ray_local, tmp_path):
+    cfg = CollectConfig(episodes=3, scenarios=("HardBrake", "CutIn"), workers=2, sim=SMALL, max_steps=12,
+                        expert_styles="uniform")
+    collect(tmp_path / "local", cfg, progress=False)
+    marker = tmp_path / "crashed"
+    collect(tmp_path / "ray", cfg, progress=False, backend=BackendSpec("ray", crash_marker=str(marker)))
+    assert marker.exists()  # one Ray worker died mid-collection; its episode was driven again
+    local, ray = _episodes(tmp_path / "local"), _episodes(tmp_path / "ray")
+    assert sorted(local) == sorted(ray) and len(local) == 3
+    for name, (meta, steps, static) in local.items():
+        r_meta, r_steps, r_static = ray[name]
+        assert meta == r_meta
+        assert steps.keys() == r_steps.keys() and static.keys() == r_static.keys()
+        for k in steps:
+            assert (steps[k] == r_steps[k]).all(), (name, k)
+        for k in static:
+            assert (static[k] == r_static[k]).all(), (name, k)
+
+
+def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_local, tmp_path):
+    bench = get_bench("crisp-bench").with_seeds([1_000_000, 1_000_001])
+    bench = type(bench)(bench.name, bench.version, tuple(r for r in bench.routes
+                                                         if r.scenario in ("HardBrake", "PedestrianCrossing")))
+    kw = dict(styles=["conservative", "aggressive"], workers=2, sim=SMALL, max_steps=30, progress=False)
+    local = evaluate("expert", bench, tmp_path / "local", **kw)
+    ray = evaluate("expert", bench, tmp_path / "ray", backend="ray", **kw)
+    assert local["num_routes"] == ray["num_routes"] == 8
+
+    def records(d):
+        import json
+
+        recs = json.loads((d / "results.json").read_text())["_checkpoint"]["records"]
+        return sorted(({k: v for k, v in r.items() if k != "index"} for r in recs),
+                      key=lambda r: (r["route_id"], r["meta"]["style"]))
+
+    assert records(tmp_path / "local") == records(tmp_path / "ray")
+    assert local["driving_score"] == ray["driving_score"]
