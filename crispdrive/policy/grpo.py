@@ -129,10 +129,11 @@ class RolloutPool:
 
 
 def group_advantages(groups: list[list[dict]], gamma: float) -> tuple[list[np.ndarray], int]:
-    """Per-trajectory normalised returns (one array (K,) per group) and the number of zero-variance groups."""
+    """Per-trajectory normalised returns (one array (K,) per group) and the number of zero-variance groups. (The
+    rollouts' arrays are copied into tensors: from Ray they arrive read-only.)"""
     out, zero = [], 0
     for g in groups:
-        returns = torch.stack([discounted_return(torch.as_tensor(r["rewards"]), gamma) for r in g])
+        returns = torch.stack([discounted_return(torch.tensor(r["rewards"]), gamma) for r in g])
         adv, zv = group_normalise(returns)
         zero += int(zv)
         out.append(adv.numpy())
@@ -148,8 +149,8 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
         _, an = style_tensor(space, s)
         for r, A in zip(g, adv):
             n = len(r["logp"])
-            x.append(torch.as_tensor(r["inputs"])), a.append(torch.as_tensor(r["actions"]))
-            lp.append(torch.as_tensor(r["logp"])), ad.append(torch.full((n,), float(A)))
+            x.append(torch.tensor(r["inputs"])), a.append(torch.tensor(r["actions"]))
+            lp.append(torch.tensor(r["logp"])), ad.append(torch.full((n,), float(A)))
             al.append(an[None].expand(n, -1))
     x, a, lp, ad, al = (torch.cat(v) for v in (x, a, lp, ad, al))
     with torch.no_grad():

@@ -123,6 +123,31 @@ def test_a_crashed_worker_is_replaced_and_its_group_rerun(ppo_run, tmp_path):
     assert m["last"]["rollouts"] == cfg.group_size  # nothing dropped
 
 
+def test_grpo_on_ray_with_a_dead_actor_gives_the_local_policy(ppo_run, ray_local, tmp_path):
+    """The same update on 2 Ray actors, one of which dies mid-rollout, and in this process: the same policy."""
+    runs = {}
+    for name in ("local", "ray"):
+        run = runs[name] = tmp_path / name
+        shutil.copytree(ppo_run / "world_model", run / "world_model")
+        shutil.copytree(ppo_run / "policy", run / "policy")
+    marker = tmp_path / "crashed"
+    cfg = get_preset("debug").override(grpo_updates=1, grpo_max_steps=5)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a worker: the rollouts' floats are the same
+    try:
+        local = finetune(runs["local"], cfg.override(workers=1), progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    ray = finetune(runs["ray"], cfg.override(workers=2), progress=False, crash_marker=str(marker), backend="ray")
+    assert marker.exists() and ray["restarts"] == 1 and local["restarts"] == 0
+    assert ray["last"]["rollouts"] == local["last"]["rollouts"] == cfg.group_size
+    for k in ("mean_return", "driving_score", "steps"):
+        assert ray["last"][k] == local["last"][k], k
+    ray_policy = load_policy(runs["ray"])[0].state_dict()
+    for k, v in load_policy(runs["local"])[0].state_dict().items():
+        assert torch.allclose(v, ray_policy[k], atol=1e-6), k
+
+
 def test_agent_drives_from_cameras_with_any_style(ppo_run):
     from crispdrive.eval.agents import make_agent
     from crispdrive.eval.bench import RouteSpec

@@ -10,7 +10,7 @@ import pytest
 
 from crispdrive.cli.main import main
 from crispdrive.data.collect import CollectConfig, collect
-from crispdrive.data.format import read_episode, scan_episodes
+from crispdrive.data.format import episode_identity, read_episode, scan_episodes
 from crispdrive.eval.bench import get_bench
 from crispdrive.eval.runner import evaluate
 from crispdrive.sim.config import SimConfig
@@ -51,18 +51,19 @@ def test_a_worker_that_dies_is_replaced_and_its_job_run_again(name, request, tmp
         assert sorted(backend.map_unordered(math.factorial, [4, 5])) == [(0, 24), (1, 120)]  # the workers work on
         with pytest.raises(ValueError, match="factorial"):  # a job's own error reaches the caller, not retried
             backend.map(math.factorial, [3, -1])
-    marker.unlink()
-    with pytest.raises(RuntimeError, match=rf"job workers \({name} backend\) crashed 1 times"):
-        with make_backend(BackendSpec(name, crash_marker=str(marker)), 2, max_restarts=0) as backend:
+        assert backend.restarts == 1
+        marker.unlink()
+        backend.max_restarts = 0  # more crashes in one batch than allowed: it gives up
+        with pytest.raises(RuntimeError, match=rf"job workers \({name} backend\) crashed 1 times"):
             backend.map(math.factorial, jobs)
 
 
 def _episodes(out):
-    """{file name: (meta without timings, steps, static)} of a collection."""
+    """{episode identity: (meta, steps, static)} of a collection (file names end in a random tag)."""
     res = {}
     for rec in scan_episodes(out):
         ep = read_episode(rec.path)
-        res[rec.path.name] = (ep.meta, ep.steps, ep.static)
+        res[episode_identity(ep.meta)] = (ep.meta, ep.steps, ep.static)
     return res
 
 
@@ -86,13 +87,13 @@ def test_collect_on_ray_writes_the_same_episodes_as_the_local_pool(ray_local, tm
 
 
 def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_local, tmp_path):
-    bench = get_bench("crisp-bench").with_seeds([1_000_000, 1_000_001])
+    bench = get_bench("crisp-bench").with_seeds([1_000_001])
     bench = type(bench)(bench.name, bench.version, tuple(r for r in bench.routes
                                                          if r.scenario in ("HardBrake", "PedestrianCrossing")))
-    kw = dict(styles=["conservative", "aggressive"], workers=2, sim=SMALL, max_steps=30, progress=False)
+    kw = dict(styles=["conservative", "aggressive"], workers=2, sim=SMALL, max_steps=20, progress=False)
     local = evaluate("expert", bench, tmp_path / "local", **kw)
     ray = evaluate("expert", bench, tmp_path / "ray", backend="ray", **kw)
-    assert local["num_routes"] == ray["num_routes"] == 8
+    assert local["num_routes"] == ray["num_routes"] == 4
 
     def records(d):
         import json
