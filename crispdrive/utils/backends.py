@@ -254,42 +254,59 @@ class RayActors(Backend):
         actor = self.ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_Worker)
         self.actors = [actor.remote(self.initializer) for _ in range(self.workers)]
         self._idle = deque(self.actors)  # the actors free for a job
-        self._probes: dict = {}  # ObjectRef of a pid() call -> a crashed actor that Ray is restarting
+        self._probes: dict = {}  # ObjectRef -> an actor not free yet: restarting after a crash, or still busy
 
     def map_unordered(self, fn: Callable, jobs: Sequence) -> Iterator[tuple[int, Any]]:
-        from ray.exceptions import ActorUnavailableError, RayActorError
+        from ray.exceptions import RayActorError
 
         ray = self.ray
         fn_ref = ray.put(fn)
         queue, crashes = deque(range(len(jobs))), 0
         in_flight: dict = {}  # ObjectRef -> (job index, actor)
-        while queue or in_flight:
-            while queue and self._idle:
-                i, actor = queue.popleft(), self._idle.popleft()
-                in_flight[actor.run.remote(fn_ref, jobs[i], self.crash_marker)] = (i, actor)
-            done, _ = ray.wait([*in_flight, *self._probes], num_returns=1)
-            ref = done[0]
-            if ref in self._probes:  # a restarted actor: back to work once it answers
-                actor = self._probes.pop(ref)
+        try:
+            while queue or in_flight:
+                while queue and self._idle:
+                    i, actor = queue.popleft(), self._idle.popleft()
+                    in_flight[actor.run.remote(fn_ref, jobs[i], self.crash_marker)] = (i, actor)
+                if not in_flight and not self._probes:
+                    raise RuntimeError("the Ray backend has no actors left (stopped?)")
+                done, _ = ray.wait([*in_flight, *self._probes], num_returns=1)
+                ref = done[0]
+                if ref in self._probes:
+                    self._probe(ref)
+                    continue
+                i, actor = in_flight.pop(ref)
                 try:
-                    ray.get(ref)
-                except ActorUnavailableError:  # still restarting (a call now fails at once; it is not a crash)
-                    time.sleep(PROBE_INTERVAL_S)
+                    result = ray.get(ref)
+                except RayActorError:  # the actor died with the job: Ray restarts it, the job goes to the front again
+                    crashes += 1
                     self._probes[actor.pid.remote()] = actor
-                else:
+                    queue.appendleft(i)
+                    self._crashed(crashes)
+                    continue
+                except BaseException:  # the job's own error: the actor is fine
                     self._idle.append(actor)
-                continue
-            i, actor = in_flight.pop(ref)
-            try:
-                result = ray.get(ref)
-            except RayActorError:  # the actor died with the job: Ray restarts it, the job goes to the front again
-                crashes += 1
-                self._crashed(crashes)
-                queue.appendleft(i)
-                self._probes[actor.pid.remote()] = actor
-                continue
-            self._idle.append(actor)
-            yield i, result
+                    raise
+                self._idle.append(actor)
+                yield i, result
+        finally:  # left early (an error, a job's exception): the actors still busy come back once they are done
+            for ref, (_, actor) in in_flight.items():
+                self._probes[ref] = actor
+
+    def _probe(self, ref) -> None:
+        """A busy or restarting actor answered: free again, or (still restarting) asked again shortly."""
+        from ray.exceptions import RayActorError
+
+        actor = self._probes.pop(ref)
+        try:
+            self.ray.get(ref)
+        except RayActorError:  # restarting (a call fails at once then; that is not a crash) or died with old work
+            time.sleep(PROBE_INTERVAL_S)
+            self._probes[actor.pid.remote()] = actor
+            return
+        except Exception:  # a job left behind by an earlier batch failed: the actor is fine
+            pass
+        self._idle.append(actor)
 
     def stop(self) -> None:
         for a in self.actors:

@@ -71,9 +71,9 @@ def test_collect_on_ray_writes_the_same_episodes_as_the_local_pool(ray_local, tm
     cfg = CollectConfig(episodes=3, scenarios=("HardBrake", "CutIn"), workers=2, sim=SMALL, max_steps=12,
                         expert_styles="uniform")
     collect(tmp_path / "local", cfg, progress=False)
-    marker = tmp_path / "crashed"
-    collect(tmp_path / "ray", cfg, progress=False, backend=BackendSpec("ray", crash_marker=str(marker)))
-    assert marker.exists()  # one Ray worker died mid-collection; its episode was driven again
+    assert main(["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "3", "--workers", "2", "--backend", "ray",
+                 "--out", str(tmp_path / "ray"), "--image-size", "32", "--max-steps", "12", "--expert-styles",
+                 "uniform", "--quiet"]) == 0
     local, ray = _episodes(tmp_path / "local"), _episodes(tmp_path / "ray")
     assert sorted(local) == sorted(ray) and len(local) == 3
     for name, (meta, steps, static) in local.items():
@@ -92,7 +92,9 @@ def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_loca
                                                          if r.scenario in ("HardBrake", "PedestrianCrossing")))
     kw = dict(styles=["conservative", "aggressive"], workers=2, sim=SMALL, max_steps=20, progress=False)
     local = evaluate("expert", bench, tmp_path / "local", **kw)
-    ray = evaluate("expert", bench, tmp_path / "ray", backend="ray", **kw)
+    marker = tmp_path / "crashed"
+    ray = evaluate("expert", bench, tmp_path / "ray", backend=BackendSpec("ray", crash_marker=str(marker)), **kw)
+    assert marker.exists()  # one Ray worker died mid-evaluation; its route was driven again
     assert local["num_routes"] == ray["num_routes"] == 4
 
     def records(d):
@@ -104,3 +106,21 @@ def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_loca
 
     assert records(tmp_path / "local") == records(tmp_path / "ray")
     assert local["driving_score"] == ray["driving_score"]
+
+
+def test_bench_backends_script_smoke(ray_local, tmp_path):
+    """benchmarks/bench_backends.py at one cut route: both backends timed, the same records."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_backends.py"
+    spec = importlib.util.spec_from_file_location("bench_backends", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.main(["--seeds", "1000000", "--scenarios", "HardBrake", "--workers", "1", "--max-steps", "5",
+                    "--image-size", "32", "--json", str(tmp_path / "b.json")])
+    assert res["routes"] == 1 and res["identical"] is True
+    assert res["local"]["routes_per_minute"] > 0 and res["ray"]["routes_per_minute"] > 0
+    assert res["ray_over_local"] == pytest.approx(res["ray"]["routes_per_minute"] / res["local"]["routes_per_minute"])
+    with pytest.raises(SystemExit):
+        mod.main(["--backends", "dask"])
