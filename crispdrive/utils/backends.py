@@ -243,7 +243,15 @@ class RayActors(Backend):
 
     def __init__(self, *args, address: str | None = None, **kwargs):
         super().__init__(*args, **kwargs)
-        self.ray = init_ray(address)
+        self.address, self.ray = address, None
+        self.actors: list = []
+        self._idle: deque = deque()  # the actors free for a job
+        self._probes: dict = {}  # ObjectRef -> an actor not free yet: restarting after a crash, or still busy
+
+    def _start(self) -> None:
+        """Connect to Ray and create the actors (on the first batch of jobs: a resumed stage with nothing left to
+        do starts no Ray)."""
+        self.ray = init_ray(self.address)
         cpus = int(self.ray.cluster_resources().get("CPU", 0))
         if self.workers > cpus:  # an actor that finds no CPU would wait for one for ever
             raise ValueError(f"--workers {self.workers}: the Ray cluster has {cpus} CPUs and each worker takes one; "
@@ -253,12 +261,15 @@ class RayActors(Backend):
         # here, so that each crash is counted.
         actor = self.ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_Worker)
         self.actors = [actor.remote(self.initializer) for _ in range(self.workers)]
-        self._idle = deque(self.actors)  # the actors free for a job
-        self._probes: dict = {}  # ObjectRef -> an actor not free yet: restarting after a crash, or still busy
+        self._idle = deque(self.actors)
 
     def map_unordered(self, fn: Callable, jobs: Sequence) -> Iterator[tuple[int, Any]]:
         from ray.exceptions import RayActorError
 
+        if not jobs:
+            return
+        if self.ray is None:
+            self._start()
         ray = self.ray
         fn_ref = ray.put(fn)
         queue, crashes = deque(range(len(jobs))), 0

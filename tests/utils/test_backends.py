@@ -90,10 +90,11 @@ def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_loca
     bench = get_bench("crisp-bench").with_seeds([1_000_001])
     bench = type(bench)(bench.name, bench.version, tuple(r for r in bench.routes
                                                          if r.scenario in ("HardBrake", "PedestrianCrossing")))
-    kw = dict(styles=["conservative", "aggressive"], workers=2, sim=SMALL, max_steps=20, progress=False)
-    local = evaluate("expert", bench, tmp_path / "local", **kw)
+    kw = dict(styles=["conservative", "aggressive"], sim=SMALL, max_steps=20, progress=False)
+    local = evaluate("expert", bench, tmp_path / "local", workers=1, **kw)  # the local backend in this process
     marker = tmp_path / "crashed"
-    ray = evaluate("expert", bench, tmp_path / "ray", backend=BackendSpec("ray", crash_marker=str(marker)), **kw)
+    ray = evaluate("expert", bench, tmp_path / "ray", workers=2, backend=BackendSpec("ray", crash_marker=str(marker)),
+                   **kw)
     assert marker.exists()  # one Ray worker died mid-evaluation; its route was driven again
     assert local["num_routes"] == ray["num_routes"] == 4
 
