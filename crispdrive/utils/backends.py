@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -39,6 +40,7 @@ from .workers import stop_pool, worker_pool
 BACKENDS = ("local", "ray")
 RAY_EXTRA = "pip install 'crispdrive[ray]'"
 DEFAULT_MAX_RESTARTS = 3
+LOCAL_RAY_START_TRIES = 3
 PROBE_INTERVAL_S = 0.2  # how often a restarting Ray actor is asked whether it is back
 
 
@@ -204,6 +206,21 @@ def import_ray():
     return ray
 
 
+def _start_local_ray(ray, tries: int = LOCAL_RAY_START_TRIES) -> None:
+    """`ray.init()` on this machine, tried again when the node fails to come up: on a loaded machine Ray's raylet
+    can give up waiting for its (slowly importing) agent processes, which a second start usually gets past."""
+    for attempt in range(1, tries + 1):
+        try:
+            ray.init(include_dashboard=False)
+            return
+        except Exception as e:  # Ray raises a bare Exception for a node that timed out during startup
+            ray.shutdown()
+            if attempt == tries or "timed out during startup" not in str(e):
+                raise
+            warnings.warn(f"the local Ray did not start (attempt {attempt} of {tries}: {e}); trying again",
+                          RuntimeWarning, stacklevel=2)
+
+
 def init_ray(address: str | None = None):
     """Connect to Ray once per process: an already initialised Ray is used as it is; else `address`, else
     RAY_ADDRESS, else a local Ray on this machine's CPUs. Returns the ray module."""
@@ -213,7 +230,7 @@ def init_ray(address: str | None = None):
     address = address or os.environ.get("RAY_ADDRESS") or None
     try:
         if address is None:
-            ray.init(include_dashboard=False)
+            _start_local_ray(ray)
         else:
             ray.init(address=address)
     except ConnectionError as e:
