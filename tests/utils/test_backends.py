@@ -125,3 +125,31 @@ def test_bench_backends_script_smoke(ray_local, tmp_path):
     assert res["ray_over_local"] == pytest.approx(res["ray"]["routes_per_minute"] / res["local"]["routes_per_minute"])
     with pytest.raises(SystemExit):
         mod.main(["--backends", "dask"])
+
+
+def test_a_local_ray_that_fails_to_come_up_is_started_again():
+    """A loaded machine's raylet can time out waiting for its agents: the start is tried again, up to 3 times."""
+    from crispdrive.utils.backends import _start_local_ray
+
+    class FakeRay:
+        def __init__(self, failures, message="The current node timed out during startup."):
+            self.failures, self.message, self.inits, self.shutdowns = failures, message, 0, 0
+
+        def init(self, **kwargs):
+            self.inits += 1
+            if self.inits <= self.failures:
+                raise Exception(self.message)
+
+        def shutdown(self):
+            self.shutdowns += 1
+
+    ok = FakeRay(failures=2)
+    with pytest.warns(RuntimeWarning, match="attempt 2 of 3"):
+        _start_local_ray(ok)
+    assert ok.inits == 3 and ok.shutdowns == 2
+    with pytest.raises(Exception, match="timed out during startup"), pytest.warns(RuntimeWarning):
+        _start_local_ray(FakeRay(failures=3))
+    other = FakeRay(failures=1, message="port 6379 in use")
+    with pytest.raises(Exception, match="port 6379"):  # any other failure is not retried
+        _start_local_ray(other)
+    assert other.inits == 1
