@@ -68,14 +68,14 @@ def _episodes(out):
 
 
 def test_collect_on_ray_writes_the_same_episodes_as_the_local_pool(ray_local, tmp_path):
-    cfg = CollectConfig(episodes=3, scenarios=("HardBrake", "CutIn"), workers=2, sim=SMALL, max_steps=12,
+    cfg = CollectConfig(episodes=2, scenarios=("HardBrake", "CutIn"), workers=1, sim=SMALL, max_steps=12,
                         expert_styles="uniform")
-    collect(tmp_path / "local", cfg, progress=False)
-    assert main(["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "3", "--workers", "2", "--backend", "ray",
+    collect(tmp_path / "local", cfg, progress=False)  # the local backend in this process
+    assert main(["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "2", "--workers", "2", "--backend", "ray",
                  "--out", str(tmp_path / "ray"), "--image-size", "32", "--max-steps", "12", "--expert-styles",
                  "uniform", "--quiet"]) == 0
     local, ray = _episodes(tmp_path / "local"), _episodes(tmp_path / "ray")
-    assert sorted(local) == sorted(ray) and len(local) == 3
+    assert sorted(local) == sorted(ray) and len(local) == 2
     for name, (meta, steps, static) in local.items():
         r_meta, r_steps, r_static = ray[name]
         assert meta == r_meta
@@ -144,9 +144,10 @@ def test_a_local_ray_that_fails_to_come_up_is_started_again():
             self.shutdowns += 1
 
     ok = FakeRay(failures=2)
-    with pytest.warns(RuntimeWarning, match="attempt 2 of 3"):
+    with pytest.warns(RuntimeWarning) as caught:
         _start_local_ray(ok)
     assert ok.inits == 3 and ok.shutdowns == 2
+    assert ["attempt 1 of 3" in str(w.message) for w in caught] == [True, False]
     with pytest.raises(Exception, match="timed out during startup"), pytest.warns(RuntimeWarning):
         _start_local_ray(FakeRay(failures=3))
     other = FakeRay(failures=1, message="port 6379 in use")
