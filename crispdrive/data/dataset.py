@@ -318,6 +318,31 @@ class WindowDataset(Dataset):
         """The phase (first control step mod frame_stride) of item ``i``."""
         return int(self._phase[i])
 
+
+    def ends_terminal(self, e: int) -> bool:
+        """Whether episode ``e`` ends in a true terminal state (``is_terminal`` on its last step: a collision)."""
+        reader = self._reader(e)
+        spec = reader.header.steps.get("is_terminal")
+        if spec is None:
+            raise KeyError(f"{self._paths[e]} has no 'is_terminal' steps (not a crispdrive episode?)")
+        return bool(reader.read_chunk("is_terminal", spec.n_chunks - 1)[-1])
+
+    def terminal_windows(self) -> np.ndarray:
+        """Indices of the windows whose span holds their episode's terminal step (episodes that end in a collision).
+
+        Every phase's model grid ends on the episode's last step (``timescale.model_grid``), so these are the last
+        window of each phase (start = n - seq_len) and the padded window of a short episode."""
+        out = []
+        k, L = self.frame_stride, self.seq_len
+        for e in range(self.num_episodes):
+            if not self.ends_terminal(e):
+                continue
+            T = int(self._lengths[e])
+            for i in np.flatnonzero(self._ep == e):
+                n = len(model_grid(T, k, int(self._phase[i]))) if k > 1 else T
+                if int(self._start[i]) + L >= n:  # the window reaches the last model step n - 1
+                    out.append(int(i))
+        return np.asarray(sorted(out), dtype=np.int64)
     def summary(self) -> str:
         return (f"{len(self)} windows x {self.seq_len} steps from {self.num_episodes} episodes in {self.root} "
                 f"(skipped {self.skipped_short} short, {self.skipped_scenario} other-scenario, "

@@ -38,6 +38,9 @@ class WorldModelConfig:
     # weight of the terminal steps (collisions, route ends) in the reward and continuation terms; 1 = the paper's
     # L_w. The expert's data holds a few (docs/design.md "Terminal steps")
     terminal_weight: float = 1.0
+    # share of each batch's windows drawn from the windows that hold a collision (an episode's terminal step); the rest
+    # uniform. 0 = the paper's uniform windows (docs/design.md "Terminal steps": the heads never see a collision else)
+    terminal_fraction: float = 0.0
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
@@ -106,6 +109,8 @@ class WorldModelConfig:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not (math.isfinite(self.terminal_weight) and self.terminal_weight > 0):
             raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
+        if not (math.isfinite(self.terminal_fraction) and 0 <= self.terminal_fraction < 1):
+            raise ValueError(f"WorldModelConfig.terminal_fraction={self.terminal_fraction!r} must be in [0, 1)")
         for name in ("alpha_lead", "vae_salient_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")

@@ -29,7 +29,9 @@ after checkpoint k and resumed computes the same step k+1 as an uninterrupted ru
 from __future__ import annotations
 
 import json
+import logging
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +52,8 @@ from .losses import world_model_loss
 from .measurements import MEAS_KEYS
 from .model import WorldModel
 from .road_users import ROAD_KEYS
+
+log = logging.getLogger(__name__)
 
 AnyWorldModel = WorldModel | SingleBranchWorldModel
 
@@ -197,6 +201,18 @@ def _seeded(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]
     return np.random.default_rng([seed, step]), torch.Generator().manual_seed(seed * 7_919 + step)
 
 
+def sample_windows(rng: np.random.Generator, n_windows: int, batch_size: int, terminal: np.ndarray,
+                   fraction: float) -> np.ndarray:
+    """Window indices of one batch: round(fraction * batch_size) of them drawn from `terminal` (the windows holding a
+    collision, `WindowDataset.terminal_windows`), the rest uniform over all `n_windows`. fraction 0 (or no terminal
+    window) is the plain uniform draw, the same numbers as before the switch existed."""
+    n_term = int(round(fraction * batch_size)) if len(terminal) else 0
+    if n_term == 0:
+        return rng.integers(0, n_windows, batch_size)
+    return np.concatenate([rng.integers(0, n_windows, batch_size - n_term),
+                           terminal[rng.integers(0, len(terminal), n_term)]])
+
+
 def _pixel_setup(data_dir: Path, ds: WindowDataset, cfg: WorldModelConfig, vae_path: str | Path | None,
                  device: torch.device):
     """The pixel path's VAE (initialised from `vae_path`) after checking it against the dataset and the config."""
@@ -237,6 +253,13 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
                        frame_stride=stride, pad_short=True)
     if len(ds) == 0:
         raise ValueError(f"{latent_dir}: no window of {cfg.seq_len} steps (episodes too short or no episodes)")
+    terminal = ds.terminal_windows() if cfg.terminal_fraction > 0 else np.zeros(0, np.int64)
+    if cfg.terminal_fraction > 0:
+        log.info("terminal_fraction %.2f: %d of %d windows hold a collision", cfg.terminal_fraction, len(terminal),
+                 len(ds))
+        if not len(terminal):
+            warnings.warn(f"terminal_fraction={cfg.terminal_fraction}: no episode in {latent_dir} ends in a collision; "
+                          "windows are drawn uniformly", stacklevel=2)
     vae = None
     if cfg.recon_target == "pixels":
         vae = _pixel_setup(Path(latent_dir), ds, cfg, vae_path, device)
@@ -284,7 +307,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     try:
         while step < cfg.steps:
             rng, gen = _seeded(cfg.seed, step)
-            batch = _batch(ds, rng.integers(0, len(ds), cfg.batch_size), device)
+            batch = _batch(ds, sample_windows(rng, len(ds), cfg.batch_size, terminal, cfg.terminal_fraction), device)
             out = _loss_fn(cfg)(model, batch, style, gen, recon=recon)
             if not torch.isfinite(out.total):
                 skipped += 1  # NaN/Inf guard: skip and report, never apply

@@ -110,3 +110,27 @@ def test_short_episodes_are_padded_not_dropped(tmp_path):
         n = int(valid.sum())
         assert 1 <= n < 8 and valid[:n].all() and not valid[n:].any()
         assert bool(it["is_terminal"][n - 1]) == bool(it["is_terminal"][-1])  # padding repeats the last step
+
+
+def test_terminal_windows_are_exactly_the_windows_holding_a_collision(tmp_path):
+    root = tmp_path / "ds"
+    open_dataset(root, create=True)
+    for i, (n, term) in enumerate([(60, True), (75, False), (12, True)]):  # 12: shorter than a window, padded
+        write_episode(root, synthetic_episode(length=n, seed=i, terminal=term))
+    ds = WindowDataset(root, seq_len=6, keys=["is_terminal"], frame_stride=5, pad_short=True, stride=2)
+    found = set(ds.terminal_windows().tolist())
+    holds = {i for i in range(len(ds)) if bool(ds[i]["is_terminal"].numpy().any())}
+    assert found == holds
+    assert len(found) == 5 + 5  # the last window of each of the 5 phases of the 60-step episode, and the short one's 5
+    assert all(ds.ends_terminal(ds.window_index(i)[0]) for i in found)
+
+
+def test_sample_windows_draws_the_terminal_share_and_is_uniform_without_it():
+    from crispdrive.world_model.train import sample_windows
+
+    term = np.array([3, 17, 40])
+    a = sample_windows(np.random.default_rng(0), 100, 16, term, 0.25)
+    assert len(a) == 16 and set(a[-4:].tolist()) <= set(term.tolist())
+    plain = sample_windows(np.random.default_rng(0), 100, 16, term, 0.0)
+    assert plain.tolist() == np.random.default_rng(0).integers(0, 100, 16).tolist()  # fraction 0: the old draw
+    assert sample_windows(np.random.default_rng(0), 100, 16, np.zeros(0, np.int64), 0.5).tolist() == plain.tolist()

@@ -21,7 +21,7 @@ from .synthetic import road_records
 N_CAM, C, HW = 6, 4, 4
 
 
-def make_cache(root, episodes=2, T=20, seed=0):
+def make_cache(root, episodes=2, T=20, seed=0, terminal=()):
     rng = np.random.default_rng(seed)
     for e in range(episodes):
         steps = {
@@ -30,7 +30,7 @@ def make_cache(root, episodes=2, T=20, seed=0):
             "action": rng.uniform(-1, 1, (T, 2)).astype(np.float32),
             "reward": np.zeros(T, np.float32),
             "is_first": np.arange(T) == 0, "is_last": np.arange(T) == T - 1,
-            "is_terminal": np.zeros(T, bool),
+            "is_terminal": (np.arange(T) == T - 1) & (e in terminal),
             "rel_grid_dist": (rng.random((T, 8, 8)) < 0.2).astype(np.uint8),
             "rel_grid_ttc": (rng.random((T, 8, 8)) < 0.1).astype(np.uint8),
             "speed": rng.uniform(0, 12, T).astype(np.float32), "command": rng.integers(0, 6, T),
@@ -114,6 +114,29 @@ def test_nan_steps_are_skipped_and_counted(tmp_path, monkeypatch):
     monkeypatch.setattr(tr, "world_model_loss", poisoned)
     m = train_dynamics(cache, tmp_path / "n", cfg(), torch.device("cpu"), progress=False)
     assert m["skipped_steps"] == 1 and m["new_steps"] == 3
+
+
+def test_terminal_fraction_puts_collision_windows_in_every_batch(tmp_path, monkeypatch):
+    import crispdrive.world_model.train as tr
+
+    cache = make_cache(tmp_path / "lat", episodes=3, T=60, terminal=(1,))
+    real, seen = tr._batch, []
+
+    def spy(ds, idx, device):
+        b = real(ds, idx, device)
+        seen.append(int(b["is_terminal"].any(dim=1).sum()))
+        return b
+
+    monkeypatch.setattr(tr, "_batch", spy)
+    train_dynamics(cache, tmp_path / "t", cfg(terminal_fraction=0.5, batch_size=4, steps=2, model_hz=10.0), torch.device("cpu"),
+                   progress=False)
+    assert len(seen) == 2 and min(seen) >= 2  # half of each batch holds the collision
+    seen.clear()
+    train_dynamics(cache, tmp_path / "u", cfg(batch_size=4, steps=2, model_hz=10.0), torch.device("cpu"), progress=False)
+    assert sum(seen) < 2 * len(seen)  # uniform: the one collision window of ~20 is drawn rarely
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="terminal_fraction"):
+            cfg(terminal_fraction=bad)
 
 
 def test_bad_settings(tmp_path):
