@@ -276,4 +276,4 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     terms["kl"] = kl
     total = total + cfg.beta_1 * kl
     terms["total"] = total
-    return LossOutput(total, {k: float(v.detach()) for k, v in terms.items()})
+    return LossOutput(total, {k: v.detach() for k, v in terms.items()})

@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from ..utils.device import AMP_MODES
+
 TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
@@ -93,11 +95,14 @@ class WorldModelConfig:
     steps: int = 2000
     grad_clip: float = 100.0
     seed: int = 0
+    # mixed precision of the dynamics' forward pass (crispdrive.utils.device.autocast): "off" (fp32) or "bf16"
+    amp: str = "off"
 
     def __post_init__(self) -> None:
         for name, allowed in (("architecture", ARCHITECTURES), ("temporal", TEMPORAL_KINDS),
                               ("relevance", RELEVANCE_KINDS), ("relevance_labels", RELEVANCE_LABELS),
-                              ("recon_target", ("latent", "pixels")), ("encoder_pool", ENCODER_POOLS)):
+                              ("recon_target", ("latent", "pixels")), ("encoder_pool", ENCODER_POOLS),
+                              ("amp", AMP_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("num_cameras", "image_size", "d_v", "d_h_ego", "d_h_env", "d_ego", "n_reg", "d_reg", "history",

@@ -27,6 +27,7 @@ from torch import Tensor
 from ..policy.style import StyleSpace, reward_from_raw
 from ..data.timescale import STEP_VALID, SUBSTEP_VALID
 from ..sim.reward import RAW_NAMES
+from ..utils.distributed import batch_rand
 from .measurements import measurement_vector
 from .relevance import relevance_bce
 from .road_users import road_targets
@@ -111,7 +112,7 @@ def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Gener
         y = torch.maximum(label_grid(batch["rel_grid_dist"], n_reg), label_grid(batch["rel_grid_ttc"], n_reg))
     if kind == "random":  # same marginal rate as the real labels, positions shuffled
         rate = y.mean().clamp(0.01, 0.99)
-        y = (torch.rand(y.shape, generator=generator).to(y.device) < rate).float()  # CPU generator, any device
+        y = (batch_rand(tuple(y.shape), generator).to(y.device) < rate).float()  # CPU generator, any device
     return y
 
 
@@ -142,7 +143,7 @@ def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
                    generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
     """A style configuration sampled per sequence and the targets of the reward and continuation heads:
     (normalised alpha (B, 5), reward rescored from the raw quantities (T, B), continuation (T, B))."""
-    s = torch.rand(b, generator=generator)
+    s = batch_rand((b,), generator)  # this rank's rows of the global batch's draws under torchrun
     alpha = torch.as_tensor(style.alpha(s.numpy()), dtype=torch.float32)
     alpha_norm = torch.as_tensor(style.normalise(alpha.numpy()), dtype=torch.float32).to(device)
     alpha = alpha.to(device)  # drawn on the CPU (the generator's device), used where the batch is
@@ -187,8 +188,18 @@ def weighted_heads(cfg, heads: dict[str, Tensor]) -> Tensor:
 
 @dataclass
 class LossOutput:
+    """L_w (`total`, with its graph) and its named terms as detached 0-d tensors on the loss's device (`values`:
+    the trainer logs them without a host sync per term); `terms` reads them as floats."""
+
     total: Tensor
-    terms: dict[str, float]
+    values: dict[str, Tensor]
+
+    @property
+    def terms(self) -> dict[str, float]:
+        if not self.values:
+            return {}
+        names = list(self.values)
+        return dict(zip(names, torch.stack([self.values[k].float() for k in names]).tolist()))
 
 
 def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Generator | None = None,
@@ -232,4 +243,4 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     terms["kl_ego"], terms["kl_env"] = kl_ego, kl_env
     total = total + cfg.beta_1 * kl_ego + cfg.beta_2 * kl_env
     terms["total"] = total
-    return LossOutput(total, {k: float(v.detach()) for k, v in terms.items()})
+    return LossOutput(total, {k: v.detach() for k, v in terms.items()})

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..utils.distributed import batch_randn
+
 
 @dataclass
 class Gaussian:
@@ -16,7 +18,9 @@ class Gaussian:
     std: Tensor
 
     def rsample(self) -> Tensor:
-        return self.mean + self.std * torch.randn_like(self.std)
+        # torch.randn_like in one process; this rank's rows of the global batch's noise under torchrun
+        # (crispdrive.utils.distributed.batch_shard), so N ranks draw what one process would
+        return self.mean + self.std * batch_randn(self.std)
 
     def kl(self, other: "Gaussian") -> Tensor:
         """KL(self || other), summed over the last dimension."""

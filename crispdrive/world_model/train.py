@@ -41,12 +41,14 @@ from ..data.format import scan_episodes
 from ..data.timescale import DEFAULT_CONTROL_HZ, episode_control_hz, model_stride
 from ..policy.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
+from ..utils.device import autocast, resolve_device, to_device  # noqa: F401 (resolve_device: re-exported)
+from ..utils.distributed import Dist, batch_shard, current
 from ..utils.checkpoint import (FILES_KEY, CorruptCheckpointError, check_bytes, check_code_version, read_latest,
                                 read_meta, read_torch, read_weights, resolve_checkpoint, torch_bytes, weights_bytes,
                                 write_checkpoint)
 from .baselines import SingleBranchWorldModel, single_branch_loss
 from .config import LEGACY_MODEL_HZ, WorldModelConfig, config_from_record
-from .losses import world_model_loss
+from .losses import step_mask, world_model_loss
 from .measurements import MEAS_KEYS
 from .model import WorldModel
 from .road_users import ROAD_KEYS
@@ -95,16 +97,6 @@ def data_stride(data_dir: str | Path, cfg: WorldModelConfig) -> tuple[int, float
 def _loss_fn(cfg: WorldModelConfig):
     """The loss of `cfg.architecture` (looked up at call time, so tests can patch the module's names)."""
     return single_branch_loss if cfg.architecture == "single_branch" else world_model_loss
-
-
-def resolve_device(spec: str) -> torch.device:
-    if spec == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if spec not in ("cpu", "cuda") and not spec.startswith("cuda:"):
-        raise ValueError(f"--device {spec!r}; use auto, cpu, cuda or cuda:N")
-    if spec.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {spec!r} but no CUDA GPU is available; use --device cpu or auto")
-    return torch.device(spec)
 
 
 def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
@@ -189,7 +181,43 @@ def _read_checkpoint_vae(stem: Path, meta: dict) -> tuple[dict, object]:
 
 def _batch(ds: WindowDataset, idx: np.ndarray, device: torch.device) -> dict:
     items = [ds[int(i)] for i in idx]
-    return {k: torch.stack([it[k] for it in items]).to(device) for k in items[0]}
+    return to_device({k: torch.stack([it[k] for it in items]) for k in items[0]}, device)
+
+
+class _Objective(torch.nn.Module):
+    """L_w of one batch as a module, so DistributedDataParallel (which hooks a module's forward) can wrap the world
+    model and, on the pixel path, the jointly trained VAE. Returns (the loss to back-propagate, the named terms
+    (detached, stacked), this rank's weight).
+
+    Under torchrun the loss is this rank's masked mean over its rows; with padded windows (`_valid`) the ranks'
+    rows hold different numbers of real steps, and DDP's plain average of the gradients would weigh them equally.
+    Each rank's loss is therefore scaled by world_size * (its real steps / all ranks' real steps): the averaged
+    gradient is then exactly the gradient of the global batch's masked mean (one process's loss)."""
+
+    def __init__(self, model: AnyWorldModel, vae, recon, style: StyleSpace, dist: Dist):
+        super().__init__()
+        self.model, self.vae, self.recon, self.style, self.dist = model, vae, recon, style, dist
+
+    def forward(self, batch: dict, gen: torch.Generator):
+        out = _loss_fn(self.model.cfg)(self.model, batch, self.style, gen, recon=self.recon)
+        weight = torch.ones((), device=out.total.device)
+        mask = step_mask(batch)
+        if self.dist.enabled and mask is not None:
+            real = mask.sum().reshape(1).float()
+            weight = self.dist.world_size * real[0] / self.dist.all_reduce_sum(real.clone())[0].clamp(min=1.0)
+        names = list(out.values)
+        return out.total * weight, torch.stack([out.values[k].float() for k in names]), names, weight
+
+
+def _adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel, whose `found_inf` skips a non-finite step on the device (no host sync)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def _fused(opt: torch.optim.Optimizer) -> None:
+    """Keep the fused kernel after loading an optimiser state saved without it (checkpoints before it)."""
+    for group in opt.param_groups:
+        group["fused"], group["foreach"] = True, None
 
 
 def _seeded(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
@@ -220,8 +248,13 @@ def _pixel_setup(data_dir: Path, ds: WindowDataset, cfg: WorldModelConfig, vae_p
 
 def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelConfig, device: torch.device,
                    resume: bool = True, progress: bool = True, checkpoint_every: int = 100,
-                   stop_after: int | None = None, vae_path: str | Path | None = None) -> dict:
-    """Train the world model. `stop_after` ends the call after that many steps (tests of resume).
+                   stop_after: int | None = None, vae_path: str | Path | None = None, log_every: int = 10) -> dict:
+    """Train the world model. `stop_after` ends the call after that many steps (tests of resume); the loss terms
+    reach TensorBoard, the progress bar and the host every `log_every` steps (one transfer, no sync per step).
+
+    Under torchrun (crispdrive.utils.distributed, the process group joined by the caller) every rank runs this with
+    the same arguments: the global batch `cfg.batch_size` is split across the ranks, each reads only its rows, DDP
+    averages the gradients, and rank 0 alone writes config.json, checkpoints, TensorBoard and metrics.json.
 
     Latent path (`cfg.recon_target == "latent"`): `latent_dir` is a latent cache. Pixel path ("pixels"): `latent_dir`
     is the raw dataset directory and `vae_path` the pretrained VAE, which initialises the jointly trained VAE (a
@@ -250,19 +283,24 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
             raise ValueError(f"latent cache {latent_dir} holds {lat_shape[0]} cameras x {lat_shape[1]} latent "
                              f"channels; the config expects {cfg.num_cameras} x {cfg.vae_latent_ch}")
         recon, latent_hw = LatentRecon(), lat_shape[-1]
+    dist = current()
+    rows = dist.shard(cfg.batch_size)  # this rank's rows of every global batch (all of it in one process)
     torch.manual_seed(cfg.seed)
     model = make_world_model(cfg, latent_hw=latent_hw, control_hz=control_hz).to(device)
     params = list(model.parameters()) + (list(vae.parameters()) if vae is not None else [])
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = _adam(params, cfg.lr)
     ckpt_dir = out_dir / "ckpt"
     start = 0
     if resume:  # a corrupt newest checkpoint is skipped for the newest intact older one (resolve_checkpoint)
+        # every rank loads the same checkpoint (read only; rank 0 alone writes)
         found = resolve_checkpoint(ckpt_dir, lambda s: _read(s, cfg, opt=True, vae=vae is not None), fallback=True)
         if found is not None:  # resuming on other reward weights would mix two targets
             check_style_space(found[1].meta.get("style_space"), f"the world-model checkpoint in {out_dir}")
             start = _restore(found[1], model, opt, vae)
+            _fused(opt)
     # Written once the checkpoint (if any) is known to match, so a refused resume leaves the run's config as it was.
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    if dist.is_main:
+        (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     style = StyleSpace()
     # what the reward head learns (the policy stages check it), and the data's control rate (the agent's stride)
     meta_extra = {"style_space": style.record(), "control_hz": control_hz}
@@ -271,53 +309,119 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
 
         meta_extra["vae_init"] = {"path": str(Path(vae_path).resolve()), "digest": read_vae_info(vae_path).digest}
         meta_extra["data_dir"] = str(Path(latent_dir).resolve())  # the policy stages encode it (policy_latents)
-    from torch.utils.tensorboard import SummaryWriter
+    objective = _Objective(model, vae, recon, style, dist)
+    net = objective
+    if dist.enabled:  # parts a config switches off (prior / posterior heads, relevance, readouts) get no gradient
+        from torch.nn.parallel import DistributedDataParallel
 
-    tb = SummaryWriter(str(out_dir / "tb"))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=start, desc="world model", unit="step")
-    skipped, history, t0 = 0, [], time.time()
+        net = DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None,
+                                      find_unused_parameters=True)
+    log = _DeferredLog(out_dir / "tb", dist, cfg.steps, start, progress)
     step = start
+    t0 = time.time()
     try:
         while step < cfg.steps:
             rng, gen = _seeded(cfg.seed, step)
-            batch = _batch(ds, rng.integers(0, len(ds), cfg.batch_size), device)
-            out = _loss_fn(cfg)(model, batch, style, gen, recon=recon)
-            if not torch.isfinite(out.total):
-                skipped += 1  # NaN/Inf guard: skip and report, never apply
-                tb.add_scalar("train/skipped_steps", skipped, step)
-                step += 1
-                continue
+            batch = _batch(ds, rng.integers(0, len(ds), cfg.batch_size)[rows], device)
+            with batch_shard(cfg.batch_size, rows), autocast(device, cfg.amp):
+                loss, values, names, weight = net(batch, gen)
             opt.zero_grad(set_to_none=True)
-            out.total.backward()
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            # NaN/Inf guard on the device: a step whose loss or (all-reduced) gradient is not finite is skipped by
+            # the fused Adam kernel and counted, never applied; every rank sees the same gradient norm
+            bad = ~(torch.isfinite(loss.detach()) & torch.isfinite(grad_norm))
+            if dist.enabled:
+                bad = dist.all_reduce_sum(bad.float()) > 0
+            opt.found_inf = bad.float()
             opt.step()
             step += 1
-            history.append(out.terms)
-            for k, v in out.terms.items():
-                tb.add_scalar(f"train/{k}", v, step)
-            if bar:
-                bar.update(1)
-                bar.set_postfix(loss=f"{out.terms['total']:.3f}", recon=f"{out.terms.get('post/recon', 0):.3f}")
-            if step % checkpoint_every == 0 or step == cfg.steps:
-                save_checkpoint(ckpt_dir, model, opt, step, {"config": cfg.to_dict(), "skipped": skipped,
+            log.add(step, values * weight.detach(), names, bad)
+            if step % log_every == 0 or step == cfg.steps:
+                log.flush()
+            if (step % checkpoint_every == 0 or step == cfg.steps) and dist.is_main:
+                save_checkpoint(ckpt_dir, model, opt, step, {"config": cfg.to_dict(), "skipped": log.skipped_total(),
                                                              **meta_extra}, vae=vae)
             if stop_after is not None and step - start >= stop_after:
                 break
+        log.flush()
     finally:
-        if bar:
-            bar.close()
-        tb.close()
+        opt.found_inf = None
+        log.close()
+    dist.barrier()  # the final checkpoint is on disk before any rank returns
     elapsed = time.time() - t0
-    n = len(history)
-    metrics = {"steps": step, "new_steps": n, "skipped_steps": skipped, "seconds": elapsed,
+    n = log.applied
+    metrics = {"steps": step, "new_steps": n, "skipped_steps": log.skipped, "seconds": elapsed,
+               "world_size": dist.world_size,
                "sequence_steps_per_s": n * cfg.batch_size * cfg.seq_len / elapsed if elapsed > 0 and n else None,
-               "first": history[0] if history else None, "last": history[-1] if history else None}
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+               "first": log.first, "last": log.last}
+    if dist.is_main:
+        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
+
+
+class _DeferredLog:
+    """The dynamics' per-step terms kept on the device and read back to the host only at logging steps (one
+    transfer — and under torchrun one all-reduce — per `log_every` steps instead of a host sync per term per step);
+    rank 0 writes TensorBoard and the progress bar. `values` are a rank's terms times its weight (_Objective), so
+    their sum over the ranks / world_size is the global batch's terms."""
+
+    def __init__(self, tb_dir: Path, dist: Dist, total: int, start: int, progress: bool):
+        self.dist, self.pending, self.names = dist, [], None
+        self.first, self.last, self.applied, self.skipped, self._skipped_before = None, None, 0, 0, 0
+        self.tb = self.bar = None
+        if dist.is_main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(tb_dir))
+            if progress:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, initial=start, desc="world model", unit="step")
+
+    def add(self, step: int, values: torch.Tensor, names: list[str], bad: torch.Tensor) -> None:
+        self.names = names
+        self.pending.append((step, torch.cat([values.detach().float(), bad.float().reshape(1)])))
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def skipped_total(self) -> int:
+        """Skipped steps so far (reads the pending flags: called at checkpoints only)."""
+        if not self.pending:
+            return self.skipped
+        flags = torch.stack([v[-1] for _, v in self.pending]).cpu()
+        return self.skipped + int((flags > 0).sum())
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        steps = [s for s, _ in self.pending]
+        m = torch.stack([v for _, v in self.pending])
+        self.pending = []
+        if self.dist.enabled:
+            m[:, :-1] = self.dist.all_reduce_sum(m[:, :-1].contiguous()) / self.dist.world_size
+        rows = m.cpu().tolist()
+        for step, row in zip(steps, rows):
+            if row[-1] > 0:  # skipped (the flag is the same on every rank)
+                self.skipped += 1
+                if self.tb is not None:
+                    self.tb.add_scalar("train/skipped_steps", self.skipped, step)
+                continue
+            terms = dict(zip(self.names, row[:-1]))
+            self.applied += 1
+            self.first = self.first or terms
+            self.last = terms
+            if self.tb is not None:
+                for k, v in terms.items():
+                    self.tb.add_scalar(f"train/{k}", v, step)
+        if self.bar is not None and self.last is not None:
+            self.bar.set_postfix(loss=f"{self.last['total']:.3f}", recon=f"{self.last.get('post/recon', 0):.3f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.tb is not None:
+            self.tb.close()
 
 
 def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModelConfig, device: torch.device,
@@ -331,33 +435,42 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     wm.mkdir(parents=True, exist_ok=True)
     vae_path = wm / "vae" / "vae.safetensors"
     vae_path.parent.mkdir(parents=True, exist_ok=True)
-    vae_metrics = pretrain_vae(data_dir, vae_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch,
-                               image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
-                               resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
-                               salient_weight=cfg.vae_salient_weight,
-                               salient_threshold=cfg.vae_salient_threshold)
-    vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
+    dist = current()
+    vae_summary = None
+    # Under torchrun rank 0 pretrains the VAE and builds the latent cache while the others wait; the dynamics then
+    # train on every rank (train_dynamics). Only rank 0 draws the pictures and writes metrics.json.
+    if dist.is_main:
+        vae_metrics = pretrain_vae(data_dir, vae_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch,
+                                   image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
+                                   resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
+                                   salient_weight=cfg.vae_salient_weight,
+                                   salient_threshold=cfg.vae_salient_threshold)
+        vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
+    latents = wm / "latents"
+    if cfg.recon_target == "latent" and dist.is_main:
+        build_latent_cache(data_dir, vae_path, latents, device=device, progress=progress)
+        check_cache(latents, vae_path)
+    dist.barrier()
     if cfg.recon_target == "pixels":
         from .pixels import pixel_rollout_strip
 
         metrics = train_dynamics(data_dir, wm, cfg, device, resume=resume, progress=progress, vae_path=vae_path)
         metrics["vae"] = vae_summary
-        model, vae = load_world_model(wm, device="cpu"), load_world_model_vae(wm, device="cpu")
-        metrics["images"] = [str(pixel_rollout_strip(model, vae, data_dir, wm / "images" / "rollout.png"))]
-        (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        if dist.is_main:
+            model, vae = load_world_model(wm, device="cpu"), load_world_model_vae(wm, device="cpu")
+            metrics["images"] = [str(pixel_rollout_strip(model, vae, data_dir, wm / "images" / "rollout.png"))]
+            (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
         return metrics
-    latents = wm / "latents"
-    build_latent_cache(data_dir, vae_path, latents, device=device, progress=progress)
-    check_cache(latents, vae_path)
     metrics = train_dynamics(latents, wm, cfg, device, resume=resume, progress=progress)
     metrics["vae"] = vae_summary
-    from .vae import load_vae
-    from .visualize import rollout_strip
+    if dist.is_main:
+        from .vae import load_vae
+        from .visualize import rollout_strip
 
-    model = load_world_model(wm, device="cpu")
-    vae = load_vae(vae_path)
-    metrics["images"] = [str(rollout_strip(model, vae, latents, data_dir, wm / "images" / "rollout.png"))]
-    (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        model = load_world_model(wm, device="cpu")
+        vae = load_vae(vae_path)
+        metrics["images"] = [str(rollout_strip(model, vae, latents, data_dir, wm / "images" / "rollout.png"))]
+        (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 
 
