@@ -19,9 +19,11 @@ from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate
 from .synthetic import road_records
 
 N_CAM, C, HW = 6, 4, 4
+# one camera rig for every episode, as a collection records it (the decoder reads the batch's first rig)
+RIG = np.random.default_rng(123).normal(size=(N_CAM, 3, 4)).astype(np.float32)
 
 
-def make_cache(root, episodes=2, T=20, seed=0):
+def make_cache(root, episodes=2, T=20, seed=0, first=0):
     rng = np.random.default_rng(seed)
     for e in range(episodes):
         steps = {
@@ -40,8 +42,8 @@ def make_cache(root, episodes=2, T=20, seed=0):
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:
             steps[f"rt_{k}"] = rng.random(T).astype(np.float32)
-        ep = Episode(steps=steps, static={"extrinsics": rng.normal(size=(N_CAM, 3, 4)).astype(np.float32)},
-                     meta={"scenario": "Synthetic", "seed": e})
+        ep = Episode(steps=steps, static={"extrinsics": RIG},
+                     meta={"scenario": "Synthetic", "seed": first + e})
         write_episode(root, ep)
     return root
 
