@@ -177,19 +177,37 @@ def _parse_overrides(items: list[str] | None) -> dict:
     return out
 
 
+def _torchrun(device_spec: str):
+    """This process's (Dist, device): the torchrun process group joined when RANK / WORLD_SIZE are set
+    (crispdrive.utils.distributed; one process otherwise)."""
+    from ..utils.distributed import setup
+
+    return setup(device_spec)
+
+
 def cmd_train_world_model(args) -> int:
+    from ..utils.distributed import shutdown
     from ..world_model.config import get_preset
-    from ..world_model.train import resolve_device, train_world_model
+    from ..world_model.train import train_world_model
 
     data = Path(args.data)
     if not data.is_dir():
         raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
-    device = resolve_device(args.device)
-    m = train_world_model(data, args.run, cfg, device, resume=args.resume, progress=not args.quiet)
+    dist, device = _torchrun(args.device)
+    try:
+        dist.shard(cfg.batch_size, "batch_size")  # the global batch must split evenly (error before any work)
+        m = train_world_model(data, args.run, cfg, device, resume=args.resume,
+                              progress=not args.quiet and dist.is_main)
+    finally:
+        shutdown()
+    if not dist.is_main:
+        return 0
     last = m.get("last") or {}
-    print(f"world model ({args.preset}) trained to step {m['steps']} on {device}: total {last.get('total', float('nan')):.3f}"
-          f"  recon {last.get('post/recon', float('nan')):.4f}  ({m['skipped_steps']} skipped steps)")
+    ranks = f" x {dist.world_size} ranks" if dist.enabled else ""
+    print(f"world model ({args.preset}) trained to step {m['steps']} on {device}{ranks}: total "
+          f"{last.get('total', float('nan')):.3f}  recon {last.get('post/recon', float('nan')):.4f}  "
+          f"({m['skipped_steps']} skipped steps)")
     print(f"  run: {Path(args.run) / 'world_model'}  (checkpoints, tb/, metrics.json, vae/vae.recon.png)")
     return 0
 
@@ -197,8 +215,12 @@ def cmd_train_world_model(args) -> int:
 def cmd_train_policy(args) -> int:
     from ..policy.config import get_preset
     from ..policy.ppo import train_policy
-    from ..world_model.train import resolve_device
+    from ..utils.device import resolve_device
+    from ..utils.distributed import env_dist
 
+    if env_dist().enabled:  # PPO's imagined batch is not yet split across ranks (docs/scaling.md)
+        raise ValueError("train-policy under torchrun (WORLD_SIZE > 1): PPO runs in one process; start it without "
+                         "torchrun (crispdrive train-policy --device cuda ...)")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
     _check_run(args.run)
     device = resolve_device(args.device)

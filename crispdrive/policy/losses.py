@@ -101,14 +101,17 @@ def _ratio_surrogate(
     return surr, ratio
 
 
-def _ratio_stats(ratio: Tensor, clip_eps: float) -> dict[str, float]:
+def _ratio_stats(ratio: Tensor, clip_eps: float, as_tensors: bool = False) -> dict[str, float] | dict[str, Tensor]:
+    """Clip fraction and approximate KL of the ratios: floats, or 0-d tensors on the ratio's device with
+    `as_tensors` (no host sync: a trainer reads them back once per update)."""
     with torch.no_grad():
         log_r = torch.log(ratio)
-        return {
-            "clip_frac": float(((ratio - 1.0).abs() > clip_eps).float().mean()),
+        out = {
+            "clip_frac": ((ratio - 1.0).abs() > clip_eps).float().mean(),
             # k3 estimate of KL(old || new) from samples of old: (r - 1) - log r >= 0.
-            "approx_kl": float(((ratio - 1.0) - log_r).mean()),
+            "approx_kl": ((ratio - 1.0) - log_r).mean(),
         }
+        return out if as_tensors else {k: float(v) for k, v in out.items()}
 
 
 def continuation_weights(continues: Tensor) -> Tensor:
@@ -128,7 +131,8 @@ def _weighted_mean(x: Tensor, weights: Tensor | None) -> Tensor:
 
 
 def ppo_policy_loss(
-    logp_new: Tensor, logp_old: Tensor, adv: Tensor, clip_eps: float, weights: Tensor | None = None
+    logp_new: Tensor, logp_old: Tensor, adv: Tensor, clip_eps: float, weights: Tensor | None = None,
+    as_tensors: bool = False,
 ) -> tuple[Tensor, dict[str, float]]:
     """PPO clipped surrogate loss.
 
@@ -142,7 +146,7 @@ def ppo_policy_loss(
     surr, ratio = _ratio_surrogate("ppo_policy_loss", logp_new, logp_old, adv, clip_eps)
     if weights is not None:
         _check_same("ppo_policy_loss", "logp_new", logp_new, weights=weights)
-    return -_weighted_mean(surr, weights), _ratio_stats(ratio, clip_eps)
+    return -_weighted_mean(surr, weights), _ratio_stats(ratio, clip_eps, as_tensors)
 
 
 def value_loss(

@@ -22,7 +22,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
@@ -98,7 +97,8 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             flat["adv"] = flat["adv"] / return_scale(flat["ret"])
     n = tau * b
     mb = n // cfg.minibatches
-    stats: dict[str, list[float]] = {}
+    # the statistics stay on the device (0-d tensors) and reach the host once per update, not per minibatch
+    stats: dict[str, list[torch.Tensor]] = {}
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator)
         for i in range(cfg.minibatches):
@@ -106,7 +106,8 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             h = ac.policy_feature(flat["x"][j], flat["alpha"][j])
             d = ac.dist(h)
             w = flat["w"][j] if cfg.weight_by_continuation else None
-            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps, w)
+            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps, w,
+                                     as_tensors=True)
             vl = (value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.value_clip, w) if cfg.value_clip > 0
                   else value_loss(ac.value(h), flat["ret"][j], weights=w))
             ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
@@ -116,23 +117,32 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
                 nll = expert_action_nll(ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob_dims(bc[1][k]),
                                         cfg.bc_dims)
                 loss = loss + bc_weight * nll
-                stats.setdefault("bc_nll", []).append(float(nll.detach()))
+                stats.setdefault("bc_nll", []).append(nll.detach())
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
             opt.step()
-            for k, v in (("policy_loss", pl.item()), ("value_loss", vl.item()), ("entropy", ent.item()),
-                         ("grad_norm", float(gn)), *st.items()):
-                stats.setdefault(k, []).append(float(v))
-    out = {k: float(np.mean(v)) for k, v in stats.items()}
-    out["imagined_reward"] = float(ro.rewards.mean())
+            for k, v in (("policy_loss", pl), ("value_loss", vl), ("entropy", ent), ("grad_norm", gn), *st.items()):
+                stats.setdefault(k, []).append(v.detach().float())
+    dev = ro.rewards.device
+    means = {k: torch.stack(v).mean() for k, v in stats.items()}
+    means["imagined_reward"] = ro.rewards.mean()
     for name, lo, hi in (("conservative", 0.0, 1 / 3), ("aggressive", 2 / 3, 1.0)):
-        sel = (ro.style >= lo) & (ro.style <= hi)
-        if sel.any():
-            out[f"imagined_reward_{name}"] = float(ro.rewards[:, sel].mean())
-            out[f"throttle_{name}"] = float(ro.actions[..., 1][:, sel].mean())
-    out["continue"] = float(ro.continues.mean())
-    out["steer_abs"] = float(ro.actions[..., 0].abs().mean())
+        sel = ((ro.style >= lo) & (ro.style <= hi)).to(dev)
+        count = sel.sum().clamp(min=1)  # an empty group is dropped below (its count read back with the rest)
+        means[f"imagined_reward_{name}"] = (ro.rewards * sel).sum() / (count * ro.rewards.shape[0])
+        means[f"throttle_{name}"] = (ro.actions[..., 1] * sel).sum() / (count * ro.actions.shape[0])
+        means[f"_n_{name}"] = sel.sum().float()
+    means["continue"] = ro.continues.mean()
+    means["steer_abs"] = ro.actions[..., 0].abs().mean()
+    names = list(means)
+    values = dict(zip(names, torch.stack([means[k].float() for k in names]).tolist()))  # one host transfer
+    out = {}
+    for k, v in values.items():
+        group = next((g for g in ("conservative", "aggressive") if k.endswith(g) and not k.startswith("_")), None)
+        if k.startswith("_n_") or (group is not None and values[f"_n_{group}"] == 0):
+            continue
+        out[k] = v
     return out
 
 
