@@ -17,6 +17,10 @@ ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
 }
 
 
+# torchrun's own parser reads a `--run` after the script as an abbreviation of its --run-path (an error)
+TORCHRUN_RUN = "whose parser takes --run for its own --run-path"
+
+
 def _sim_config(args):
     from ..sim.config import SimConfig
 
@@ -186,7 +190,7 @@ def _torchrun(device_spec: str):
 
 
 def cmd_train_world_model(args) -> int:
-    from ..utils.distributed import shutdown
+    from ..utils.distributed import env_dist, shutdown
     from ..world_model.config import get_preset
     from ..world_model.train import train_world_model
 
@@ -194,9 +198,9 @@ def cmd_train_world_model(args) -> int:
     if not data.is_dir():
         raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    env_dist().shard(cfg.batch_size, "batch_size")  # the global batch splits evenly (checked before joining)
     dist, device = _torchrun(args.device)
     try:
-        dist.shard(cfg.batch_size, "batch_size")  # the global batch must split evenly (error before any work)
         m = train_world_model(data, args.run, cfg, device, resume=args.resume,
                               progress=not args.quiet and dist.is_main)
     finally:
@@ -257,7 +261,8 @@ def _check_run(run: str) -> None:
 
 
 def _add_stage_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run directory holding the trained world model")
+    p.add_argument("--run", "--run-dir", dest="run", required=True,
+                   help="run directory holding the trained world model (--run-dir under torchrun, " + TORCHRUN_RUN + ")")
     p.add_argument("--preset", default="demo", help="debug | demo | paper")
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="continue from the newest checkpoint in RUN (default on)")
@@ -325,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("train-world-model", help="stage 1: VAE, latent cache and the Crisp-Drive world model")
     w.add_argument("--data", required=True, help="dataset directory written by crispdrive collect")
     w.add_argument("--preset", default="demo", help="debug | demo | paper")
-    w.add_argument("--run", required=True, help="run directory (later stages add to it)")
+    w.add_argument("--run", "--run-dir", dest="run", required=True,
+                   help="run directory (later stages add to it); --run-dir under torchrun (" + TORCHRUN_RUN + ")")
     w.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="continue from the newest checkpoint in RUN (default on)")
     w.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
