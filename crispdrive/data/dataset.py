@@ -320,7 +320,8 @@ class WindowDataset(Dataset):
 
 
     def ends_terminal(self, e: int) -> bool:
-        """Whether episode ``e`` ends in a true terminal state (``is_terminal`` on its last step: a collision)."""
+        """Whether episode ``e`` ends in a true terminal state (``is_terminal`` on its last step: a collision or the
+        destination reached)."""
         reader = self._reader(e)
         spec = reader.header.steps.get("is_terminal")
         if spec is None:
@@ -328,7 +329,8 @@ class WindowDataset(Dataset):
         return bool(reader.read_chunk("is_terminal", spec.n_chunks - 1)[-1])
 
     def terminal_windows(self) -> np.ndarray:
-        """Indices of the windows whose span holds their episode's terminal step (episodes that end in a collision).
+        """Indices of the windows whose span holds their episode's terminal step (episodes that end in a collision or
+        at the destination).
 
         Every phase's model grid ends on the episode's last step (``timescale.model_grid``), so these are the last
         window of each phase (start = n - seq_len) and the padded window of a short episode."""

@@ -19,9 +19,11 @@ from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate
 from .synthetic import road_records
 
 N_CAM, C, HW = 6, 4, 4
+# one camera rig for every episode, as a collection records it (the decoder reads the batch's first rig)
+RIG = np.random.default_rng(123).normal(size=(N_CAM, 3, 4)).astype(np.float32)
 
 
-def make_cache(root, episodes=2, T=20, seed=0, terminal=()):
+def make_cache(root, episodes=2, T=20, seed=0, first=0, terminal=()):
     rng = np.random.default_rng(seed)
     for e in range(episodes):
         steps = {
@@ -40,8 +42,8 @@ def make_cache(root, episodes=2, T=20, seed=0, terminal=()):
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:
             steps[f"rt_{k}"] = rng.random(T).astype(np.float32)
-        ep = Episode(steps=steps, static={"extrinsics": rng.normal(size=(N_CAM, 3, 4)).astype(np.float32)},
-                     meta={"scenario": "Synthetic", "seed": e})
+        ep = Episode(steps=steps, static={"extrinsics": RIG},
+                     meta={"scenario": "Synthetic", "seed": first + e})
         write_episode(root, ep)
     return root
 
@@ -116,7 +118,7 @@ def test_nan_steps_are_skipped_and_counted(tmp_path, monkeypatch):
     assert m["skipped_steps"] == 1 and m["new_steps"] == 3
 
 
-def test_terminal_fraction_puts_collision_windows_in_every_batch(tmp_path, monkeypatch):
+def test_terminal_fraction_puts_terminal_windows_in_every_batch(tmp_path, monkeypatch):
     import crispdrive.world_model.train as tr
 
     cache = make_cache(tmp_path / "lat", episodes=3, T=60, terminal=(1,))
@@ -130,7 +132,7 @@ def test_terminal_fraction_puts_collision_windows_in_every_batch(tmp_path, monke
     monkeypatch.setattr(tr, "_batch", spy)
     train_dynamics(cache, tmp_path / "t", cfg(terminal_fraction=0.5, batch_size=4, steps=2, model_hz=10.0), torch.device("cpu"),
                    progress=False)
-    assert len(seen) == 2 and min(seen) >= 2  # half of each batch holds the collision
+    assert len(seen) == 2 and min(seen) >= 2  # half of each batch holds the terminal step
     seen.clear()
     train_dynamics(cache, tmp_path / "u", cfg(batch_size=4, steps=2, model_hz=10.0), torch.device("cpu"), progress=False)
     assert sum(seen) < 2 * len(seen)  # uniform: the one collision window of ~20 is drawn rarely
