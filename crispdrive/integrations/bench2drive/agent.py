@@ -8,7 +8,9 @@ class, `CrispDriveAgent`, subclasses the leaderboard's `AutonomousAgent`; it is 
 the leaderboard.
 
 The leaderboard is not on PyPI and crispdrive does not ship it: it is imported from the Python path, or from
-$BENCH2DRIVE_ROOT (a Bench2Drive checkout: its `leaderboard/` and `scenario_runner/` are added to sys.path).
+$BENCH2DRIVE_ROOT (a Bench2Drive checkout: its `leaderboard/` and `scenario_runner/` are added to sys.path, and
+CARLA's `agents` package from $CARLA_ROOT/PythonAPI/carla — or, without a CARLA install, scenario_runner's copy in
+srunner/tests/carla_mocks).
 """
 
 from __future__ import annotations
@@ -37,11 +39,18 @@ def add_bench2drive_to_path(root: str | Path | None = None) -> list[str]:
     if not (root / "leaderboard" / "leaderboard").is_dir():
         raise FileNotFoundError(f"BENCH2DRIVE_ROOT={root}: no leaderboard/leaderboard/ there (expected a Bench2Drive "
                                 "checkout holding leaderboard/ and scenario_runner/)")
-    for sub in ("leaderboard", "scenario_runner"):
-        p = str(root / sub)
-        if (root / sub).is_dir() and p not in sys.path:
-            sys.path.insert(0, p)
-            added.append(p)
+    paths = [root / "leaderboard", root / "scenario_runner"]
+    try:  # srunner needs CARLA's `agents` package: from $CARLA_ROOT, else scenario_runner's own copy of it
+        import agents.navigation  # noqa: F401
+    except ImportError:
+        carla_root = os.environ.get("CARLA_ROOT")
+        api = Path(carla_root) / "PythonAPI" / "carla" if carla_root else None
+        paths.append(api if api is not None and (api / "agents").is_dir()
+                     else root / "scenario_runner" / "srunner" / "tests" / "carla_mocks")
+    for p in paths:
+        if p.is_dir() and str(p) not in sys.path:
+            sys.path.insert(0, str(p))
+            added.append(str(p))
     return added
 
 
