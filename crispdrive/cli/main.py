@@ -337,8 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    from . import baseline, experiment, openloop, report
+    from . import baseline, bench2drive, experiment, openloop, report
 
+    bench2drive.register(sub)
     openloop.register(sub)
     baseline.register(sub)
     experiment.register(sub)
