@@ -6,7 +6,10 @@ Input layout (Bench2Drive's dataset, one directory per clip, extracted from its 
       anno/00000.json.gz ...        one annotation per frame (10 Hz), 5-digit frame numbers from 00000, no gaps
       camera/rgb_front/00000.jpg    and rgb_front_left, rgb_front_right, rgb_back, rgb_back_left, rgb_back_right
 
-SRC is one clip or a directory of clips. Other files (depth, semantic, lidar, radar, expert_assessment) are not read.
+      camera/semantic_front/00000.png ...   with --semantic: CARLA's semantic tag per pixel (the open-loop metrics'
+                                            ground truth), one per camera and frame
+
+SRC is one clip or a directory of clips. Other files (depth, instance, lidar, radar, expert_assessment) are not read.
 Each problem is a `Bench2DriveFormatError` naming the file and what was expected.
 
 What an episode gets, per frame t (crispdrive's keys, crispdrive.data.recorder):
@@ -36,7 +39,10 @@ What an episode gets, per frame t (crispdrive's keys, crispdrive.data.recorder):
 
 Meta: `scenario` (the clip's scenario type), `seed` = 100 * route + weather (one file per clip: a rerun skips the
 clips already imported), `clip`, `town`, `route`, `weather`, `source: "bench2drive"`, `sim_config` (control rate
-10 Hz, 6 cameras of S x S), `camera_names`, the column names. No semantic masks are imported.
+10 Hz, 6 cameras of S x S), `camera_names`, the column names. With `semantic=True` also `semantic` (6, S, S): the
+CARLA tags (0.9.14+ numbering, Bench2Drive's 0.9.15) mapped onto crispdrive's classes (`CARLA_TAGS`: road, road
+line -> lane marking, vehicles, walkers and riders, lights, signs, static / dynamic props -> obstacle, all else
+background), resized nearest-neighbour.
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ from ..sim.config import RelevanceConfig, RewardWeights, SimConfig
 from ..sim.env import AGENT_FEATURES, EGO_FEATURES
 from ..sim.labels import rasterize, relevance_labels, to_ego_frame
 from ..sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
+from ..sim.scene import Semantic
 from .format import Episode, find_episode, open_dataset, update_dataset_info, write_episode
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -69,6 +76,14 @@ ANNO_KEYS = ("x", "y", "theta", "speed", "throttle", "steer", "brake", "command_
 # OpenCV camera axes (right, down, forward) written in CARLA's camera axes (x forward, y right, z up)
 _CV_IN_CARLA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 LANEFOLLOW = 4
+# CARLA 0.9.14+ semantic tags (Bench2Drive's semantic_<cam>/%05d.png hold one per pixel) -> crispdrive's Semantic
+CARLA_TAGS = {1: Semantic.ROAD, 24: Semantic.LANE_MARKING, 7: Semantic.TRAFFIC_LIGHT, 8: Semantic.TRAFFIC_SIGN,
+              12: Semantic.PEDESTRIAN, 13: Semantic.PEDESTRIAN, 14: Semantic.VEHICLE, 15: Semantic.VEHICLE,
+              16: Semantic.VEHICLE, 17: Semantic.VEHICLE, 18: Semantic.VEHICLE, 19: Semantic.VEHICLE,
+              20: Semantic.OBSTACLE, 21: Semantic.OBSTACLE}
+_TAG_LUT = np.zeros(256, np.uint8)
+for _tag, _cls in CARLA_TAGS.items():
+    _TAG_LUT[_tag] = int(_cls)
 
 
 class Bench2DriveFormatError(ValueError):
@@ -232,6 +247,24 @@ def _load_jpg(path: Path, size: tuple[int, int] | None) -> np.ndarray:
     return rgb
 
 
+def semantic_mask(path: Path, size: tuple[int, int] | None, S: int) -> np.ndarray:
+    """(S, S) uint8 crispdrive Semantic ids of a Bench2Drive semantic PNG (CARLA tags; nearest-neighbour resize)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise Bench2DriveFormatError(f"{path}: missing semantic frame (--semantic needs one per camera and frame)")
+    try:
+        with Image.open(path) as im:
+            tags = np.asarray(im if im.mode in ("L", "P") else im.getchannel(0), np.uint8)
+    except (OSError, UnidentifiedImageError, ValueError) as e:
+        raise Bench2DriveFormatError(f"{path}: not a readable semantic image ({e})") from None
+    if size is not None and (tags.shape[1], tags.shape[0]) != size:
+        raise Bench2DriveFormatError(f"{path}: mask is {tags.shape[1]}x{tags.shape[0]} but the annotation's sensors "
+                                     f"say {size[0]}x{size[1]}")
+    small = np.asarray(Image.fromarray(tags).resize((S, S), Image.NEAREST), np.uint8)
+    return _TAG_LUT[small]
+
+
 def find_clips(src: str | Path) -> list[Path]:
     """The clip directories of SRC (SRC itself when it holds anno/)."""
     src = Path(src)
@@ -315,7 +348,7 @@ def _footprints_overlap(a_xy, a_yaw, a_lw, b_xy, b_yaw, b_lw) -> bool:
     return True
 
 
-def convert_clip(clip: Path, image_size: int = 64, max_frames: int | None = None,
+def convert_clip(clip: Path, image_size: int = 64, max_frames: int | None = None, semantic: bool = False,
                  relevance: RelevanceConfig | None = None, weights: RewardWeights | None = None) -> Episode:
     """One Bench2Drive clip as a crispdrive Episode (see the module docstring)."""
     clip = Path(clip)
@@ -346,11 +379,15 @@ def convert_clip(clip: Path, image_size: int = 64, max_frames: int | None = None
         intr.append(np.diag([S / w, S / h, 1.0]) @ k)
         sizes.append((w, h))
     images = np.zeros((T, len(CAMERAS), S, S, 3), np.uint8)
+    masks = np.zeros((T, len(CAMERAS), S, S), np.uint8) if semantic else None
     for t, f in enumerate(files):
         stem = f.name[:-len(".json.gz")]
         for i, cam in enumerate(CAMERAS):
             rgb = _load_jpg(clip / "camera" / CAMERA_DIRS[cam] / f"{stem}.jpg", sizes[i])
             images[t, i] = resize_rgb(rgb, (S, S))
+            if masks is not None:
+                sem_dir = "semantic_" + cam[len("CAM_"):].lower()
+                masks[t, i] = semantic_mask(clip / "camera" / sem_dir / f"{stem}.png", sizes[i], S)
 
     # ego
     xy = np.array([[a["x"], a["y"]] for a in annos], np.float64)
@@ -464,6 +501,8 @@ def convert_clip(clip: Path, image_size: int = 64, max_frames: int | None = None
              "ego": ego, "agents": agents, "agents_mask": mask, "rel_dist": rel_d, "rel_ttc": rel_t,
              "rel_grid_dist": grid_d, "rel_grid_ttc": grid_t, "route_completion": completion,
              "is_first": is_first, "is_last": is_last, "is_terminal": np.zeros(T, bool)}
+    if masks is not None:
+        steps["semantic"] = masks
     for k in TERM_NAMES:
         steps[f"rt_{k}"] = np.asarray(terms[k], np.float32)
     for k in RAW_NAMES:
@@ -483,7 +522,7 @@ def convert_clip(clip: Path, image_size: int = 64, max_frames: int | None = None
 
 
 def import_bench2drive(src: str | Path, out: str | Path, image_size: int = 64, max_frames: int | None = None,
-                       progress: bool = True) -> list[dict]:
+                       semantic: bool = False, progress: bool = True) -> list[dict]:
     """Convert every clip of SRC into an episode in OUT; clips already there are skipped. One summary per clip."""
     if not isinstance(image_size, int) or image_size < 8 or image_size % 2:
         raise ValueError(f"--image-size {image_size!r}: must be an even integer >= 8 (pixels)")
@@ -491,7 +530,7 @@ def import_bench2drive(src: str | Path, out: str | Path, image_size: int = 64, m
         raise ValueError(f"--max-frames {max_frames}: must be at least 1")
     clips = find_clips(src)
     out = Path(out)
-    settings = {"image_size": image_size, "max_frames": max_frames}
+    settings = {"image_size": image_size, "max_frames": max_frames, "semantic": bool(semantic)}
     info = open_dataset(out, create=True, info={"kind": "bench2drive-import", "import": settings}).info
     recorded = info.get("import")
     if recorded is None:
@@ -501,7 +540,7 @@ def import_bench2drive(src: str | Path, out: str | Path, image_size: int = 64, m
         diff = ", ".join(f"{k} {recorded.get(k)!r} there, {v!r} now" for k, v in settings.items()
                          if recorded.get(k) != v)
         raise ValueError(f"--out {out}: imported with other settings ({diff}); use the same --image-size / "
-                         "--max-frames or another --out")
+                         "--max-frames / --semantic or another --out")
     update_dataset_info(out, {**info, "kind": "bench2drive-import", "import": settings})
     results = []
     bar = None
@@ -517,7 +556,7 @@ def import_bench2drive(src: str | Path, out: str | Path, image_size: int = 64, m
                                         "expert_style": None}) is not None:
                 results.append({"clip": clip.name, "skipped": True})
             else:
-                ep = convert_clip(clip, image_size=image_size, max_frames=max_frames)
+                ep = convert_clip(clip, image_size=image_size, max_frames=max_frames, semantic=semantic)
                 path = write_episode(out, ep)
                 results.append({"clip": clip.name, "skipped": False, "frames": ep.length, "path": str(path),
                                 "collisions": int(ep.steps["rt_collision"].sum()),

@@ -149,3 +149,26 @@ def test_the_action_mapping_round_trips():
     assert math.isclose(action_to_carla([1.0, 0.0])[0], 0.5 / math.radians(70.0), rel_tol=1e-6)
     with pytest.raises(ValueError, match="not finite"):
         action_to_carla([np.nan, 0.0])
+
+
+def test_semantic_masks_map_carla_tags_onto_crispdrives_classes(tmp_path):
+    from PIL import Image
+
+    from crispdrive.sim.scene import Semantic
+
+    c = write_clip(tmp_path, frames=2, size=(64, 36))
+    tags = np.zeros((36, 64), np.uint8)
+    tags[:, :16], tags[:, 16:32], tags[:, 32:48], tags[:, 48:] = 1, 24, 14, 12  # road, road line, car, pedestrian
+    for cam in ("front", "front_left", "front_right", "back", "back_left", "back_right"):
+        d = c / "camera" / f"semantic_{cam}"
+        d.mkdir()
+        for t in range(2):
+            Image.fromarray(tags).save(d / f"{t:05d}.png")
+    ep = convert_clip(c, image_size=16, semantic=True)
+    sem = ep.steps["semantic"]
+    assert sem.shape == (2, 6, 16, 16)
+    assert sem[0, 0, 5].tolist() == [Semantic.ROAD] * 4 + [Semantic.LANE_MARKING] * 4 + [Semantic.VEHICLE] * 4 + \
+        [Semantic.PEDESTRIAN] * 4
+    (c / "camera" / "semantic_back" / "00001.png").unlink()
+    with pytest.raises(Bench2DriveFormatError, match="semantic_back/00001.png: missing semantic frame"):
+        convert_clip(c, image_size=16, semantic=True)

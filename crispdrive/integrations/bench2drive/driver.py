@@ -24,8 +24,8 @@ directory as `crispdrive evaluate --agent RUN` loads it) and speaks the leaderbo
 - `record_metric(info)`: the hero's `get_metric_info()` per tick, written to SAVE_PATH/<save_name>/metric_info.json
   (what Bench2Drive's tools/efficiency_smoothness_benchmark.py reads), every `flush_every` ticks and on `destroy`.
 
-The agent config (`AgentConfig.from_file`) is a JSON file; Bench2Drive appends '+<save_name>' to its path
-(`split_conf_path`).
+The agent config (`AgentConfig.from_file`) is a JSON file; Bench2Drive appends '+<save_name>' to its path, once
+more for every route (`split_conf_path`).
 """
 
 from __future__ import annotations
@@ -104,13 +104,17 @@ class AgentConfig:
 
 
 def split_conf_path(path_to_conf_file: str) -> tuple[str, str | None]:
-    """(config path, save_name): Bench2Drive passes 'CONFIG+SAVE_NAME' (split at the last '+' when the whole string
-    is not itself a file); the upstream leaderboard passes the path alone."""
+    """(config path, save_name). Bench2Drive's evaluator appends '+<save_name>' to the --agent-config string before
+    each route's setup, and keeps the appended string, so route k passes 'CONFIG+NAME1+...+NAMEk': the config is
+    the longest '+'-joined prefix that is a file (else the part before the first '+'), the save name the last part.
+    The upstream leaderboard passes the path alone (save_name None)."""
     s = str(path_to_conf_file)
-    if "+" in s and not Path(s).is_file():
-        conf, _, save_name = s.rpartition("+")
-        return conf, (save_name or None)
-    return s, None
+    parts = s.split("+")
+    for i in range(len(parts), 0, -1):
+        conf = "+".join(parts[:i])
+        if Path(conf).is_file():
+            return conf, (parts[-1] or None) if i < len(parts) else None
+    return parts[0], (parts[-1] or None) if len(parts) > 1 else None
 
 
 class Bench2DriveDriver:

@@ -157,6 +157,7 @@ def test_the_agent_config_and_its_path(tmp_path, policy_run):
     conf.write_text(json.dumps({"run": os.path.relpath(policy_run, tmp_path), "style": 0.2}))
     assert split_conf_path(f"{conf}+RouteScenario_1711_rep0") == (str(conf), "RouteScenario_1711_rep0")
     assert split_conf_path(str(conf)) == (str(conf), None)
+    assert split_conf_path(f"{conf}+route_a+route_b") == (str(conf), "route_b")  # the evaluator's second route
     cfg = AgentConfig.from_file(conf)
     assert cfg.style == 0.2 and os.path.samefile(cfg.run, policy_run)
     for bad, match in (({"run": "r", "style": 1.5}, "style"), ({"run": "r", "device": "cuda"}, "device"),
