@@ -119,6 +119,20 @@ def resize_rgb(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.asarray(Image.fromarray(rgb).resize((w, h), Image.BOX), np.uint8)
 
 
+def bgra_resized_to_rgb(bgra: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """A CARLA camera frame (H, W, 4) uint8 BGRA -> (h, w, 3) RGB, area-resized: the same pixels as
+    `resize_rgb(bgra[:, :, 2::-1], hw)`, resizing the 4-channel frame as PIL's RGBX (no alpha weighting) before the
+    channel swap, so the full-size frame is never copied (faster at 1600 x 900: benchmarks/bench_bench2drive.py)."""
+    from PIL import Image
+
+    h, w = int(hw[0]), int(hw[1])
+    bgra = np.ascontiguousarray(bgra)
+    im = Image.frombuffer("RGBX", (bgra.shape[1], bgra.shape[0]), bgra, "raw", "RGBX", 0, 1)
+    if (bgra.shape[0], bgra.shape[1]) != (h, w):
+        im = im.resize((w, h), Image.BOX)
+    return np.ascontiguousarray(np.asarray(im, np.uint8)[:, :, 2::-1])
+
+
 def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     """The frame after JPEG encoding at `quality` and decoding (Bench2Drive stores its frames at quality 20)."""
     from PIL import Image
@@ -220,7 +234,8 @@ def _load_anno(path: Path) -> dict:
         raise Bench2DriveFormatError(f"{path}: expected a JSON object, got {type(d).__name__}")
     missing = [k for k in ANNO_KEYS if k not in d]
     if missing:
-        raise Bench2DriveFormatError(f"{path}: missing key(s) {missing} (Bench2Drive annotations hold {list(ANNO_KEYS)})")
+        raise Bench2DriveFormatError(f"{path}: missing key(s) {missing} (Bench2Drive annotations hold "
+                                     f"{list(ANNO_KEYS)})")
     for k in ("x", "y", "speed", "throttle", "steer", "brake"):
         if not isinstance(d[k], (int, float)) or not math.isfinite(d[k]):
             raise Bench2DriveFormatError(f"{path}: {k}={d[k]!r} must be a finite number")

@@ -141,6 +141,15 @@ def test_bad_layouts_are_refused_naming_the_file(clip, tmp_path):
         convert_clip(c)
 
 
+def test_the_agents_fast_resize_gives_the_importers_pixels():
+    from crispdrive.data.bench2drive import bgra_resized_to_rgb, resize_rgb
+
+    bgra = np.random.default_rng(1).integers(0, 256, (90, 160, 4), dtype=np.uint8)  # any alpha
+    out = bgra_resized_to_rgb(bgra, (16, 16))
+    assert out.shape == (16, 16, 3) and np.array_equal(out, resize_rgb(bgra[:, :, 2::-1], (16, 16)))
+    assert np.array_equal(bgra_resized_to_rgb(bgra, (90, 160)), bgra[:, :, 2::-1])
+
+
 def test_the_action_mapping_round_trips():
     for steer, throttle, brake in ((0.1, 0.4, 0.0), (-0.15, 0.0, 0.7), (0.0, 0.0, 0.0)):
         a = carla_to_action(steer, throttle, brake)

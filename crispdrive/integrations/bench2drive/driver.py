@@ -10,7 +10,8 @@ directory as `crispdrive evaluate --agent RUN` loads it) and speaks the leaderbo
 - `run_step(input_data, timestamp)`: `input_data` is the leaderboard's `{id: (frame, data)}`: cameras uint8
   (H, W, 4) BGRA, GPS float64 [lat, lon, alt], IMU [acc x, y, z, gyro x, y, z, compass], SPEED {'speed': v}.
   Cameras: BGRA -> RGB (optionally a JPEG round trip at `jpeg_quality`, as Bench2Drive's data was stored), resized
-  to the model's S x S (crispdrive.data.bench2drive.resize_rgb: area averaging, the importer's resize). Ego pose:
+  to the model's S x S by area averaging — the importer's resize (crispdrive.data.bench2drive.resize_rgb;
+  `bgra_resized_to_rgb` gives the same pixels without copying the full frame). Ego pose:
   GNSS -> world metres; heading = compass - 90° (CARLA's compass is 0 at north, clockwise; yaw 0 is +x). A NaN
   compass (CARLA emits them) is replaced by the last finite one, or before any by the route's first direction.
   Target point and command: geo.RoutePlanner, in the ego frame (x forward, y right) as crispdrive's agents get it.
@@ -39,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from ...data.bench2drive import CARLA_MAX_STEER_DEG, action_to_carla, jpeg_roundtrip, resize_rgb
+from ...data.bench2drive import (CARLA_MAX_STEER_DEG, action_to_carla, bgra_resized_to_rgb, jpeg_roundtrip,
+                                 resize_rgb)
 from ...eval.agents import CameraObservation
 from ...sim.labels import to_ego_frame
 from .geo import DEFAULT_LAT_REF, DEFAULT_LON_REF, GeoReference, RoutePlanner, fit_geo_reference
@@ -223,10 +225,9 @@ class Bench2DriveDriver:
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 4 or img.shape[:2] != (self.height, self.width):
             raise ValueError(f"camera {cid!r}: expected uint8 BGRA ({self.height}, {self.width}, 4) as sensors() asks, "
                              f"got {img.dtype} {img.shape}")
-        rgb = img[:, :, 2::-1]
-        if self.config.jpeg_quality is not None:
-            rgb = jpeg_roundtrip(rgb, self.config.jpeg_quality)
-        return resize_rgb(rgb, self.geometry.image_hw)
+        if self.config.jpeg_quality is None:
+            return bgra_resized_to_rgb(img, self.geometry.image_hw)
+        return resize_rgb(jpeg_roundtrip(img[:, :, 2::-1], self.config.jpeg_quality), self.geometry.image_hw)
 
     def _heading(self, compass: float) -> float:
         """Yaw (rad, CARLA's: 0 = +x, towards +y) from the compass; NaN -> the last finite compass or the route."""
