@@ -1,4 +1,4 @@
-"""A tiny synthetic Bench2Drive-base clip, written in the dataset's layout (anno/%05d.json.gz, camera/rgb_*/%05d.jpg).
+"""A tiny synthetic Bench2Drive-base clip, in the dataset's layout (anno/%05d.json.gz, camera/rgb_*/%05d.jpg).
 
 The ego drives east (+x) at 5 m/s along y = 50 from x = 100; a car 12 m ahead in its lane drives at 2 m/s; a car
 parked at (110, 56), 6 m to the right of the lane (+y: CARLA's frame is left-handed, y points right of +x); a walker 40 m ahead; a parked

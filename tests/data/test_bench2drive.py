@@ -1,4 +1,4 @@
-"""Bench2Drive-base clips -> crispdrive episodes, on a synthetic clip in the dataset's layout (tests/data/b2d_synthetic)."""
+"""Bench2Drive-base clips -> crispdrive episodes, on synthetic clips in the dataset's layout (b2d_synthetic.py)."""
 
 from __future__ import annotations
 
