@@ -103,7 +103,9 @@ def leaderboard_agent_class():
             return self.driver.sensors()
 
         def run_step(self, input_data, timestamp):
-            info = self.get_metric_info() if getattr(self, "hero_actor", None) is not None else None
+            # Bench2Drive's AutonomousAgent has get_metric_info (the hero's kinematics); the upstream one does not
+            metric = getattr(self, "get_metric_info", None)
+            info = metric() if metric is not None and getattr(self, "hero_actor", None) is not None else None
             return self.driver.run_step(input_data, timestamp, metric_info=info)
 
         def destroy(self):
