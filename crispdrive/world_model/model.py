@@ -234,17 +234,18 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------------------------------ decision
     def decide(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor,
-               rel: RelevanceOutput | None = None) -> Decision:
+               rel: RelevanceOutput | None = None, valid: Tensor | None = None) -> Decision:
         """Relevance decomposition per step and e~ over causal prefixes (eq. et_method); inputs (T, B, ...).
 
         `rel` (time-major fields (T, B, ...)) reuses per-step relevance outputs already computed — the decomposition
-        of a step does not depend on the others, so imagination computes it once per new step."""
+        of a step does not depend on the others, so imagination computes it once per new step. `valid` (T,) bool
+        marks the steps of a padded fixed-size window that hold states (`decision_representation`)."""
         t, b = z_ego.shape[:2]
         if rel is None:
             flat = self.relevance(z_ego.flatten(0, 1), z_env.flatten(0, 1))
             rel = RelevanceOutput(*(None if x is None else x.view(t, b, *x.shape[1:])
                                     for x in (getattr(flat, f.name) for f in fields(flat))))
-        e_tilde = decision_representation(self.ego_proj(z_ego), rel.z_r, rel.z_n)
+        e_tilde = decision_representation(self.ego_proj(z_ego), rel.z_r, rel.z_n, valid)
         feats = torch.cat([e_tilde, h_ego, z_ego, h_env, z_env], -1)
         return Decision(e_tilde, feats, rel.attention, rel.rho)
 

@@ -258,10 +258,14 @@ def _lognorm_weights(scores: Tensor, causal: Tensor) -> Tensor:
     return log_sp.masked_fill(~causal, float("-inf")).softmax(-1)
 
 
-def decision_representation(z_ego_seq: Tensor, z_r_seq: Tensor, z_n_seq: Tensor | None = None) -> Tensor:
+def decision_representation(z_ego_seq: Tensor, z_r_seq: Tensor, z_n_seq: Tensor | None = None,
+                            valid: Tensor | None = None) -> Tensor:
     """ẽ (T, B, d) over causal prefixes, eq. et_method (see the module docstring for logNorm and the scaling).
 
     ``z_ego_seq``, ``z_r_seq``, ``z_n_seq`` (T, B, d), time first; ẽ_k depends only on steps 0..k.
+    ``valid`` (T,) or (T, B) bool: the steps that hold states (None: all). A fixed-size window that is not yet full
+    (the exported agent's, crispdrive.deploy) pads its oldest slots with invalid steps, which no step attends to; a
+    step's ẽ then equals that of the window without the padding (an invalid step attends only to itself).
     """
     _check_shape("z_ego_seq", z_ego_seq, (None, None, None), "(T, B, d)")
     T, B, d = z_ego_seq.shape
@@ -269,6 +273,13 @@ def decision_representation(z_ego_seq: Tensor, z_r_seq: Tensor, z_n_seq: Tensor 
     if z_n_seq is not None:
         _check_shape("z_n_seq", z_n_seq, (T, B, d), f"({T}, {B}, {d}) (d must equal d(z_ego): project beforehand)")
     causal = torch.ones(T, T, dtype=torch.bool, device=z_ego_seq.device).tril()  # [k, j]: j <= k
+    if valid is not None:
+        if valid.dtype != torch.bool or valid.shape not in ((T,), (T, B)):
+            raise ValueError(f"valid must be a bool tensor of shape ({T},) or ({T}, {B}), got {valid.dtype} "
+                             f"{tuple(valid.shape)}")
+        eye = torch.eye(T, dtype=torch.bool, device=z_ego_seq.device)
+        attend = valid.reshape(T, -1).transpose(0, 1)[:, None, :]  # (B or 1, 1, T): [., k, j] step j holds a state
+        causal = causal & (attend | eye)  # (B or 1, T, T)
     q = z_ego_seq.transpose(0, 1)  # (B, T, d)
     zr = z_r_seq.transpose(0, 1)
     scale = 1.0 / math.sqrt(d)

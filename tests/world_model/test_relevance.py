@@ -306,3 +306,23 @@ def test_decision_representation_bad_shapes():
         decision_representation(ego, zr, zn[:-1])
     with pytest.raises(ValueError, match="z_ego_seq"):
         decision_representation(ego[0], zr, zn)
+
+
+def test_invalid_padding_steps_change_nothing_of_the_valid_steps():
+    """A fixed-size window padded with garbage in its oldest slots (the exported agent's, crispdrive.deploy) gives
+    the valid steps the same e~ as the window without the padding; per-batch masks too."""
+    ego, zr, zn = seqs(3)
+    pad = 3
+    junk = tuple(torch.randn(pad, B, D) * 50 for _ in range(3))
+    padded = [torch.cat([j, x]) for j, x in zip(junk, (ego, zr, zn))]
+    valid = torch.arange(pad + T) >= pad
+    e = decision_representation(*padded, valid=valid)
+    assert torch.allclose(e[pad:], decision_representation(ego, zr, zn), atol=1e-6)
+    assert torch.isfinite(e).all()  # an invalid step attends to itself: no empty softmax
+    assert not torch.allclose(decision_representation(*padded)[pad:], e[pad:], atol=1e-3)  # the mask matters
+    per_b = valid[:, None].expand(pad + T, B).clone()
+    per_b[pad - 1, 0] = True  # batch 0 sees one padding step more
+    e_b = decision_representation(*padded, valid=per_b)
+    assert torch.allclose(e_b[:, 1:], e[:, 1:], atol=1e-6) and not torch.allclose(e_b[pad:, 0], e[pad:, 0], atol=1e-3)
+    with pytest.raises(ValueError, match=r"valid must be a bool tensor of shape \(10,\)"):
+        decision_representation(*padded, valid=valid.float())
