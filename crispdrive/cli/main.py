@@ -285,7 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="closed-loop evaluation on a bench with Bench2Drive's metrics")
     e.add_argument("--agent", required=True,
                    help="expert | random | constant | lane-keep | RUN (its newest policy; RUN#ppo or RUN#grpo) | "
-                        "sb3:PATH (the model-free camera PPO baseline)")
+                        "sb3:PATH (the model-free camera PPO baseline) | onnx:FILE (an exported agent, crispdrive "
+                        "export)")
     e.add_argument("--bench", default="crisp-bench")
     e.add_argument("--out", required=True, help="output directory (a rerun resumes)")
     e.add_argument("--style", default=None,
@@ -337,9 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    from . import baseline, experiment, openloop, report
+    from . import baseline, experiment, export, openloop, report
 
     openloop.register(sub)
+    export.register(sub)
     baseline.register(sub)
     experiment.register(sub)
     report.register(sub)

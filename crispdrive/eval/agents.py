@@ -138,7 +138,8 @@ BUILTIN_AGENTS = {"expert": ExpertAgent, "random": RandomAgent, "constant": Cons
 def make_agent(spec: str) -> Agent:
     """`expert`, `random`, `constant`, `lane-keep`, a run directory with a policy checkpoint (its newest policy:
     GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage), or `sb3:PATH` — the model-free PPO
-    baseline (crispdrive.baselines.model_free) of a train-model-free run directory or one of its .zip files."""
+    baseline (crispdrive.baselines.model_free) of a train-model-free run directory or one of its .zip files, or
+    `onnx:FILE` — an agent exported by `crispdrive export` run on onnxruntime (crispdrive.deploy.runtime)."""
     if spec in BUILTIN_AGENTS:
         return BUILTIN_AGENTS[spec]()
     if spec.startswith("sb3:"):
@@ -151,10 +152,18 @@ def make_agent(spec: str) -> Agent:
         from ..baselines.model_free import SB3Agent
 
         return SB3Agent(path)
+    if spec.startswith("onnx:"):
+        path = spec[len("onnx:"):]
+        if not path:
+            raise ValueError(f"agent {spec!r}: give a path after 'onnx:' (a file written by crispdrive export)")
+        from ..deploy.runtime import OnnxAgent
+
+        return OnnxAgent(path)
     path, _, stage = spec.partition("#")
     if not Path(path).exists():
         raise ValueError(f"unknown agent {spec!r}: use one of {', '.join(BUILTIN_AGENTS)}, a path to a run "
-                         "directory holding a policy checkpoint, or sb3:PATH (a model-free baseline run)")
+                         "directory holding a policy checkpoint, sb3:PATH (a model-free baseline run) or onnx:FILE "
+                         "(an exported agent)")
     if stage not in ("", "ppo", "grpo"):
         raise ValueError(f"agent {spec!r}: the stage after '#' must be ppo or grpo")
     from ..policy.agent import PolicyAgent

@@ -277,7 +277,8 @@ def decision_representation(z_ego_seq: Tensor, z_r_seq: Tensor, z_n_seq: Tensor 
         if valid.dtype != torch.bool or valid.shape not in ((T,), (T, B)):
             raise ValueError(f"valid must be a bool tensor of shape ({T},) or ({T}, {B}), got {valid.dtype} "
                              f"{tuple(valid.shape)}")
-        eye = torch.eye(T, dtype=torch.bool, device=z_ego_seq.device)
+        steps = torch.arange(T, device=z_ego_seq.device)
+        eye = steps[:, None] == steps[None, :]  # (not torch.eye: onnxruntime has no bool EyeLike)
         attend = valid.reshape(T, -1).transpose(0, 1)[:, None, :]  # (B or 1, 1, T): [., k, j] step j holds a state
         causal = causal & (attend | eye)  # (B or 1, T, T)
     q = z_ego_seq.transpose(0, 1)  # (B, T, d)
