@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -26,22 +27,26 @@ from crispdrive.deploy.export import export_onnx, synthetic_observations, untrai
 from crispdrive.deploy.runtime import OnnxAgent
 
 
-def timed(agent, observations, reps: int, style: float) -> tuple[list[float], np.ndarray]:
+def timed(agent, observations, reps: int, style: float) -> tuple[list[tuple[float, float]], np.ndarray]:
+    """(wall, CPU time of this thread) per control step, and the actions."""
     agent.setup(style)
     agent.reset("bench", 0)
     times, acts = [], []
     for k in range(reps):
         obs = observations[k % len(observations)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         a = agent.act(obs)
-        times.append(time.perf_counter() - t0)
+        times.append((time.perf_counter() - t0, time.thread_time() - c0))
         acts.append(a)
     return times, np.stack(acts)
 
 
-def stats(times: list[float]) -> dict:
-    ms = 1000 * np.asarray(times)
-    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "steps": len(ms)}
+def stats(times: list[tuple[float, float]]) -> dict:
+    """Wall-clock and thread-CPU milliseconds per step. With one thread (onnxruntime's single intra-op thread is the
+    caller's) the CPU time is the compute a step costs; on a shared machine the wall time adds the waits for a core."""
+    wall, cpu = (1000 * np.asarray([t[i] for t in times]) for i in (0, 1))
+    return {"median_ms": float(np.median(wall)), "p90_ms": float(np.percentile(wall, 90)),
+            "cpu_median_ms": float(np.median(cpu)), "cpu_p90_ms": float(np.percentile(cpu, 90)), "steps": len(wall)}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -84,6 +89,9 @@ def main(argv: list[str] | None = None) -> dict:
            "context": meta["context"], "state_dim": meta["state_dim"], "onnx_mb": size_mb,
            "pytorch": stats(t_torch), "onnxruntime": stats(t_onnx), "max_abs_action_diff": diff}
     out["speedup_median"] = out["pytorch"]["median_ms"] / out["onnxruntime"]["median_ms"]
+    out["speedup_cpu_median"] = out["pytorch"]["cpu_median_ms"] / out["onnxruntime"]["cpu_median_ms"]
+    out["load_average"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    out["cpus"] = os.cpu_count()
     import onnxruntime
 
     out["onnxruntime_version"] = onnxruntime.__version__

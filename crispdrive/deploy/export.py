@@ -28,8 +28,8 @@ import torch
 from ..eval.agents import CameraObservation
 from ..utils.atomic import atomic_write_bytes
 from . import require
-from .graph import INPUT_NAMES, OUTPUT_NAMES, AgentStep
-from .runtime import FORMAT_VERSION, METADATA_KEY
+from .graph import AgentStep
+from .runtime import FORMAT_VERSION, INPUT_NAMES, METADATA_KEY, OUTPUT_NAMES
 
 EXPORT_FORMATS = ("onnx",)
 OPSET = 17

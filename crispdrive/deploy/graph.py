@@ -35,9 +35,7 @@ from ..policy.inputs import observed_measurements, with_observed
 from ..policy.style import StyleSpace
 from ..world_model.measurements import measurement_vector
 from ..world_model.model import WorldModel
-
-INPUT_NAMES = ("images", "extrinsics", "speed", "command", "target_point", "prev_action", "style", "state", "valid")
-OUTPUT_NAMES = ("action", "new_state", "new_valid")
+from .runtime import INPUT_NAMES, OUTPUT_NAMES  # noqa: F401  (the graph's names, re-exported)
 
 
 class StyleFeatures(nn.Module):
@@ -127,7 +125,7 @@ class AgentStep(nn.Module):
         m = self.model
         # prepare_images' conversion and area-downsampling, with a positive permutation (the TorchScript exporter
         # writes movedim's negative one, which onnxruntime refuses)
-        x = images.permute(0, 3, 1, 2).to(torch.float32) / 255.0
+        x = images.permute(0, 3, 1, 2).to(torch.float32).contiguous() / 255.0
         if self.camera_size != self.image_size:
             x = F.avg_pool2d(x, self.camera_size // self.image_size)
         lat = self.vae.encode(x).mean.half().float()[None]  # as the latent cache stores it (float16)

@@ -16,12 +16,26 @@ from pathlib import Path
 import numpy as np
 
 from ..eval.agents import Agent, CameraObservation
-from ..policy.agent import check_style
 from . import require
-from .graph import INPUT_NAMES, OUTPUT_NAMES
 
+# This module imports neither torch nor the model code: a vehicle computer needs numpy and onnxruntime only.
+INPUT_NAMES = ("images", "extrinsics", "speed", "command", "target_point", "prev_action", "style", "state", "valid")
+OUTPUT_NAMES = ("action", "new_state", "new_valid")
 METADATA_KEY = "crispdrive"
 FORMAT_VERSION = 1
+DEFAULT_STYLE = 0.5  # moderate, as crispdrive.policy.agent.check_style defaults
+
+
+def check_style(style: float | None) -> float:
+    """The style s in [0, 1] (None: moderate); ValueError otherwise (as `crispdrive.policy.agent.check_style`)."""
+    s = DEFAULT_STYLE if style is None else style
+    try:
+        s = float(s)
+    except (TypeError, ValueError):
+        raise ValueError(f"style {style!r} must be a number in [0, 1]") from None
+    if not np.isfinite(s) or not 0.0 <= s <= 1.0:
+        raise ValueError(f"style {style!r} must be finite and in [0, 1] (0 conservative, 1 aggressive)")
+    return s
 _DTYPES = {"tensor(float)": np.float32, "tensor(int64)": np.int64, "tensor(uint8)": np.uint8,
            "tensor(double)": np.float64}
 
@@ -148,4 +162,4 @@ class OnnxAgent(Agent):
         return a.copy()
 
 
-__all__ = ["METADATA_KEY", "FORMAT_VERSION", "OnnxPolicy", "OnnxAgent"]
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "METADATA_KEY", "FORMAT_VERSION", "OnnxPolicy", "OnnxAgent", "check_style"]

@@ -180,3 +180,17 @@ def test_evaluate_drives_the_exported_agent(exported, tmp_path):
     assert summary["num_routes"] == 2 and set(summary["styles_results"]) == {"aggressive"}
     results = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert results["crispdrive"]["agent_checkpoint"]["format"] == "onnx"
+
+
+def test_the_runtime_needs_neither_torch_nor_the_model_code():
+    """What a vehicle computer needs to drive an exported agent: numpy and onnxruntime."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import crispdrive.deploy.runtime as r; "
+            "print(sorted(m for m in ('torch', 'crispdrive.world_model', 'crispdrive.policy') if m in sys.modules)); "
+            "print(r.OnnxAgent.__mro__[1].__name__, r.check_style(None))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    from crispdrive.policy.style import NAMED_STYLES
+
+    assert out[0] == "[]" and out[1] == f"Agent {NAMED_STYLES['moderate']}"
