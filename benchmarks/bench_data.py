@@ -7,12 +7,13 @@ lane markings, vehicles, sky, 2x2 supersampled edges) so that compression ratios
   * bytes on disk per step, and write throughput, for several zlib levels;
   * windows/s read: cold (no chunk cache), warm (LRU cache), read_window() per call, and a DataLoader with workers.
 
-Usage:  .venv/bin/python benchmarks/bench_data.py [--episodes 6] [--steps 300] [--seq-len 64] [--quick]
+Usage:  .venv/bin/python benchmarks/bench_data.py [--episodes 6] [--steps 300] [--seq-len 64] [--quick] [--json F]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -204,7 +205,7 @@ def bench_reads(root: Path, seq_len: int, n: int, batch: int, workers: int, keys
     return res
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--steps", type=int, default=300)
@@ -218,18 +219,35 @@ def main() -> None:
     ap.add_argument("--no-semantic", action="store_true")
     ap.add_argument("--dataset", type=Path, help="benchmark reads of an existing dataset instead")
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke test")
-    args = ap.parse_args()
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.reads, args.levels = 2, 80, 20, "1,6"
+    for name in ("episodes", "steps", "cams", "hw", "seq_len", "batch", "reads"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} {getattr(args, name)} must be >= 1")
+    if args.workers < 0:
+        ap.error(f"--workers {args.workers} must be >= 0")
+    if args.dataset is None and args.seq_len > args.steps:
+        ap.error(f"--seq-len {args.seq_len} must be <= --steps {args.steps}")
+    try:
+        levels = [int(x) for x in args.levels.split(",")]
+    except ValueError:
+        levels = []
+    if not levels or not all(0 <= lv <= 9 for lv in levels):
+        ap.error(f"--levels {args.levels!r} must be comma-separated zlib levels in 0..9")
+    out: dict = {}
 
     if args.dataset is not None:
         recs = scan_episodes(args.dataset)
         steps = sum(r.length for r in recs)
         print(f"{args.dataset}: {len(recs)} episodes, {steps} steps, "
               f"{sum(r.n_bytes for r in recs) / steps:,.0f} bytes/step on disk")
-        for k, v in bench_reads(args.dataset, args.seq_len, args.reads, args.batch, args.workers).items():
+        out = {"dataset": str(args.dataset), "episodes": len(recs), "steps": steps,
+               "reads": bench_reads(args.dataset, args.seq_len, args.reads, args.batch, args.workers)}
+        for k, v in out["reads"].items():
             print(f"  {k:<64s} {v:10.1f}")
-        return
+        return _write(out, args.json)
 
     print(f"synthetic dataset: {args.episodes} episodes x {args.steps} steps, {args.cams} cameras x "
           f"{args.hw}x{args.hw}x3 uint8, semantic={'no' if args.no_semantic else 'yes'}, chunk_len="
@@ -243,13 +261,14 @@ def main() -> None:
     raw_step = sum(a.nbytes for a in eps[0].steps.values()) / args.steps
     img_step = eps[0].steps["images"].nbytes / args.steps
     print(f"raw bytes/step: {raw_step:,.0f} (images {img_step:,.0f})")
+    out.update({"episodes": args.episodes, "steps": args.steps, "raw_bytes_per_step": raw_step, "levels": {}})
     total_steps = args.episodes * args.steps
     tmp = Path(tempfile.mkdtemp(prefix="bench_data_"))
     try:
         print(f"\n{'zlib level':>10s} {'bytes/step':>11s} {'images':>9s} {'semantic':>9s} {'rest':>8s} "
               f"{'ratio':>6s} {'write steps/s':>14s} {'cold windows/s':>15s}")
         roots = {}
-        for level in [int(x) for x in args.levels.split(",")]:
+        for level in levels:
             root = tmp / f"level{level}"
             t = time.perf_counter()
             paths = [write_episode(root, ep, compresslevel=level) for ep in eps]
@@ -269,20 +288,33 @@ def main() -> None:
             print(f"{level:>10d} {size / total_steps:>11,.0f} {img:>9,.0f} {sem:>9,.0f} {rest:>8,.0f} "
                   f"{raw_step * total_steps / size:>6.1f} {total_steps / wt:>14,.0f} {cold_rate:>15.1f}")
             roots[level] = root
+            out["levels"][level] = {"bytes_per_step": size / total_steps, "image_bytes_per_step": img,
+                                    "semantic_bytes_per_step": sem, "ratio": raw_step * total_steps / size,
+                                    "write_steps_per_s": total_steps / wt, "cold_windows_per_s": cold_rate}
         level = DEFAULT_COMPRESSLEVEL if DEFAULT_COMPRESSLEVEL in roots else max(roots)
         print(f"\nreads at level {level}, seq_len={args.seq_len}, all keys (windows/s):")
-        for k, v in bench_reads(roots[level], args.seq_len, args.reads, args.batch, args.workers).items():
+        out["read_level"] = level
+        out["reads_all_keys"] = bench_reads(roots[level], args.seq_len, args.reads, args.batch, args.workers)
+        for k, v in out["reads_all_keys"].items():
             if k.startswith("_"):
                 continue
             print(f"  {k:<64s} {v:10.1f}")
         print(f"\nreads at level {level}, seq_len={args.seq_len}, keys=images+action+reward+flags (windows/s):")
         keys = ["images", "action", "prev_action", "reward", "is_first", "is_last", "is_terminal"]
-        for k, v in bench_reads(roots[level], args.seq_len, args.reads, args.batch, args.workers, keys).items():
+        out["reads_some_keys"] = bench_reads(roots[level], args.seq_len, args.reads, args.batch, args.workers, keys)
+        for k, v in out["reads_some_keys"].items():
             if k.startswith("_"):
                 continue
             print(f"  {k:<64s} {v:10.1f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    return _write(out, args.json)
+
+
+def _write(out: dict, path: Path | None) -> dict:
+    if path is not None:
+        path.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Environment speed: env steps/s with 6 cameras at 64x64 and about 15 background vehicles, single process and with
 2 worker processes; the share of step time spent rendering vs simulating; bytes on disk per recorded step.
 
-    python benchmarks/bench_env.py [--steps 600] [--scenario SignalizedJunction]
+    python benchmarks/bench_env.py [--steps 600] [--scenario HardBrake] [--vector-workers 1,2] [--disk-episodes 4]
+                                   [--disk-max-steps N] [--json F]
 
 Only `env.step` is timed for steps/s (the expert's own cost is reported separately). Results go to stdout as a
 table and as JSON (--json PATH) for BENCHMARKS.md.
@@ -12,10 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 
 def _bench_single(scenario: str, steps: int, seed: int, size: int, extra_vehicles: int) -> dict:
@@ -89,41 +94,63 @@ def _bench_vector(scenario: str, steps: int, workers: int, size: int) -> dict:
     return {"workers": workers, "total_steps_per_s": steps * workers / dt, "per_worker_steps_per_s": steps / dt}
 
 
-def _bytes_per_step(size: int) -> dict:
+def _bytes_per_step(size: int, episodes: int = 4, max_steps: int | None = None) -> dict:
     from crispdrive.data.collect import CollectConfig, collect
     from crispdrive.data.format import scan_episodes
     from crispdrive.sim.config import SimConfig
 
     with tempfile.TemporaryDirectory() as d:
-        cfg = CollectConfig(episodes=4, scenarios=("SignalizedJunction", "HighwayMerge", "PedestrianCrossing",
-                                                   "ConstructionZoneTwoWays"),
-                            sim=SimConfig(image_width=size, image_height=size))
+        cfg = CollectConfig(episodes=episodes, scenarios=("SignalizedJunction", "HighwayMerge", "PedestrianCrossing",
+                                                          "ConstructionZoneTwoWays"),
+                            max_steps=max_steps, sim=SimConfig(image_width=size, image_height=size))
         collect(d, cfg, progress=False)
         recs = scan_episodes(d)
         steps = sum(r.length for r in recs)
         return {"episodes": len(recs), "steps": steps, "bytes_per_step": sum(r.n_bytes for r in recs) / steps}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+def main(argv: list[str] | None = None) -> dict:
+    from crispdrive.sim.scenarios import SCENARIO_NAMES
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--scenario", default="HardBrake")
     p.add_argument("--extra-vehicles", type=int, default=14, help="vehicles added next to the ego's lane")
+    p.add_argument("--vector-workers", default="1,2",
+                   help="worker processes of the vector-env runs, comma-separated (empty: none)")
+    p.add_argument("--disk-episodes", type=int, default=4, help="episodes collected for bytes/step (0: skip)")
+    p.add_argument("--disk-max-steps", type=int, default=None, help="cut those episodes after this many steps")
     p.add_argument("--json", default=None)
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    if args.steps < 2:
+        p.error(f"--steps {args.steps} must be >= 2")
+    if args.scenario not in SCENARIO_NAMES:
+        p.error(f"--scenario {args.scenario!r} unknown; known: {', '.join(SCENARIO_NAMES)}")
+    if args.extra_vehicles < 0 or args.disk_episodes < 0:
+        p.error("--extra-vehicles and --disk-episodes must be >= 0")
+    if args.disk_max_steps is not None and args.disk_max_steps < 1:
+        p.error(f"--disk-max-steps {args.disk_max_steps} must be >= 1")
+    try:
+        vector_workers = [int(w) for w in args.vector_workers.split(",") if w]
+    except ValueError:
+        vector_workers = [0]
+    if any(w < 1 for w in vector_workers):
+        p.error(f"--vector-workers {args.vector_workers!r} must be comma-separated counts >= 1")
     res = {"machine": f"{platform.machine()} {platform.processor() or ''} cores={__import__('os').cpu_count()}",
            "date": time.strftime("%Y-%m-%d")}
     res["single_64"] = _bench_single(args.scenario, args.steps, 0, 64, args.extra_vehicles)
     res["single_64_junction"] = _bench_single("SignalizedJunction", args.steps, 0, 64, 0)
     res["single_128"] = _bench_single(args.scenario, args.steps // 2, 0, 128, args.extra_vehicles)
-    res["vector_1"] = _bench_vector(args.scenario, args.steps // 2, 1, 64)
-    res["vector_2"] = _bench_vector(args.scenario, args.steps // 2, 2, 64)
-    res["disk"] = _bytes_per_step(64)
+    for w in vector_workers:
+        res[f"vector_{w}"] = _bench_vector(args.scenario, args.steps // 2, w, 64)
+    if args.disk_episodes:
+        res["disk"] = _bytes_per_step(64, args.disk_episodes, args.disk_max_steps)
     for k, v in res.items():
         print(f"{k:20s} {v}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=2)
+    return res
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_render.py                 # prints frames/s (a "frame" = all 6 cameras)
     python benchmarks/bench_render.py --example out.png   # also saves a 6-camera atlas + BEV picture
+    python benchmarks/bench_render.py --seconds 0.2 --sizes 32 --bev-reps 2 --json F   # a smoke test
 
 Numbers depend on the OpenGL driver (Mesa llvmpipe on CPU-only machines; set LP_NUM_THREADS to control its
 rasteriser threads).
@@ -10,6 +11,7 @@ rasteriser threads).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -86,6 +88,7 @@ def bench(width: int, height: int, semantic: bool, seconds: float = 2.0) -> floa
 
 
 def bench_bev(pixels: int = 256, reps: int = 50) -> float:
+    """Milliseconds per BEV picture."""
     static, boxes, ego = toy_scene()
     route = np.stack([np.linspace(0, 100, 50), np.zeros(50)], 1)
     render_bev(static, boxes, ego, pixels=pixels, route=route, highlight={0: (255, 0, 0)})
@@ -124,21 +127,39 @@ def save_example(path: str, size: int = 128) -> None:
     print(f"wrote {path} ({img.shape[1]}x{img.shape[0]})")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--seconds", type=float, default=2.0, help="timed seconds per camera configuration")
+    ap.add_argument("--sizes", default="64,128", help="camera resolutions (square), comma-separated")
+    ap.add_argument("--bev-reps", type=int, default=50, help="timed BEV pictures")
     ap.add_argument("--example", default=None, help="save an example atlas + BEV PNG here")
-    args = ap.parse_args()
+    ap.add_argument("--json", default=None, help="also write the figures here")
+    args = ap.parse_args(argv)
+    try:
+        sizes = [int(x) for x in args.sizes.split(",") if x]
+    except ValueError:
+        sizes = []
+    if not sizes or any(x < 8 for x in sizes):
+        ap.error(f"--sizes {args.sizes!r} must be comma-separated resolutions >= 8")
+    if args.seconds <= 0 or args.bev_reps < 1:
+        ap.error(f"--seconds ({args.seconds}) must be > 0 and --bev-reps ({args.bev_reps}) >= 1")
     static, boxes, _ = toy_scene()
     print(f"scene: {static.triangles.shape[0]} static triangles, {len(boxes)} boxes; rig: Bench2Drive 6 cameras")
-    for res in (64, 128):
+    out: dict = {"triangles": int(static.triangles.shape[0]), "boxes": len(boxes), "cameras": []}
+    for res in sizes:
         for sem in (False, True):
             fps = bench(res, res, sem, args.seconds)
+            out["cameras"].append({"size": res, "semantic": sem, "frames_per_s": fps, "ms_per_frame": 1e3 / fps})
             print(f"6 cams {res}x{res} {'rgb+semantic' if sem else 'rgb         '}: {fps:8.1f} frames/s "
                   f"({1e3 / fps:.2f} ms/frame)")
-    print(f"BEV 256x256 (numpy): {bench_bev():.2f} ms/frame")
+    out["bev_256_ms"] = bench_bev(reps=args.bev_reps)
+    print(f"BEV 256x256 (numpy): {out['bev_256_ms']:.2f} ms/frame")
     if args.example:
         save_example(args.example)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
 
 
 if __name__ == "__main__":

@@ -24,6 +24,11 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing (the child too)
+
+
+AGENTS = 16  # road-user slots per step, as the recorder writes
+
 
 def _maxrss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
@@ -34,6 +39,7 @@ def write_cache(root: Path, cfg, episodes: int, length: int, seed: int = 0) -> P
     import numpy as np
 
     from crispdrive.data.format import Episode, write_episode
+    from crispdrive.sim.env import AGENT_FEATURES
     from crispdrive.sim.reward import RAW_NAMES
 
     n, c, hw, t = cfg.num_cameras, cfg.vae_latent_ch, cfg.image_size // 8, length
@@ -50,6 +56,10 @@ def write_cache(root: Path, cfg, episodes: int, length: int, seed: int = 0) -> P
             "rel_grid_ttc": (rng.random((t, 8, 8)) < 0.1).astype(np.uint8),
             "speed": rng.uniform(0, 12, t).astype(np.float32), "command": rng.integers(0, 6, t),
             "target_point": rng.normal(0, 10, (t, 2)).astype(np.float32),
+            # the road-user records the lead readout reads (alpha_lead > 0, as on the debug and demo presets)
+            "ego": rng.normal(0, 5, (t, 3)).astype(np.float32),
+            "agents": rng.normal(0, 20, (t, AGENTS, len(AGENT_FEATURES))).astype(np.float32),
+            "agents_mask": np.ones((t, AGENTS), bool),
         }
         steps["prev_action"] = np.concatenate([np.zeros((1, 2), np.float32), steps["action"][:-1]])
         for k in RAW_NAMES:
@@ -105,7 +115,7 @@ def measure(cache: Path, out: Path, preset: str, steps: int, threads: int) -> di
     return res
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict | None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="demo")
     p.add_argument("--episodes", type=int, default=20)
@@ -118,13 +128,22 @@ def main() -> None:
     p.add_argument("--dir", default=None, help="where to write the caches (default: a temporary directory)")
     p.add_argument("--json", default=None)
     p.add_argument("--child", nargs=2, metavar=("CACHE", "OUT"), help=argparse.SUPPRESS)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.child:
         child(args.child[0], args.child[1], args.preset, args.train_steps, args.threads)
-        return
+        return None
     from crispdrive.world_model.config import get_preset
 
-    cfg = get_preset(args.preset)
+    for flag, v, lo in (("--episodes", args.episodes, 1), ("--factor", args.factor, 1),
+                        ("--train-steps", args.train_steps, 1), ("--threads", args.threads, 0)):
+        if v < lo:
+            p.error(f"{flag} {v} must be >= {lo}")
+    try:
+        cfg = get_preset(args.preset)
+    except ValueError as e:
+        p.error(f"--preset: {e}")
+    if args.length < 2:
+        p.error(f"--length {args.length} must be >= 2")
     base = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="bench_wm_memory_"))
     res = {"preset": args.preset, "threads": args.threads, "batch": cfg.batch_size, "seq_len": cfg.seq_len,
            "train_steps": args.train_steps, "episode_length": args.length, "runs": []}
@@ -156,6 +175,7 @@ def main() -> None:
     print(f"disk ratio {res['disk_ratio']:.2f}, peak RSS ratio {res['peak_rss_ratio']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(res))
+    return res
 
 
 if __name__ == "__main__":
