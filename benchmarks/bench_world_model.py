@@ -10,24 +10,30 @@
 Prints one line per measurement, then a JSON document and Markdown tables.
 
     python benchmarks/bench_world_model.py [--train-presets demo,paper] [--imagine-presets demo] [--steps 8]
-                                           [--paper-steps 1] [--threads N] [--json out.json]
+                                           [--paper-steps 1] [--warmup 2] [--imagine-batches 1,1024]
+                                           [--reps 30] [--reps-large 10] [--threads N] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from crispdrive.policy.style import StyleSpace
-from crispdrive.sim.reward import RAW_NAMES
-from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss
-from crispdrive.world_model.config import WorldModelConfig, get_preset
-from crispdrive.world_model.losses import world_model_loss
-from crispdrive.world_model.model import WorldModel
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.sim.env import AGENT_FEATURES  # noqa: E402
+from crispdrive.sim.reward import RAW_NAMES  # noqa: E402
+from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss  # noqa: E402
+from crispdrive.world_model.config import PRESETS, WorldModelConfig, get_preset  # noqa: E402
+from crispdrive.world_model.losses import world_model_loss  # noqa: E402
+from crispdrive.world_model.model import WorldModel  # noqa: E402
 
 MODELS = {"two-branch": (WorldModel, world_model_loss), "single-branch": (SingleBranchWorldModel, single_branch_loss)}
 
@@ -47,6 +53,10 @@ def synthetic_batch(cfg: WorldModelConfig, b: int, t: int, seed: int = 0) -> dic
         "speed": torch.rand(b, t, generator=g) * 12,
         "command": torch.randint(0, 6, (b, t), generator=g),
         "target_point": torch.randn(b, t, 2, generator=g) * 10,
+        # the road-user records the lead readout reads (alpha_lead > 0, as on the debug and demo presets)
+        "ego": torch.randn(b, t, 3, generator=g) * 5,
+        "agents": torch.randn(b, t, 16, len(AGENT_FEATURES), generator=g) * 20,
+        "agents_mask": torch.ones(b, t, 16, dtype=torch.bool),
     }
     batch["is_first"][:, 0] = True
     for k in RAW_NAMES:
@@ -118,28 +128,52 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def _names(p: argparse.ArgumentParser, flag: str, spec: str) -> list[str]:
+    out = [x for x in spec.split(",") if x]
+    bad = [x for x in out if x not in PRESETS]
+    if bad:
+        p.error(f"{flag}: unknown presets {bad}; known: {', '.join(PRESETS)}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--train-presets", default="demo,paper")
     p.add_argument("--imagine-presets", default="demo")
     p.add_argument("--steps", type=int, default=8, help="timed updates per model (after 2 warm-up updates)")
     p.add_argument("--paper-steps", type=int, default=1,
                    help="timed updates for the paper preset (no warm-up: one update takes minutes on a CPU)")
+    p.add_argument("--warmup", type=int, default=2, help="warm-up updates per model (not on the paper preset)")
+    p.add_argument("--imagine-batches", default="1,1024", help="imagination batch sizes, comma-separated")
+    p.add_argument("--reps", type=int, default=30, help="timed rollouts at batch 1")
+    p.add_argument("--reps-large", type=int, default=10, help="timed rollouts at the larger batches")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's choice; 1 is robust to other jobs on a shared machine)")
     p.add_argument("--json", default=None, help="also write the JSON document here")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    train_presets = _names(p, "--train-presets", args.train_presets)
+    imagine_presets = _names(p, "--imagine-presets", args.imagine_presets)
+    try:
+        batches = [int(x) for x in args.imagine_batches.split(",") if x]
+    except ValueError:
+        batches = [0]
+    if any(b < 1 for b in batches):
+        p.error(f"--imagine-batches {args.imagine_batches!r} must be comma-separated batch sizes >= 1")
+    for flag, v, lo in (("--steps", args.steps, 1), ("--paper-steps", args.paper_steps, 1),
+                        ("--warmup", args.warmup, 0), ("--reps", args.reps, 1), ("--reps-large", args.reps_large, 1)):
+        if v < lo:
+            p.error(f"{flag} {v} must be >= {lo}")
     if args.threads:
         torch.set_num_threads(args.threads)
     res = {"threads": torch.get_num_threads(), "torch": torch.__version__, "train": [], "imagine": []}
-    for pr in filter(None, args.train_presets.split(",")):
-        steps, warmup = (args.paper_steps, 0) if pr == "paper" else (args.steps, 2)
+    for pr in train_presets:
+        steps, warmup = (args.paper_steps, 0) if pr == "paper" else (args.steps, args.warmup)
         for r in train_rates(pr, steps, warmup):
             res["train"].append(r)
             print(r, flush=True)
-    for pr in filter(None, args.imagine_presets.split(",")):
-        for b in (1, 1024):
-            reps = 10 if b > 1 else 30
+    for pr in imagine_presets:
+        for b in batches:
+            reps = args.reps_large if b > 1 else args.reps
             for kind, tmp in (("two-branch", "none"), ("two-branch", "gated_xattn"), ("single-branch", "none")):
                 res["imagine"].append(imagine_latency(pr, kind, tmp, batch=b, reps=reps))
                 print(res["imagine"][-1], flush=True)
@@ -149,6 +183,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             f.write(doc)
+    return res
 
 
 if __name__ == "__main__":

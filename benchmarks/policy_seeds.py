@@ -14,8 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-from crispdrive.eval.seeds import CHECKS, STYLES, SeedEvals, load_records, seed_summary
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from crispdrive.eval.seeds import CHECKS, STYLES, SeedEvals, load_records, seed_summary  # noqa: E402
 
 
 def _fmt_styles(q: dict, key: str, f: str) -> str:
@@ -62,7 +65,8 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> dict:
+    """The summary of `crispdrive.eval.seeds.seed_summary`; exit status 2 (SystemExit) on unreadable input."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grpo", nargs="+", required=True, help="multi-style evaluation directories, one per seed")
     ap.add_argument("--ppo", nargs="+", help="the PPO policies' evaluation directories, same seed order")
@@ -82,13 +86,13 @@ def main(argv: list[str] | None = None) -> int:
         summary = seed_summary(evals, base)
     except (FileNotFoundError, ValueError) as e:
         print(f"policy_seeds: {e}", file=sys.stderr)
-        return 2
+        raise SystemExit(2) from None
     print(markdown(summary))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=1)
-    return 0
+    return summary
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

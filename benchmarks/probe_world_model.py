@@ -17,6 +17,7 @@ trained on the world model's own training episodes (its latent cache) and scored
 with the same VAE. The ridge probe's λ is chosen on the held-out set (slightly optimistic, the same for every input).
 
 Usage:  .venv/bin/python benchmarks/probe_world_model.py --wm RUN/world_model --heldout DATASET [--json OUT]
+                                                         [--mlp-steps 3000]
         (DATASET: `crispdrive collect --seed-start 5000 ...`, seeds the world model never saw)
 """
 
@@ -75,7 +76,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--heldout", required=True, help="a dataset of episodes the world model was not trained on")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", help="also write the figures to this JSON file")
+    ap.add_argument("--mlp-steps", type=int, default=3000, help="Adam updates of each MLP probe (3000)")
     args = ap.parse_args(argv)
+    if args.mlp_steps < 1 or args.threads < 1:
+        ap.error(f"--mlp-steps ({args.mlp_steps}) and --threads ({args.threads}) must be >= 1")
     torch.set_num_threads(args.threads)
     wm = Path(args.wm)
     for need in (wm / "vae" / "vae.safetensors", wm / "latents"):
@@ -97,7 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'input':22s} {'dims':>5s} | ridge R²: lead  nearest | MLP R²: lead  nearest")
     for name in ("measurements", "world-model features", "encoder output v", "VAE latents"):
         (rl, rn), lam = ridge_probe(train[name], train["y"], test[name], test["y"])
-        ml, mn = mlp_probe(train[name], train["y"], test[name], test["y"])
+        ml, mn = mlp_probe(train[name], train["y"], test[name], test["y"], steps=args.mlp_steps)
         out["probes"][name] = {"dims": train[name].shape[1], "ridge_lead": rl, "ridge_nearest": rn, "ridge_lambda": lam,
                                "mlp_lead": ml, "mlp_nearest": mn}
         print(f"{name:22s} {train[name].shape[1]:5d} |        {rl:5.3f}  {rn:5.3f}   |      {ml:5.3f}  {mn:5.3f}")

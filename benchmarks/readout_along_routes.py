@@ -81,7 +81,7 @@ def true_lead(info: dict) -> float:
     return float(out[0, 0]) * LEAD_MAX
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="run directory holding world_model/")
     ap.add_argument("--scenarios", default=DEFAULT_SCENARIOS, help="comma-separated scenario types")
@@ -128,10 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     if scored:
         print(f"mean over {len(scored)} routes: seen {summary['seen_mean']:.2f}, "
               f"error {summary['mae_mean_m']:.1f} m")
+    out = {"run": str(args.run), "rows": rows, "summary": summary}
     if args.json:
-        args.json.write_text(json.dumps({"run": str(args.run), "rows": rows, "summary": summary}, indent=1))
-    return 0
+        args.json.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

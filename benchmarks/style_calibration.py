@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from crispdrive.data.format import read_window, scan_episodes
-from crispdrive.policy.style import StyleSpace, driving_margin
-from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from crispdrive.data.format import read_window, scan_episodes  # noqa: E402
+from crispdrive.policy.style import StyleSpace, driving_margin  # noqa: E402
+from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms  # noqa: E402
 
 STYLES = np.linspace(0.0, 1.0, 5)
 
@@ -47,11 +50,13 @@ def table(raw: dict, speed: np.ndarray, space: StyleSpace, min_speed: float = 3.
     return rows
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path)
     ap.add_argument("--json", type=Path)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if not args.data.is_dir():
+        ap.error(f"data {args.data}: not a directory (a dataset written by crispdrive collect)")
     raw, speed = load_raw(args.data)
     moving = speed >= 3.0
     d = np.abs(raw["d_perp"][moving])
@@ -67,6 +72,7 @@ def main() -> None:
             print(f" {r['s']:4.2f} {r['margin']:+7.3f} " + " ".join(f"{r[k]:+8.3f}" for k in TERM_NAMES))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """What the world model's reward and continuation heads say where its training episodes end in a collision.
 
-    python benchmarks/terminal_heads.py --run RUN [--style 0.5] [--window 32]
+    python benchmarks/terminal_heads.py --run RUN [--style 0.5] [--window 32] [--json F]
 
 For every episode of RUN/world_model's latent cache whose last step is a collision, the posterior over the window of
 `--window` steps ending there is filtered and the heads are read at the collision step and 0.5 s (model steps) before:
@@ -12,6 +12,7 @@ These are the model's own training episodes: a head that says ~0 and 1.00 here h
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -27,11 +28,12 @@ from crispdrive.policy.style import StyleSpace  # noqa: E402
 from crispdrive.world_model.train import frame_stride, load_world_model, step_keys  # noqa: E402
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="run directory holding world_model/ and its latents")
     ap.add_argument("--style", type=float, default=0.5, help="style s in [0, 1] of the reward head (0.5)")
     ap.add_argument("--window", type=int, default=32, help="filtered steps ending at the collision (32)")
+    ap.add_argument("--json", type=Path, help="also write the rows here")
     args = ap.parse_args(argv)
     style = check_style(args.style)
     if args.window < 6:
@@ -77,8 +79,14 @@ def main(argv: list[str] | None = None) -> int:
         a = np.asarray([row[1:] for row in rows], float)
         print(f"mean: recorded {a[:, 0].mean():.2f}, reward head {a[:, 2].mean():.2f}, continuation "
               f"{a[:, 3].mean():.2f} (0.5 s before: {a[:, 4].mean():.2f}, {a[:, 5].mean():.2f})")
-    return 0
+    fields = ("episode", "recorded_reward", "terminal", "reward_head", "continuation", "reward_head_before",
+              "continuation_before")
+    out = {"run": str(args.run), "style": style, "window": args.window, "back_model_steps": back,
+           "rows": [dict(zip(fields, row)) for row in rows]}
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -115,7 +115,7 @@ def class_errors(vae_path: Path, ims: np.ndarray, sems: np.ndarray, kept: float,
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="episodes with semantic masks (collect --semantic)")
     ap.add_argument("--vae", type=Path, nargs="+", required=True, help="VAE weights (.safetensors)")
@@ -145,11 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     print("pixels per class: " + ", ".join(f"{k} {next(iter(results.values()))[k]['pixels']}" for k in names))
     if args.picture:
         picture(args.data, args.scenario, args.vae, args.picture)
+    out = {"data": str(args.data), "frames": len(ims), "kept": args.kept, "results": results}
     if args.json:
-        args.json.write_text(json.dumps({"data": str(args.data), "frames": len(ims), "kept": args.kept,
-                                          "results": results}, indent=1))
-    return 0
+        args.json.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -114,10 +114,12 @@ def test_policy_seeds_script_prints_the_table(tmp_path, capsys):
     p = [_write_eval(tmp_path / f"p{i}", [rec(r, "moderate", 45.0) for r in ("r1", "r2", "r3")]) for i in range(2)]
     base = _write_eval(tmp_path / "lk", [rec(r, None, 40.0) for r in ("r1", "r2", "r3")])
     out_json = tmp_path / "s.json"
-    assert mod.main(["--grpo", *map(str, g), "--ppo", *map(str, p), "--baseline", str(base), "--seeds", "3", "4",
-                     "--json", str(out_json)]) == 0
+    summary = mod.main(["--grpo", *map(str, g), "--ppo", *map(str, p), "--baseline", str(base), "--seeds", "3", "4",
+                        "--json", str(out_json)])
     text = capsys.readouterr().out
     assert "| 3 | 45.0 (+5.0 ± 0.0)" in text and "jerk_ordered: 2 of 2 seeds (sign test over seeds p = 0.500)" in text
-    assert json.loads(out_json.read_text())["seeds"] == [3, 4]
-    assert mod.main(["--grpo", str(g[0]), "--baseline", str(tmp_path / "missing")]) == 2
+    assert json.loads(out_json.read_text())["seeds"] == [3, 4] == summary["seeds"]
+    with pytest.raises(SystemExit) as exit_:
+        mod.main(["--grpo", str(g[0]), "--baseline", str(tmp_path / "missing")])
+    assert exit_.value.code == 2
     assert "no results.json" in capsys.readouterr().err

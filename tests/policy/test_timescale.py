@@ -75,16 +75,3 @@ def test_the_agent_acts_at_every_control_step_on_the_newest_frames(wm_run):
     # control step t updated the filter of phase t mod 5, which then held ceil((t + 1) / 5) model steps
     assert seen[4] == [1, 1, 1, 1, 1] and seen[5] == [2, 1, 1, 1, 1] and seen[11] == [3, 3, 2, 2, 2]
 
-
-def test_prefix_length_benchmark_runs(wm_run, tmp_path):
-    """benchmarks/prefix_length.py (e~ over the agent's prefix vs the training window's) at a tiny size."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "prefix_length.py"
-    spec = importlib.util.spec_from_file_location("prefix_length", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    out = mod.main(["--wm", str(wm_run / "world_model"), "--context", "2", "--json", str(tmp_path / "p.json")])
-    assert out["steps"] > 0 and 0 <= out["e_tilde_rel_diff"]["median"] <= out["e_tilde_rel_diff"]["p95"]
-    assert (tmp_path / "p.json").is_file()
