@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.window < 6:
         ap.error(f"--window {args.window} must be >= 6")
     torch.set_num_threads(1)
+    torch.manual_seed(0)  # the filter draws posterior samples: the same draws on every run
     wm_dir = args.run / "world_model"
     model = load_world_model(wm_dir).eval()
     keys = sorted(set(step_keys(model.cfg)) | {"rt_collision", "reward", "is_terminal"})
