@@ -17,6 +17,10 @@ ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
 }
 
 
+# torchrun's own parser reads a `--run` after the script as an abbreviation of its --run-path (an error)
+TORCHRUN_RUN = "whose parser takes --run for its own --run-path"
+
+
 def _sim_config(args):
     from ..sim.config import SimConfig
 
@@ -193,19 +197,37 @@ def _parse_overrides(items: list[str] | None) -> dict:
     return out
 
 
+def _torchrun(device_spec: str):
+    """This process's (Dist, device): the torchrun process group joined when RANK / WORLD_SIZE are set
+    (crispdrive.utils.distributed; one process otherwise)."""
+    from ..utils.distributed import setup
+
+    return setup(device_spec)
+
+
 def cmd_train_world_model(args) -> int:
+    from ..utils.distributed import env_dist, shutdown
     from ..world_model.config import get_preset
-    from ..world_model.train import resolve_device, train_world_model
+    from ..world_model.train import train_world_model
 
     data = Path(args.data)
     if not data.is_dir():
         raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
-    device = resolve_device(args.device)
-    m = train_world_model(data, args.run, cfg, device, resume=args.resume, progress=not args.quiet)
+    env_dist().shard(cfg.batch_size, "batch_size")  # the global batch splits evenly (checked before joining)
+    dist, device = _torchrun(args.device)
+    try:
+        m = train_world_model(data, args.run, cfg, device, resume=args.resume,
+                              progress=not args.quiet and dist.is_main)
+    finally:
+        shutdown()
+    if not dist.is_main:
+        return 0
     last = m.get("last") or {}
-    print(f"world model ({args.preset}) trained to step {m['steps']} on {device}: total {last.get('total', float('nan')):.3f}"
-          f"  recon {last.get('post/recon', float('nan')):.4f}  ({m['skipped_steps']} skipped steps)")
+    ranks = f" x {dist.world_size} ranks" if dist.enabled else ""
+    print(f"world model ({args.preset}) trained to step {m['steps']} on {device}{ranks}: total "
+          f"{last.get('total', float('nan')):.3f}  recon {last.get('post/recon', float('nan')):.4f}  "
+          f"({m['skipped_steps']} skipped steps)")
     print(f"  run: {Path(args.run) / 'world_model'}  (checkpoints, tb/, metrics.json, vae/vae.recon.png)")
     return 0
 
@@ -213,8 +235,12 @@ def cmd_train_world_model(args) -> int:
 def cmd_train_policy(args) -> int:
     from ..policy.config import get_preset
     from ..policy.ppo import train_policy
-    from ..world_model.train import resolve_device
+    from ..utils.device import resolve_device
+    from ..utils.distributed import env_dist
 
+    if env_dist().enabled:  # PPO's imagined batch is not yet split across ranks (docs/scaling.md)
+        raise ValueError("train-policy under torchrun (WORLD_SIZE > 1): PPO runs in one process; start it without "
+                         "torchrun (crispdrive train-policy --device cuda ...)")
     cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
     _check_run(args.run)
     device = resolve_device(args.device)
@@ -251,7 +277,8 @@ def _check_run(run: str) -> None:
 
 
 def _add_stage_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", required=True, help="run directory holding the trained world model")
+    p.add_argument("--run", "--run-dir", dest="run", required=True,
+                   help="run directory holding the trained world model (--run-dir under torchrun, " + TORCHRUN_RUN + ")")
     p.add_argument("--preset", default="demo", help="debug | demo | paper")
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="continue from the newest checkpoint in RUN (default on)")
@@ -302,7 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="closed-loop evaluation on a bench with Bench2Drive's metrics")
     e.add_argument("--agent", required=True,
                    help="expert | random | constant | lane-keep | RUN (its newest policy; RUN#ppo or RUN#grpo) | "
-                        "sb3:PATH (the model-free camera PPO baseline)")
+                        "sb3:PATH (the model-free camera PPO baseline) | onnx:FILE (an exported agent, crispdrive "
+                        "export)")
     e.add_argument("--bench", default="crisp-bench")
     e.add_argument("--out", required=True, help="output directory (a rerun resumes)")
     e.add_argument("--style", default=None,
@@ -321,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("train-world-model", help="stage 1: VAE, latent cache and the Crisp-Drive world model")
     w.add_argument("--data", required=True, help="dataset directory written by crispdrive collect")
     w.add_argument("--preset", default="demo", help="debug | demo | paper")
-    w.add_argument("--run", required=True, help="run directory (later stages add to it)")
+    w.add_argument("--run", "--run-dir", dest="run", required=True,
+                   help="run directory (later stages add to it); --run-dir under torchrun (" + TORCHRUN_RUN + ")")
     w.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="continue from the newest checkpoint in RUN (default on)")
     w.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
@@ -356,9 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    from . import baseline, experiment, openloop, report
+    from . import baseline, bench2drive, experiment, export, openloop, report
 
+    bench2drive.register(sub)
     openloop.register(sub)
+    export.register(sub)
     baseline.register(sub)
     experiment.register(sub)
     report.register(sub)

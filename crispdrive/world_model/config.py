@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from ..utils.device import AMP_MODES
+
 TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")
@@ -38,6 +40,9 @@ class WorldModelConfig:
     # weight of the terminal steps (collisions, route ends) in the reward and continuation terms; 1 = the paper's
     # L_w. The expert's data holds a few (docs/design.md "Terminal steps")
     terminal_weight: float = 1.0
+    # share of each batch's windows drawn from the windows that hold an episode's terminal step (a collision or the
+    # destination reached); the rest uniform. 0 = the paper's uniform windows (docs/design.md "Terminal steps": the heads never see a collision else)
+    terminal_fraction: float = 0.0
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
@@ -93,11 +98,14 @@ class WorldModelConfig:
     steps: int = 2000
     grad_clip: float = 100.0
     seed: int = 0
+    # mixed precision of the dynamics' forward pass (crispdrive.utils.device.autocast): "off" (fp32) or "bf16"
+    amp: str = "off"
 
     def __post_init__(self) -> None:
         for name, allowed in (("architecture", ARCHITECTURES), ("temporal", TEMPORAL_KINDS),
                               ("relevance", RELEVANCE_KINDS), ("relevance_labels", RELEVANCE_LABELS),
-                              ("recon_target", ("latent", "pixels")), ("encoder_pool", ENCODER_POOLS)):
+                              ("recon_target", ("latent", "pixels")), ("encoder_pool", ENCODER_POOLS),
+                              ("amp", AMP_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r}; allowed: {', '.join(allowed)}")
         for name in ("num_cameras", "image_size", "d_v", "d_h_ego", "d_h_env", "d_ego", "n_reg", "d_reg", "history",
@@ -106,6 +114,8 @@ class WorldModelConfig:
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not (math.isfinite(self.terminal_weight) and self.terminal_weight > 0):
             raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
+        if not (math.isfinite(self.terminal_fraction) and 0 <= self.terminal_fraction < 1):
+            raise ValueError(f"WorldModelConfig.terminal_fraction={self.terminal_fraction!r} must be in [0, 1)")
         for name in ("alpha_lead", "vae_salient_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")
