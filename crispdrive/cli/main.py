@@ -53,7 +53,7 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
 def _add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help=f"where the {what} run: local worker processes (default) or Ray actors (pip install "
-                        "'crispdrive[ray]'; docs/scaling-ray.md)")
+                        "'crispdrive[ray]'; docs/scaling.md, Ray)")
     p.add_argument("--ray-address", default=None,
                    help="with --backend ray: the Ray cluster to join (HOST:PORT or auto; default: RAY_ADDRESS if set, "
                         "else a local Ray on this machine)")

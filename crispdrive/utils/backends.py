@@ -6,7 +6,7 @@ job's result follows from the job alone: its scenario, seeds and settings). A st
 - `LocalPool` (`--backend local`, the default): `crispdrive.utils.workers.worker_pool` — spawned processes on this
   machine that die with their parent and ignore Ctrl-C; with one worker the jobs run in this process.
 - `RayActors` (`--backend ray`, the optional extra `crispdrive[ray]`): `workers` Ray actors, one CPU each, on a
-  local Ray started here or on an existing cluster (`--ray-address` / `RAY_ADDRESS`; docs/scaling-ray.md). The
+  local Ray started here or on an existing cluster (`--ray-address` / `RAY_ADDRESS`; docs/scaling.md, Ray). The
   actors are owned by this process: Ray ends them when it exits.
 
 Both give the same results for the same jobs (tests/utils/test_backends.py). A worker that dies mid-job (segfault,
@@ -235,7 +235,7 @@ def init_ray(address: str | None = None):
             ray.init(address=address)
     except ConnectionError as e:
         raise ValueError(f"--ray-address / RAY_ADDRESS {address!r}: no Ray cluster reachable there ({e}); start one "
-                         "with `ray start --head` (docs/scaling-ray.md) or leave both unset for a local Ray") from None
+                         "with `ray start --head` (docs/scaling.md, Ray) or leave both unset for a local Ray") from None
     return ray
 
 
@@ -272,7 +272,7 @@ class RayActors(Backend):
         cpus = int(self.ray.cluster_resources().get("CPU", 0))
         if self.workers > cpus:  # an actor that finds no CPU would wait for one for ever
             raise ValueError(f"--workers {self.workers}: the Ray cluster has {cpus} CPUs and each worker takes one; "
-                             f"use --workers {max(cpus, 1)} or fewer, or add nodes (docs/scaling-ray.md)")
+                             f"use --workers {max(cpus, 1)} or fewer, or add nodes (docs/scaling.md, Ray)")
         # max_restarts=-1: Ray restarts a dead actor process whenever it dies; how many crashes one batch may take
         # is this backend's max_restarts. max_task_retries=0: the lost job comes back as an error and is resubmitted
         # here, so that each crash is counted.
