@@ -38,11 +38,14 @@ def timed(fn, repeat: int) -> float:
     return (time.perf_counter() - t0) / repeat
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=10, help="frames of the synthetic clip to import")
+    ap.add_argument("--repeats", type=int, default=10, help="timed repeats of the preprocessing (10; 5 for the others)")
     ap.add_argument("--json", default=None)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.frames < 1 or args.repeats < 1:
+        ap.error(f"--frames {args.frames} and --repeats {args.repeats} must be >= 1")
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (900, 1600, 4), dtype=np.uint8) for _ in range(6)]
@@ -57,9 +60,9 @@ def main() -> None:
                 resize_rgb(f[:, :, 2::-1], (64, 64))
 
     res = {"machine": platform.node(), "threads": 1}
-    res["preprocess_ms"] = 1e3 * timed(lambda: preprocess("bgra"), 10)
-    res["preprocess_naive_ms"] = 1e3 * timed(lambda: preprocess("naive"), 5)
-    res["preprocess_jpeg20_ms"] = 1e3 * timed(lambda: preprocess("jpeg"), 5)
+    res["preprocess_ms"] = 1e3 * timed(lambda: preprocess("bgra"), args.repeats)
+    res["preprocess_naive_ms"] = 1e3 * timed(lambda: preprocess("naive"), max(1, args.repeats // 2))
+    res["preprocess_jpeg20_ms"] = 1e3 * timed(lambda: preprocess("jpeg"), max(1, args.repeats // 2))
     geo = GeoReference(49.0, 8.0)
     pts = np.stack([np.linspace(0, 200, 5), np.zeros(5)], 1)
     planner = RoutePlanner(pts, [4] * 5)
@@ -77,6 +80,7 @@ def main() -> None:
         print(f"{k:24s} {v:.2f}" if isinstance(v, float) else f"{k:24s} {v}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
+    return res
 
 
 if __name__ == "__main__":

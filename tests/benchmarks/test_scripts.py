@@ -259,3 +259,37 @@ def test_bad_size_arguments_are_refused_by_name(script, argv, named, capsys):
     with pytest.raises(SystemExit) as exit_:
         load_script(script).main(argv)
     assert exit_.value.code == 2 and named in capsys.readouterr().err
+
+
+def test_head_refit(wm_run, tmp_path):
+    out_json = tmp_path / "refit.json"
+    out = load_script("head_refit").main(["--wm", str(wm_run / "world_model"), "--others", "2", "--iters", "3",
+                                          "--weights", "1,5", "--json", str(out_json)])
+    assert out["collision_windows"] >= 1 and out["collision_episodes"] == 1  # the fixture's ParkedObstacle episode
+    assert out["target_reward_at_collision"] < 0  # a collision is priced
+    for path in ("post", "prior"):
+        assert 0 <= out[path]["trained_heads"]["cont_at_collision"] <= 1
+        for w in ("refit_w1", "refit_w5"):
+            r = out[path][w]
+            assert math.isfinite(r["fitted_reward_at_collision"]) and 0 <= r["fitted_cont_at_collision"] <= 1
+            assert 0 <= r["ordinary_steps_called_terminal"] <= 1
+    assert json.loads(out_json.read_text())["collision_episodes"] == 1
+    with pytest.raises(SystemExit):
+        load_script("head_refit").main(["--wm", str(wm_run / "world_model"), "--weights", "0"])
+
+
+def test_bench_torchrun(tmp_path):
+    out = load_script("bench_torchrun").main(["--procs", "1", "--batch", "2", "--steps", "2", "--repeats", "1",
+                                              "--episodes", "2", "--length", "12"])
+    (rate,) = out["rates"]["1"]
+    assert rate > 0 and out["ratio"]["1"] == 1.0
+    with pytest.raises(SystemExit):
+        load_script("bench_torchrun").main(["--procs", "3", "--batch", "2"])
+
+
+def test_bench_bench2drive(tmp_path):
+    out_json = tmp_path / "b2d.json"
+    out = load_script("bench_bench2drive").main(["--frames", "2", "--repeats", "1", "--json", str(out_json)])
+    for k in ("preprocess_ms", "preprocess_naive_ms", "preprocess_jpeg20_ms", "route_ms", "import_frames_per_s"):
+        assert math.isfinite(out[k]) and out[k] > 0, k
+    assert json.loads(out_json.read_text())["threads"] == 1
