@@ -31,7 +31,7 @@ from crispdrive.policy.config import get_preset as policy_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS
 from crispdrive.policy.ppo import build_actor_critic
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.utils.device import autocast, resolve_device, to_device
 from crispdrive.world_model.config import WorldModelConfig, get_preset

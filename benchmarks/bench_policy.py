@@ -22,7 +22,7 @@ import torch
 from crispdrive.policy.config import get_preset as policy_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.ppo import build_actor_critic, ppo_update
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.world_model.config import get_preset as wm_preset
 from crispdrive.world_model.measurements import D_MEAS
 from crispdrive.world_model.model import ObservedStates, WorldModel

@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss
 from crispdrive.world_model.config import WorldModelConfig, get_preset

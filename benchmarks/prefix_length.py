@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from crispdrive.data.format import read_static  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.policy.imagination import model_rate_sequences  # noqa: E402
-from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.world_model.train import frame_stride, load_world_model  # noqa: E402
 
 

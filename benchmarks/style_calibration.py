@@ -1,5 +1,5 @@
 """Style-space calibration on a collected dataset: per style s, how much more a step of the expert's driving earns
-than standing still (`crispdrive.policy.style.driving_margin`), and the mean of each reward term over the moving steps,
+than standing still (`crispdrive.core.style.driving_margin`), and the mean of each reward term over the moving steps,
 for this code's anchors and for the anchors before the calibration (`LEGACY_ANCHORS`).
 
 A negative margin means that style's reward is maximised by not driving: PPO and GRPO then learn to stop.
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from crispdrive.data.format import read_window, scan_episodes
-from crispdrive.policy.style import StyleSpace, driving_margin
+from crispdrive.core.style import StyleSpace, driving_margin
 from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
 
 STYLES = np.linspace(0.0, 1.0, 5)

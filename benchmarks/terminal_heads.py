@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from crispdrive.data.dataset import WindowDataset  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
-from crispdrive.policy.agent import check_style  # noqa: E402
-from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.core.style import check_style  # noqa: E402
+from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.world_model.train import frame_stride, load_world_model, step_keys  # noqa: E402
 
 

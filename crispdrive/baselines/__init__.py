@@ -16,4 +16,15 @@ def require_sb3() -> None:
         raise ValueError(SB3_INSTALL_HINT) from None
 
 
-__all__ = ["SB3_INSTALL_HINT", "require_sb3"]
+def sb3_agent_from_path(path: str):
+    """The agent of the spec `sb3:PATH` (registered by crispdrive/agents.py): the baseline of a train-model-free run
+    directory or one of its .zip files."""
+    if not path:
+        raise ValueError(f"agent {'sb3:' + path!r}: give a path after 'sb3:' (a train-model-free run directory or a .zip)")
+    require_sb3()
+    from .model_free import SB3Agent
+
+    return SB3Agent(path)
+
+
+__all__ = ["SB3_INSTALL_HINT", "require_sb3", "sb3_agent_from_path"]

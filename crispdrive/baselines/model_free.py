@@ -45,8 +45,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 from torch import nn
 
-from ..eval.agents import Agent, CameraObservation
-from ..policy.style import StyleSpace
+from ..core.agent import Agent, CameraObservation
+from ..core.style import StyleSpace
 from ..sim.config import RewardWeights, SimConfig
 from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES, parse_scenarios

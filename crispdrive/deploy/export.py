@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..eval.agents import CameraObservation
+from ..core.agent import CameraObservation
 from ..utils.atomic import atomic_write_bytes
 from . import require
 from .graph import AgentStep

@@ -19,7 +19,7 @@ enters the window, e~ is computed over its valid slots (`decision_representation
 — the deterministic action evaluation drives with — is clamped to [-1, 1]. Which phase steps and the mean of the
 applied actions are the caller's bookkeeping (`crispdrive.deploy.runtime.OnnxAgent`).
 
-The style s enters as a number: g_style(s) and its normalisation (`crispdrive.policy.style.StyleSpace`) are computed
+The style s enters as a number: g_style(s) and its normalisation (`crispdrive.core.style.StyleSpace`) are computed
 here in float64 from the space's constants, so the style can change at run time without re-export.
 """
 
@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..policy.inputs import observed_measurements, with_observed
-from ..policy.style import StyleSpace
+from ..core.style import StyleSpace
 from ..world_model.measurements import measurement_vector
 from ..world_model.model import WorldModel
 from .runtime import INPUT_NAMES, OUTPUT_NAMES  # noqa: F401  (the graph's names, re-exported)

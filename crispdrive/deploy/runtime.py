@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..eval.agents import Agent, CameraObservation
+from ..core.agent import Agent, CameraObservation
+from ..core.style import DEFAULT_STYLE, check_style  # noqa: F401 (re-exported: the style an agent defaults to)
 from . import require
 
 # This module imports neither torch nor the model code: a vehicle computer needs numpy and onnxruntime only.
@@ -23,19 +24,8 @@ INPUT_NAMES = ("images", "extrinsics", "speed", "command", "target_point", "prev
 OUTPUT_NAMES = ("action", "new_state", "new_valid")
 METADATA_KEY = "crispdrive"
 FORMAT_VERSION = 1
-DEFAULT_STYLE = 0.5  # moderate, as crispdrive.policy.agent.check_style defaults
 
 
-def check_style(style: float | None) -> float:
-    """The style s in [0, 1] (None: moderate); ValueError otherwise (as `crispdrive.policy.agent.check_style`)."""
-    s = DEFAULT_STYLE if style is None else style
-    try:
-        s = float(s)
-    except (TypeError, ValueError):
-        raise ValueError(f"style {style!r} must be a number in [0, 1]") from None
-    if not np.isfinite(s) or not 0.0 <= s <= 1.0:
-        raise ValueError(f"style {style!r} must be finite and in [0, 1] (0 conservative, 1 aggressive)")
-    return s
 _DTYPES = {"tensor(float)": np.float32, "tensor(int64)": np.int64, "tensor(uint8)": np.uint8,
            "tensor(double)": np.float64}
 
@@ -162,4 +152,11 @@ class OnnxAgent(Agent):
         return a.copy()
 
 
-__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "METADATA_KEY", "FORMAT_VERSION", "OnnxPolicy", "OnnxAgent", "check_style"]
+def onnx_agent_from_path(path: str) -> OnnxAgent:
+    """The agent of the spec `onnx:FILE` (registered by crispdrive/agents.py)."""
+    if not path:
+        raise ValueError(f"agent {'onnx:' + path!r}: give a path after 'onnx:' (a file written by crispdrive export)")
+    return OnnxAgent(path)
+
+
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "METADATA_KEY", "FORMAT_VERSION", "OnnxPolicy", "OnnxAgent", "check_style", "onnx_agent_from_path"]

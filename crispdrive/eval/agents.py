@@ -1,62 +1,19 @@
-"""One agent interface for the expert, the baselines and learned policies.
-
-A camera-only `Agent` receives a `CameraObservation` — exactly what it may see: the camera images, the rig's
-extrinsics and intrinsics, the ego speed, the route command and the next target point. A `PrivilegedAgent` (the
-expert, and nothing else) additionally receives the simulator's ground-truth `World`; the runner only ever hands the
-world to agents that declare `privileged = True`.
+"""The agents evaluation drives, made from a spec string (`make_agent`): the built-in ones (the privileged expert
+and three fixed agents) and the kinds the packages above register (`register_agent_kind`) — a policy run
+(crispdrive.policy), a model-free baseline `sb3:PATH` (crispdrive.baselines), an exported agent `onnx:FILE`
+(crispdrive.deploy). The registering is done in one place, crispdrive/agents.py, which `import crispdrive` runs:
+this package imports none of them. The interface itself (`Agent`, `CameraObservation`, `PrivilegedAgent`) lives in
+crispdrive.core.agent.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class CameraObservation:
-    images: np.ndarray  # (N_cam, H, W, 3) uint8
-    extrinsics: np.ndarray  # (N_cam, 3, 4) camera-to-ego
-    intrinsics: np.ndarray  # (N_cam, 3, 3)
-    speed: float  # m/s
-    command: int  # Bench2Drive road option minus 1 (0..5)
-    target_point: np.ndarray  # (2,) metres in the ego frame (x forward, y right)
-    timestamp: float  # seconds since the route started
-
-
-class Agent(ABC):
-    """Camera-only agent. `act` returns (steer, throttle_brake) in [-1, 1]."""
-
-    name = "agent"
-    privileged = False
-    needs_images = True
-    identity: dict | None = None  # a learned agent's checkpoint (stage, step, ckpt_id); None for fixed agents
-
-    def setup(self, style: float | None = None) -> None:
-        self.style = style
-
-    def reset(self, route_id: str, seed: int) -> None:  # called before every route
-        pass
-
-    @abstractmethod
-    def act(self, obs: CameraObservation) -> np.ndarray: ...
-
-    def close(self) -> None:
-        pass
-
-
-class PrivilegedAgent(Agent):
-    """An agent that drives from ground truth. Only the expert is one."""
-
-    privileged = True
-
-    def act(self, obs: CameraObservation) -> np.ndarray:  # pragma: no cover - guarded by the runner
-        raise RuntimeError(f"{self.name} is privileged: the runner calls act_privileged(obs, world)")
-
-    @abstractmethod
-    def act_privileged(self, obs: CameraObservation, world) -> np.ndarray: ...
+from ..core.agent import Agent, CameraObservation, PrivilegedAgent
 
 
 class ExpertAgent(PrivilegedAgent):
@@ -135,37 +92,58 @@ class LaneKeepAgent(Agent):
 BUILTIN_AGENTS = {"expert": ExpertAgent, "random": RandomAgent, "constant": ConstantAgent, "lane-keep": LaneKeepAgent}
 
 
-def make_agent(spec: str) -> Agent:
-    """`expert`, `random`, `constant`, `lane-keep`, a run directory with a policy checkpoint (its newest policy:
-    GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage), or `sb3:PATH` — the model-free PPO
-    baseline (crispdrive.baselines.model_free) of a train-model-free run directory or one of its .zip files, or
+@dataclass(frozen=True)
+class AgentKind:
+    """A kind of agent spec the packages above evaluation provide. `prefix` "sb3:" matches the specs that start with
+    it and `factory` gets the rest; the prefix "" is the path kind (a run directory, `RUN#stage`): its factory gets
+    the whole spec and returns None when the spec is not one of its paths. `usage` is how the kind is written, for
+    the error on an unknown spec. Evaluation's spawned workers get the same kinds: `import crispdrive` registers them
+    (crispdrive/agents.py)."""
+
+    prefix: str
+    factory: Callable[[str], Agent | None]
+    usage: str
+
+
+_KINDS: dict[str, AgentKind] = {}
+
+
+def register_agent_kind(prefix: str, factory: Callable[[str], Agent | None], usage: str) -> None:
+    """Let `make_agent` make the agents of `prefix` (see `AgentKind`); registering a prefix again replaces it."""
+    if not isinstance(prefix, str) or (prefix and not prefix.endswith(":")) or prefix in BUILTIN_AGENTS:
+        raise ValueError(f"agent kind prefix {prefix!r} must be '' (the path kind) or a name ending in ':' other "
+                         f"than the built-in agents {', '.join(BUILTIN_AGENTS)}")
+    if not callable(factory):
+        raise ValueError(f"agent kind {prefix!r}: factory {factory!r} is not callable")
+    _KINDS[prefix] = AgentKind(prefix, factory, usage)
+
+
+def agent_kinds() -> tuple[AgentKind, ...]:
+    """The registered kinds, in the order they were registered."""
+    return tuple(_KINDS.values())
+
+
+def make_agent(spec: str, kinds: tuple[AgentKind, ...] | None = None) -> Agent:
+    """`expert`, `random`, `constant`, `lane-keep`, or a spec of a registered kind (`kinds`: these instead of the
+    registered ones). crispdrive/agents.py registers a run directory with a policy checkpoint (its newest policy:
+    GRPO when fine-tuned, else PPO; `RUN#ppo` / `RUN#grpo` picks one stage), `sb3:PATH` — the model-free PPO
+    baseline (crispdrive.baselines.model_free) of a train-model-free run directory or one of its .zip files, and
     `onnx:FILE` — an agent exported by `crispdrive export` run on onnxruntime (crispdrive.deploy.runtime)."""
     if spec in BUILTIN_AGENTS:
         return BUILTIN_AGENTS[spec]()
-    if spec.startswith("sb3:"):
-        path = spec[len("sb3:"):]
-        if not path:
-            raise ValueError(f"agent {spec!r}: give a path after 'sb3:' (a train-model-free run directory or a .zip)")
-        from ..baselines import require_sb3
+    kinds = agent_kinds() if kinds is None else tuple(kinds)
+    for kind in kinds:
+        if kind.prefix and spec.startswith(kind.prefix):
+            return kind.factory(spec[len(kind.prefix):])
+    for kind in kinds:
+        if not kind.prefix:
+            agent = kind.factory(spec)
+            if agent is not None:
+                return agent
+    forms = [", ".join(BUILTIN_AGENTS)] + [k.usage for k in kinds]
+    listed = forms[0] if len(forms) == 1 else ", ".join(forms[:-1]) + " or " + forms[-1]
+    raise ValueError(f"unknown agent {spec!r}: use one of {listed}")
 
-        require_sb3()
-        from ..baselines.model_free import SB3Agent
 
-        return SB3Agent(path)
-    if spec.startswith("onnx:"):
-        path = spec[len("onnx:"):]
-        if not path:
-            raise ValueError(f"agent {spec!r}: give a path after 'onnx:' (a file written by crispdrive export)")
-        from ..deploy.runtime import OnnxAgent
-
-        return OnnxAgent(path)
-    path, _, stage = spec.partition("#")
-    if not Path(path).exists():
-        raise ValueError(f"unknown agent {spec!r}: use one of {', '.join(BUILTIN_AGENTS)}, a path to a run "
-                         "directory holding a policy checkpoint, sb3:PATH (a model-free baseline run) or onnx:FILE "
-                         "(an exported agent)")
-    if stage not in ("", "ppo", "grpo"):
-        raise ValueError(f"agent {spec!r}: the stage after '#' must be ppo or grpo")
-    from ..policy.agent import PolicyAgent
-
-    return PolicyAgent(path, stage or "newest")
+__all__ = ["Agent", "CameraObservation", "PrivilegedAgent", "ExpertAgent", "RandomAgent", "ConstantAgent",
+           "LaneKeepAgent", "BUILTIN_AGENTS", "AgentKind", "register_agent_kind", "agent_kinds", "make_agent"]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import math
 import time
 from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.style import NAMED_STYLES, check_style
 from ..sim.config import SimConfig
 from .agents import Agent, CameraObservation, make_agent
 from .bench import Bench, RouteSpec
@@ -32,7 +32,6 @@ from ..utils.settings import check_same_settings
 from ..utils.workers import Interrupted, stop_pool, worker_pool
 from .log import RouteLog
 
-NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
 RESULTS_FORMAT = "crispdrive-leaderboard-checkpoint"
 RESULTS_VERSION = 1
 
@@ -46,9 +45,7 @@ def parse_style(spec: str) -> tuple[str, float]:
         s = float(key)
     except ValueError:
         raise ValueError(f"--style {spec!r}: use conservative, moderate, aggressive or a number in [0, 1]") from None
-    if not (math.isfinite(s) and 0.0 <= s <= 1.0):
-        raise ValueError(f"--style {spec!r}: a style value must be a finite number in [0, 1]")
-    return f"s={s:g}", s
+    return f"s={s:g}", check_style(s, f"--style {spec!r}: a style value")
 
 
 # ---------------------------------------------------------------------------------------------------- one route

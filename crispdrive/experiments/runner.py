@@ -351,7 +351,7 @@ ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measureme
 def _wm_key_dict(cfg) -> dict:
     """A world model's run key: its config and, unless they are the first anchors (runs made before the record),
     the style space its reward head learns — new anchors train new world models instead of reusing refused ones."""
-    from ..policy.style import StyleSpace
+    from ..core.style import StyleSpace
 
     space = StyleSpace()
     return cfg.to_dict() if space == StyleSpace.legacy() else {**cfg.to_dict(), "style_space": space.record()}
@@ -400,7 +400,7 @@ class _OneThread:
 
 def agent_step_latency(run: Path, stage: str, sim, repeats: int) -> dict:
     """Median ms of one control step of the camera-only agent (images -> action) at batch 1 on one CPU thread."""
-    from ..eval.agents import CameraObservation
+    from ..core.agent import CameraObservation
     from ..policy.agent import PolicyAgent
     from ..sim import make_env
 
@@ -427,7 +427,7 @@ def imagination_latency(run: Path, cfg, repeats: int) -> dict:
 
     from ..policy.imagination import StartStates, imagine_batch
     from ..policy.ppo import load_policy
-    from ..policy.style import StyleSpace
+    from ..core.style import StyleSpace
     from ..world_model.train import load_world_model
 
     model = load_world_model(run / "world_model").eval()

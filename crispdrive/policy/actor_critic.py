@@ -12,7 +12,8 @@ import torch
 from torch import Tensor, nn
 
 from .distributions import RAW_DIM, BetaAction
-from .style import StyleEncoder, StyleSpace
+from ..core.style import StyleSpace
+from ..world_model.heads import StyleEncoder
 
 
 def _mlp(d_in: int, hidden: int, d_out: int, layers: int) -> nn.Sequential:

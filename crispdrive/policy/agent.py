@@ -29,25 +29,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..eval.agents import Agent, CameraObservation
 from ..world_model.measurements import measurement_vector
 from ..world_model.train import check_world_model_styles, frame_stride, load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .inputs import observed_measurements, with_observed
-from .style import NAMED_STYLES, StyleSpace
-
-
-def check_style(style: float | None) -> float:
-    s = NAMED_STYLES["moderate"] if style is None else style
-    try:
-        s = float(s)
-    except (TypeError, ValueError):
-        raise ValueError(f"style {style!r} must be a number in [0, 1]") from None
-    if not np.isfinite(s) or not 0.0 <= s <= 1.0:
-        raise ValueError(f"style {style!r} must be finite and in [0, 1] (0 conservative, 1 aggressive)")
-    return s
+from ..core.agent import Agent, CameraObservation
+from ..core.style import StyleSpace, check_style
 
 
 def load_parts(run_dir: Path) -> tuple:
@@ -159,3 +148,14 @@ def _seeded_sample(dist, generator: torch.Generator) -> torch.Tensor:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return dist.sample()
+
+
+def policy_agent_from_spec(spec: str) -> PolicyAgent | None:
+    """The agent of a path spec (registered by crispdrive/agents.py): `RUN` (its newest policy: GRPO when fine-tuned,
+    else PPO) or `RUN#ppo` / `RUN#grpo`; None when `RUN` does not exist (not a spec of this kind)."""
+    path, _, stage = spec.partition("#")
+    if not Path(path).exists():
+        return None
+    if stage not in ("", "ppo", "grpo"):
+        raise ValueError(f"agent {spec!r}: the stage after '#' must be ppo or grpo")
+    return PolicyAgent(path, stage or "newest")

@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from ..world_model.config import POLICY_INPUT_KINDS as POLICY_INPUTS  # the kinds the world model provides
+
 PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before GRPO
-POLICY_INPUTS = ("features", "features_meas", "features_road", "e_tilde")
 START_STATES = ("samples", "means")  # how PPO's start states are filtered (StartStates.build)
 BC_STYLES = ("auto", "random")  # the style the expert-action term conditions an expert step on
 BC_DIMS = ("both", "steer")  # the action dimensions the expert-action term imitates (losses.expert_action_nll)

@@ -46,7 +46,7 @@ from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
 from .lineage import check_ppo_lineage, check_same_network, ppo_identity, world_model_identity
 from .ppo import CODE_VERSION, check_world_model, load_policy, policy_wm_architecture
-from .style import StyleSpace
+from ..core.style import StyleSpace
 
 
 @dataclass(frozen=True)

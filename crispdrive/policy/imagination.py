@@ -31,7 +31,7 @@ from ..world_model.train import AnyWorldModel, frame_stride
 from .actor_critic import ActorCritic, style_tensor
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
-from .style import StyleSpace
+from ..core.style import StyleSpace
 
 
 def _agent_filter(model: AnyWorldModel, batch: dict):

@@ -36,7 +36,7 @@ from .inputs import D_MEAS
 from .lineage import check_ppo_lineage, check_same_network, check_world_model_lineage, world_model_identity
 from .losses import (clip_expert_labels, continuation_weights, expert_action_nll, gae, normalise_advantages,
                      ppo_policy_loss, value_loss)
-from .style import StyleSpace
+from ..core.style import StyleSpace
 
 CODE_VERSION = "crispdrive-policy-1"
 

@@ -6,29 +6,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """Weights of the paper's reward R_t = r_wpt + r_dest + r_time + r_smooth + r_col + r_dev (Sec. III-B-2).
-
-    v_tgt, alpha_smooth and alpha_time are shared by all styles; [alpha_col, alpha_dev, alpha_dest, alpha_wpt] is the
-    style configuration. These defaults are a moderate style; episodes log raw quantities so any weights can be
-    applied later (`crispdrive.sim.reward.reward_terms`).
-    """
-
-    alpha_wpt: float = 0.5  # per checkpoint passed (checkpoints every 5 m)
-    alpha_dest: float = 10.0
-    alpha_time: float = 0.05
-    alpha_smooth: float = 0.02
-    v_tgt: float = 8.0  # m/s
-    alpha_col: float = 1.0  # per m/s of ego speed at the collision
-    alpha_dev: float = 0.5  # per metre beyond 0.5 m off the lane centre
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"RewardWeights.{f.name}={v!r} must be a finite number >= 0")
+from ..core.reward import RewardWeights  # noqa: F401  (its home is crispdrive.core.reward)
 
 
 @dataclass(frozen=True)

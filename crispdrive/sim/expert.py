@@ -17,11 +17,11 @@ is asked to drive in (docs/design.md, "Style-conditioned demonstrations").
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 
+from ..core.style import check_style
 from .actors import ActorClass, Pedestrian, StaticObstacle, TrafficVehicle, idm_acceleration
 from .rules import RED, YELLOW
 
@@ -84,10 +84,8 @@ AGGRESSIVE_DRIVING = DrivingStyle(speed_factor=1.2, lat_accel=2.6, accel=3.2, ti
 
 
 def check_expert_style(s) -> float:
-    if isinstance(s, bool) or not isinstance(s, (int, float, np.floating, np.integer)) or not math.isfinite(s) \
-            or not 0.0 <= float(s) <= 1.0:
-        raise ValueError(f"expert style={s!r} must be a finite number in [0, 1] (or None for the unchanged expert)")
-    return float(s)
+    """The expert's style s (not None: None is the unchanged expert, handled by the callers)."""
+    return check_style(s, "expert style")
 
 
 def driving_style(s: float | None) -> DrivingStyle:

@@ -32,11 +32,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..policy.config import POLICY_INPUTS as POLICY_INPUT_KINDS
-from ..policy.style import StyleEncoder, StyleSpace
-from .config import WorldModelConfig
+from ..core.style import StyleSpace
+from .config import POLICY_INPUT_KINDS, WorldModelConfig
 from .encoder import MultiCameraEncoder
-from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
+from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead, StyleEncoder
 from .losses import (LatentRecon, LossOutput, batch_measurements, head_terms, kl_with_free_nats, reward_targets,
                      step_mask, weighted_heads)
 from .measurements import D_MEAS

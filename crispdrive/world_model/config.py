@@ -8,6 +8,10 @@ from typing import Any
 
 from ..utils.device import AMP_MODES
 
+# The features the world model offers the policy (`policy_input`, crispdrive.world_model.model.policy_input):
+# its decision feature, with the decoded measurements, with the road-user readout, or e~ alone.
+POLICY_INPUT_KINDS = ("features", "features_meas", "features_road", "e_tilde")
+
 TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 RELEVANCE_LABELS = ("none", "random", "dist", "ttc", "dist_ttc")

@@ -16,6 +16,19 @@ from torch import Tensor, nn
 from .config import WorldModelConfig
 
 
+class StyleEncoder(nn.Module):
+    """f_psi: a two-layer SiLU MLP from the normalised style configuration (crispdrive.core.style.StyleSpace.normalise)
+    to the style embedding c. The world model's reward head reads it (c_alpha); the policy has its own copy
+    (crispdrive.policy.actor_critic)."""
+
+    def __init__(self, d_out: int, d_in: int = 5, hidden: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(d_in, hidden), nn.SiLU(), nn.Linear(hidden, d_out))
+
+    def forward(self, alpha_norm: Tensor) -> Tensor:
+        return self.net(alpha_norm)
+
+
 def mlp(d_in: int, hidden: int, d_out: int, layers: int = 2) -> nn.Sequential:
     mods: list[nn.Module] = []
     d = d_in

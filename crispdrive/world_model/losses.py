@@ -24,7 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..policy.style import StyleSpace, reward_from_raw
+from ..core.reward import reward_from_raw
+from ..core.style import StyleSpace
 from ..data.timescale import STEP_VALID, SUBSTEP_VALID
 from ..sim.reward import RAW_NAMES
 from ..utils.distributed import batch_rand

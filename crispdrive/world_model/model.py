@@ -28,11 +28,9 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
-from ..policy.config import POLICY_INPUTS as POLICY_INPUT_KINDS
-from ..policy.style import StyleEncoder
-from .config import WorldModelConfig
+from .config import POLICY_INPUT_KINDS, WorldModelConfig
 from .encoder import MultiCameraEncoder
-from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead
+from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead, StyleEncoder
 from .measurements import D_MEAS, with_decoded_measurements
 from .road_users import D_ROAD, with_road_readout
 from .relevance import RelevanceOutput, decision_representation, make_relevance

@@ -41,7 +41,7 @@ import torch
 from ..data.dataset import WindowDataset
 from ..data.format import scan_episodes
 from ..data.timescale import DEFAULT_CONTROL_HZ, episode_control_hz, model_stride
-from ..policy.style import StyleSpace, check_style_space
+from ..core.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
 from ..utils.device import autocast, resolve_device, to_device  # noqa: F401 (resolve_device: re-exported)
 from ..utils.distributed import Dist, batch_shard, current

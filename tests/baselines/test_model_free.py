@@ -20,7 +20,8 @@ from crispdrive.cli.baseline import register  # noqa: E402
 from crispdrive.eval.agents import CameraObservation, make_agent  # noqa: E402
 from crispdrive.eval.bench import RouteSpec  # noqa: E402
 from crispdrive.eval.runner import run_route  # noqa: E402
-from crispdrive.policy.style import StyleSpace, reward_from_raw  # noqa: E402
+from crispdrive.core.reward import reward_from_raw  # noqa: E402
+from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.sim.reward import RAW_NAMES, total_reward  # noqa: E402
 from crispdrive.sim.seeds import EVAL_SEEDS, TRAIN_SEEDS  # noqa: E402
 from crispdrive.world_model.measurements import measurement_vector  # noqa: E402

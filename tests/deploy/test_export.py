@@ -191,6 +191,6 @@ def test_the_runtime_needs_neither_torch_nor_the_model_code():
             "print(sorted(m for m in ('torch', 'crispdrive.world_model', 'crispdrive.policy') if m in sys.modules)); "
             "print(r.OnnxAgent.__mro__[1].__name__, r.check_style(None))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
-    from crispdrive.policy.style import NAMED_STYLES
+    from crispdrive.core.style import NAMED_STYLES
 
     assert out[0] == "[]" and out[1] == f"Agent {NAMED_STYLES['moderate']}"

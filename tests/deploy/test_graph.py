@@ -9,7 +9,7 @@ import torch
 from crispdrive.deploy.export import synthetic_observations, untrained_agent
 from crispdrive.deploy.graph import AgentStep, StyleFeatures
 from crispdrive.policy.actor_critic import style_tensor
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 
 
 def test_style_features_are_the_style_spaces():

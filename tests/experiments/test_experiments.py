@@ -187,7 +187,7 @@ def test_world_model_keys_change_with_the_style_anchors(monkeypatch):
     """A world model trained on other style anchors is refused by the policy stages, so the runner must not reuse
     it: the key holds the style space (except for the first anchors, whose runs had no record)."""
     from crispdrive.experiments import runner
-    from crispdrive.policy import style
+    from crispdrive.core import style
     from crispdrive.world_model.config import get_preset as wm_preset
 
     cfg = wm_preset("debug")

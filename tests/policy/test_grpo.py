@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from crispdrive.policy.actor_critic import ActorCritic
-from crispdrive.policy.agent import PolicyAgent, check_style
+from crispdrive.core.style import check_style
+from crispdrive.policy.agent import PolicyAgent
 from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.grpo import finetune, group_advantages, grpo_step
 from crispdrive.policy.ppo import load_policy, train_policy
@@ -43,7 +44,7 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
     ref.load_state_dict(ac.state_dict())
     group = [_traj(20, 4, 0.0, 1), _traj(20, 4, 10.0, 2)]
     from crispdrive.policy.actor_critic import style_tensor
-    from crispdrive.policy.style import StyleSpace
+    from crispdrive.core.style import StyleSpace
 
     _, an = style_tensor(StyleSpace(), 0.3)
     with torch.no_grad():

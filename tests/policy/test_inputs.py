@@ -14,7 +14,7 @@ from crispdrive.policy.config import get_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS, observed_measurements, with_observed
 from crispdrive.policy.ppo import build_actor_critic, load_policy, train_policy
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.world_model.train import load_world_model
 
 CPU = torch.device("cpu")

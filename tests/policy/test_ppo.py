@@ -12,7 +12,7 @@ from crispdrive.policy.actor_critic import ActorCritic
 from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.imagination import Rollout, StartStates
 from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.train import load_world_model
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss
 from crispdrive.world_model.config import get_preset
 

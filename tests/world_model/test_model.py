@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from crispdrive.policy.style import StyleSpace
+from crispdrive.core.style import StyleSpace
 from crispdrive.world_model.config import RELEVANCE_KINDS, TEMPORAL_KINDS, get_preset
 from crispdrive.world_model.losses import (continuation_nll, label_grid, relevance_targets, reward_mse,
                                            terminal_weights, world_model_loss)

@@ -10,7 +10,8 @@ from crispdrive.data.dataset import WindowDataset
 from crispdrive.data.format import read_window
 from crispdrive.data.timescale import STEP_VALID, SUBSTEP_VALID
 from crispdrive.policy.config import PRESETS as POLICY_PRESETS
-from crispdrive.policy.style import StyleSpace, reward_from_raw
+from crispdrive.core.reward import reward_from_raw
+from crispdrive.core.style import StyleSpace
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.config import PRESETS, config_from_record, get_preset
 from crispdrive.world_model.losses import reward_targets, world_model_loss

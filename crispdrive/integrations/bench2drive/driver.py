@@ -42,7 +42,7 @@ import numpy as np
 
 from ...data.bench2drive import (CARLA_MAX_STEER_DEG, action_to_carla, bgra_resized_to_rgb, jpeg_roundtrip,
                                  resize_rgb)
-from ...eval.agents import CameraObservation
+from ...core.agent import CameraObservation
 from ...sim.labels import to_ego_frame
 from .geo import DEFAULT_LAT_REF, DEFAULT_LON_REF, GeoReference, RoutePlanner, fit_geo_reference
 from .rig import camera_size, check_geometry, sensor_suite, trained_geometry
@@ -66,7 +66,7 @@ class AgentConfig:
     flush_every: int = 20  # ticks between writes of metric_info.json
 
     def __post_init__(self) -> None:
-        from ...policy.agent import check_style
+        from ...core.style import check_style
 
         if not isinstance(self.run, str) or not self.run:
             raise ValueError(f"agent config: run={self.run!r} must name a run directory")

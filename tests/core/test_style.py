@@ -1,4 +1,5 @@
-"""The style configuration space: g_style, normalisation, and torch rescoring equal to the simulator's terms."""
+"""The style (crispdrive.core.style): the one validator, g_style, normalisation, and torch rescoring equal to the
+simulator's terms."""
 
 from __future__ import annotations
 
@@ -6,7 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from crispdrive.policy.style import StyleEncoder, StyleSpace, reward_from_raw
+from crispdrive.core.reward import reward_from_raw
+from crispdrive.core.style import StyleSpace
+from crispdrive.world_model.heads import StyleEncoder
 from crispdrive.sim.reward import RAW_NAMES, total_reward
 
 
@@ -67,7 +70,7 @@ def _expert_like_raw(n: int = 300, speed: float = 8.0) -> dict:
 
 
 def test_every_style_earns_more_driving_than_standing_still():
-    from crispdrive.policy.style import driving_margin
+    from crispdrive.core.style import driving_margin
 
     raw = _expert_like_raw()
     speed = raw["v_parallel"]
@@ -89,7 +92,7 @@ def test_only_the_aggressive_end_gains_from_speed_above_target():
 
 
 def test_world_model_of_another_style_space_is_refused():
-    from crispdrive.policy.style import check_style_space
+    from crispdrive.core.style import check_style_space
 
     check_style_space(StyleSpace().record(), "w")  # its own record passes
     with pytest.raises(ValueError, match="style space conservative=\\[5.0, 2.0, 5.0, 0.3\\].*train the world model"):
@@ -97,3 +100,41 @@ def test_world_model_of_another_style_space_is_refused():
     other = {**StyleSpace().record(), "aggressive": [0.2, 0.1, 20.0, 3.0]}
     with pytest.raises(ValueError, match="the world model in Y"):
         check_style_space(other, "the world model in Y")
+
+
+@pytest.mark.parametrize("good,expected", [(None, 0.5), (0, 0.0), (1, 1.0), (0.25, 0.25), (np.float32(0.5), 0.5),
+                                           (np.int64(1), 1.0), (np.array(0.75), 0.75)])
+def test_check_style_accepts_numbers_in_the_unit_interval(good, expected):
+    from crispdrive.core.style import check_style
+
+    s = check_style(good)
+    assert type(s) is float and s == expected
+
+
+@pytest.mark.parametrize("bad,msg", [(-0.1, "must be finite and in"), (1.5, "must be finite and in"),
+                                     (float("nan"), "must be finite"), (float("inf"), "must be finite"),
+                                     (True, "must be a number"), ("0.5", "must be a number"),
+                                     ([0.5], "must be a number")])
+def test_check_style_refuses_naming_the_value(bad, msg):
+    from crispdrive.core.style import check_style
+
+    with pytest.raises(ValueError, match=rf"^the thing {bad!r}".replace("[", "\\[").replace("(", "\\(") + ".*" + msg):
+        check_style(bad, "the thing")
+
+
+def test_every_style_boundary_uses_the_one_validator(monkeypatch):
+    """The expert, the evaluation's --style, StyleSpace.alpha, the learned and the exported agents all refuse a bad
+    style through crispdrive.core.style.check_style (one message for all)."""
+    from crispdrive.deploy import runtime
+    from crispdrive.eval.runner import parse_style
+    from crispdrive.policy import agent
+    from crispdrive.sim.expert import ExpertConfig, driving_style
+
+    for call in (lambda: driving_style(1.5), lambda: ExpertConfig(style=1.5), lambda: parse_style("1.5"),
+                 lambda: StyleSpace().alpha(np.array([0.2, 1.5])), lambda: runtime.check_style(1.5),
+                 lambda: agent.check_style(1.5)):
+        with pytest.raises(ValueError, match=r"1\.5.* must be finite and in \[0, 1\] \(0 conservative, 1 aggressive\)"):
+            call()
+    from crispdrive.core import style
+
+    assert runtime.check_style is agent.check_style is style.check_style

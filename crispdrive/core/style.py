@@ -1,8 +1,11 @@
-"""The style configuration space (paper Sec. III-B-2, eqs. style_configuration and style_normalization).
+"""The driving style: its names, its one validator and the style configuration space (paper Sec. III-B-2, eqs.
+style_configuration and style_normalization).
 
 A scalar style s in [0, 1] maps to a reward configuration alpha = [alpha_col, alpha_dev, alpha_dest, alpha_wpt] =
 g_style(s); v_tgt, alpha_smooth and alpha_time are shared by all styles. Conservative, Moderate and Aggressive are the
-points s = 0, 0.5, 1 of one continuous space, not separate policies.
+points s = 0, 0.5, 1 of one continuous space, not separate policies. Every place that takes a style value (the
+expert, the evaluation's --style, the learned and the exported agents, StyleSpace.alpha) checks it with
+`check_style`.
 
 Choices the paper leaves open (docs/design.md):
 - g_style interpolates each coefficient log-linearly between a calibrated conservative and aggressive anchor, so the
@@ -12,23 +15,41 @@ Choices the paper leaves open (docs/design.md):
 - Normalisation: v_tgt is min-max normalised linearly over its training bounds; the coefficients spanning orders of
   magnitude (J_rw = {col, dev}) are log-transformed and min-max normalised, as the equation writes; alpha_dest and
   alpha_wpt, which the equation does not place in J_rw, are min-max normalised linearly.
+
+NumPy only (no torch): the ONNX runtime (crispdrive.deploy.runtime) validates styles with it.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from torch import Tensor, nn
 
-from ..sim.config import RewardWeights
+from .reward import RewardWeights, total_reward
 
 STYLE_KEYS = ("alpha_col", "alpha_dev", "alpha_dest", "alpha_wpt")
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
+DEFAULT_STYLE = NAMED_STYLES["moderate"]
 # The anchors of world models trained before their checkpoints recorded the style space (crispdrive-wm-2 and older):
 # under their conservative end, standing still out-earned driving the expert's routes (BENCHMARKS.md).
 LEGACY_ANCHORS = {"conservative": [5.0, 2.0, 5.0, 0.3], "aggressive": [0.2, 0.2, 20.0, 1.0]}
+
+
+def check_style(style, what: str = "style") -> float:
+    """The style s as a float in [0, 1]; None = moderate (0.5). A ValueError names `what` and the value otherwise:
+    a bool, a string (parse a command-line style with crispdrive.eval.runner.parse_style) or anything not a real
+    number, NaN, inf or a number outside [0, 1]."""
+    s = DEFAULT_STYLE if style is None else style
+    if isinstance(s, np.ndarray) and s.ndim == 0:
+        s = s[()]
+    if isinstance(s, (bool, np.bool_)) or not isinstance(s, numbers.Real):
+        raise ValueError(f"{what} {style!r} must be a number in [0, 1] (0 conservative, 1 aggressive)")
+    s = float(s)
+    if not math.isfinite(s) or not 0.0 <= s <= 1.0:
+        raise ValueError(f"{what} {style!r} must be finite and in [0, 1] (0 conservative, 1 aggressive)")
+    return s
 
 
 @dataclass(frozen=True)
@@ -52,8 +73,9 @@ class StyleSpace:
     def alpha(self, s: float | np.ndarray) -> np.ndarray:
         """g_style(s): (..., 4) = [alpha_col, alpha_dev, alpha_dest, alpha_wpt]."""
         s = np.asarray(s, np.float64)
-        if not np.all(np.isfinite(s)) or np.any((s < 0) | (s > 1)):
-            raise ValueError(f"style s={s.tolist()!r} must be finite and in [0, 1]")
+        bad = ~(np.isfinite(s) & (s >= 0.0) & (s <= 1.0))
+        if bad.any():
+            check_style(s[bad].reshape(-1)[0].item(), f"style s={s.tolist()!r}: s")
         lo, hi = np.log(self.conservative), np.log(self.aggressive)
         return np.exp((1.0 - s)[..., None] * lo + s[..., None] * hi)
 
@@ -94,10 +116,8 @@ def driving_margin(raw: dict, speed: np.ndarray, styles: np.ndarray, space: Styl
                    min_speed: float = 3.0) -> np.ndarray:
     """Calibration diagnostic, per style s: the mean reward R_t of the logged steps driven at >= `min_speed` minus the
     reward of standing still in the lane (-alpha_time; r_smooth is 0 at v = 0 and nothing is passed). Positive at
-    every s = no style is better off not driving. `raw`: the logged raw quantities (crispdrive.sim.reward.RAW_NAMES),
+    every s = no style is better off not driving. `raw`: the logged raw quantities (crispdrive.core.reward.RAW_NAMES),
     each (N,); `speed` (N,) m/s."""
-    from ..sim.reward import total_reward
-
     space = space or StyleSpace()
     moving = np.asarray(speed, float) >= min_speed
     if not moving.any():
@@ -110,25 +130,5 @@ def driving_margin(raw: dict, speed: np.ndarray, styles: np.ndarray, space: Styl
     return np.array(out)
 
 
-class StyleEncoder(nn.Module):
-    """f_psi: a two-layer SiLU MLP from the normalised configuration to the style embedding c."""
-
-    def __init__(self, d_out: int, d_in: int = 5, hidden: int = 64):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(d_in, hidden), nn.SiLU(), nn.Linear(hidden, d_out))
-
-    def forward(self, alpha_norm: Tensor) -> Tensor:
-        return self.net(alpha_norm)
-
-
-def reward_from_raw(raw: dict[str, Tensor], alpha: Tensor, shared: RewardWeights) -> Tensor:
-    """R_t for style configurations alpha (B, 4) from logged raw quantities (each (B, T)); the same formula as
-    `crispdrive.sim.reward.reward_terms`, in torch, so one episode can be rescored for many alpha."""
-    col, dev, dest, wpt = (alpha[:, k:k + 1] for k in range(4))
-    n_pass, dest_r = raw["n_pass"], raw["dest_reached"]
-    v_par, v_perp, d_perp = raw["v_parallel"], raw["v_perp"], raw["d_perp"].abs()
-    hit, hit_v = raw["collision"], raw["collision_speed"].abs()
-    r = wpt * n_pass.clamp(min=0) + dest * (dest_r > 0).float() - shared.alpha_time
-    r = r + shared.alpha_smooth * (shared.v_tgt - (v_par - shared.v_tgt).abs() - 2.0 * (v_perp.abs() - 0.5).clamp(min=0))
-    r = r - col * hit_v * (hit > 0).float() - dev * (d_perp - 0.5).clamp(min=0)
-    return r
+__all__ = ["STYLE_KEYS", "NAMED_STYLES", "DEFAULT_STYLE", "LEGACY_ANCHORS", "check_style", "StyleSpace",
+           "check_style_space", "driving_margin"]

@@ -1,4 +1,5 @@
-"""Reward terms as pure functions of logged raw quantities, and `RewardWeights` validation."""
+"""Reward terms as pure functions of logged raw quantities (crispdrive.core.reward), `RewardWeights` validation,
+and the one formula giving the numbers of the NumPy and torch formulas it replaced, bit for bit."""
 
 from __future__ import annotations
 
@@ -10,8 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crispdrive.sim.config import RewardWeights
-from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, RawRewardQuantities, reward_terms, total_reward
+
+import torch
+
+from crispdrive.core.reward import (RAW_NAMES, TERM_NAMES, RawRewardQuantities, RewardWeights, reward_from_raw,
+                                    reward_terms, total_reward)
+from crispdrive.core.style import StyleSpace
 
 # Weights chosen so that every term has a distinct, non-default, hand-computable value.
 W = RewardWeights(alpha_wpt=0.7, alpha_dest=12.0, alpha_time=0.1, alpha_smooth=0.03, v_tgt=9.0, alpha_col=2.0,
@@ -270,3 +275,91 @@ def test_total_reward_is_linear_in_each_style_weight(r, name, a, b, lam):
     c = a + lam * (b - a)
     if c >= 0:
         assert math.isclose(f(c), f(a) + lam * (f(b) - f(a)), rel_tol=1e-9, abs_tol=1e-7)
+
+
+# ----------------------------------------------------------------------- one formula = the two it replaced, exactly
+def _old_numpy_terms(raw: dict, w: RewardWeights) -> dict:
+    """The NumPy formula of crispdrive.sim.reward before the reward moved to crispdrive.core (selects and maxima)."""
+    n_pass = np.asarray(raw["n_pass"], np.float64)
+    dest = np.asarray(raw["dest_reached"], np.float64)
+    v_par = np.asarray(raw["v_parallel"], np.float64)
+    v_perp = np.asarray(raw["v_perp"], np.float64)
+    d_perp = np.abs(np.asarray(raw["d_perp"], np.float64))
+    col = np.asarray(raw["collision"], np.float64)
+    col_v = np.abs(np.asarray(raw["collision_speed"], np.float64))
+    return {
+        "r_wpt": np.where(n_pass > 0, w.alpha_wpt * n_pass, 0.0),
+        "r_dest": np.where(dest > 0, w.alpha_dest, 0.0),
+        "r_time": np.full(np.shape(n_pass), -w.alpha_time),
+        "r_smooth": w.alpha_smooth * (w.v_tgt - np.abs(v_par - w.v_tgt) - 2.0 * np.maximum(np.abs(v_perp) - 0.5, 0.0)),
+        "r_col": np.where(col > 0, -w.alpha_col * col_v, 0.0),
+        "r_dev": np.where(d_perp > 0.5, -w.alpha_dev * (d_perp - 0.5), 0.0),
+    }
+
+
+def _old_torch_reward(raw: dict, alpha: torch.Tensor, shared: RewardWeights) -> torch.Tensor:
+    """The torch formula of crispdrive.policy.style.reward_from_raw before the move (clamps and .float())."""
+    col, dev, dest, wpt = (alpha[:, k:k + 1] for k in range(4))
+    n_pass, dest_r = raw["n_pass"], raw["dest_reached"]
+    v_par, v_perp, d_perp = raw["v_parallel"], raw["v_perp"], raw["d_perp"].abs()
+    hit, hit_v = raw["collision"], raw["collision_speed"].abs()
+    r = wpt * n_pass.clamp(min=0) + dest * (dest_r > 0).float() - shared.alpha_time
+    r = r + shared.alpha_smooth * (shared.v_tgt - (v_par - shared.v_tgt).abs() - 2.0 * (v_perp.abs() - 0.5).clamp(min=0))
+    return r - col * hit_v * (hit > 0).float() - dev * (d_perp - 0.5).clamp(min=0)
+
+
+def _random_raw(rng: np.random.Generator, shape) -> dict:
+    """Raw quantities over their whole range, with the cases at the kinks: 0 checkpoints, exactly 0.5 m / 0.5 m/s,
+    flags 0 / 1, negative speeds and offsets."""
+    raw = {"n_pass": rng.integers(-1, 4, shape).astype(float), "dest_reached": (rng.random(shape) < 0.3) * 1.0,
+           "v_parallel": rng.normal(6.0, 6.0, shape), "v_perp": rng.normal(0.0, 1.0, shape),
+           "d_perp": rng.normal(0.0, 1.5, shape), "collision": (rng.random(shape) < 0.3) * 1.0,
+           "collision_speed": rng.normal(0.0, 8.0, shape)}
+    kink = rng.random(shape) < 0.1
+    raw["d_perp"] = np.where(kink, rng.choice([-0.5, 0.5], shape), raw["d_perp"])
+    raw["v_perp"] = np.where(kink, rng.choice([-0.5, 0.5, 0.0], shape), raw["v_perp"])
+    return raw
+
+
+def _random_weights(rng: np.random.Generator) -> RewardWeights:
+    return RewardWeights(**{f.name: float(rng.uniform(0.0, 20.0)) for f in dataclasses.fields(RewardWeights)})
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_numpy_path_is_bit_identical_to_the_old_formula(seed):
+    rng = np.random.default_rng(seed)
+    for shape in ((500,), (7, 30)):
+        raw, w = _random_raw(rng, shape), _random_weights(rng)
+        new, old = reward_terms(raw, w), _old_numpy_terms(raw, w)
+        for k in TERM_NAMES:
+            assert new[k].dtype == np.float64 and new[k].shape == shape
+            # the same bits: equal values and equal signs of zero
+            assert np.array_equal(new[k], old[k]) and np.array_equal(np.signbit(new[k]), np.signbit(old[k])), k
+        assert np.array_equal(total_reward(raw, w), sum(old[k] for k in TERM_NAMES))
+    for i in range(50):  # scalars: Python floats, the same values
+        raw, w = {k: float(v[0]) for k, v in _random_raw(rng, (1,)).items()}, _random_weights(rng)
+        new, old = reward_terms(raw, w), _old_numpy_terms(raw, w)
+        assert all(type(new[k]) is float and new[k] == float(old[k]) for k in TERM_NAMES)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_torch_path_is_bit_identical_to_the_old_formula(dtype):
+    rng = np.random.default_rng(11)
+    sp = StyleSpace()
+    raw = {k: torch.tensor(v, dtype=dtype) for k, v in _random_raw(rng, (6, 40)).items()}
+    alpha = torch.tensor(sp.alpha(rng.random(6)), dtype=dtype)
+    new, old = reward_from_raw(raw, alpha, sp.shared), _old_torch_reward(raw, alpha, sp.shared)
+    assert new.dtype == dtype and new.shape == (6, 40)
+    assert torch.equal(new, old)
+
+
+def test_torch_and_numpy_paths_agree():
+    """One formula, two libraries: R_t in torch (float64) equals the NumPy total for every style, exactly."""
+    rng = np.random.default_rng(3)
+    raw = _random_raw(rng, (200,))
+    sp = StyleSpace()
+    for s in (0.0, 0.3, 0.5, 1.0):
+        ref = total_reward(raw, sp.weights(s))
+        got = reward_from_raw({k: torch.tensor(v)[None] for k, v in raw.items()},
+                              torch.tensor(sp.alpha(s))[None], sp.shared)[0].numpy()
+        np.testing.assert_array_equal(got, ref)
