@@ -8,7 +8,9 @@ import json
 import time
 from pathlib import Path
 
-STYLES = ["conservative", "moderate", "aggressive"]
+from ..core.style import NAMED_STYLES
+
+STYLES = list(NAMED_STYLES)  # conservative, moderate, aggressive
 
 
 def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_preset: str = "demo",

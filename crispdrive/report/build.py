@@ -16,12 +16,13 @@ from . import figures
 from .html import Bullets, FigureBlock, Heading, Para, Report, TableBlock, slug, write
 from .sources import (STAGE_TITLES, EvalInfo, RunInfo, check_dataset, load_eval, load_experiments, load_run,
                       per_seed_stats)
+from ..core.style import NAMED_STYLES as STYLE_VALUES
 from .tables import (ABILITY_COLUMNS, ABILITY_KEYS, METRIC_COLUMNS, PAPER_METHOD, PAPER_SOURCE, Cell, Row, Table,
                      paper_rows_table1, paper_rows_table2, paper_table1_row, paper_table2_row, paper_table8_row,
                      paper_table10_style)
 
 DEFAULT_TITLE = "Crisp-Drive report"
-NAMED_STYLES = ("conservative", "moderate", "aggressive")
+NAMED_STYLES = tuple(STYLE_VALUES)  # the style names, in order (crispdrive.core.style)
 MAX_TRAJECTORY_ROUTES = 3
 
 
