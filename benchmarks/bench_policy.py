@@ -32,7 +32,7 @@ from crispdrive.policy.config import PRESETS as POLICY_PRESETS  # noqa: E402
 from crispdrive.policy.config import get_preset as policy_preset  # noqa: E402
 from crispdrive.policy.imagination import StartStates, imagine_batch  # noqa: E402
 from crispdrive.policy.ppo import build_actor_critic, ppo_update  # noqa: E402
-from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.world_model.config import PRESETS as WM_PRESETS  # noqa: E402
 from crispdrive.world_model.config import get_preset as wm_preset  # noqa: E402
 from crispdrive.world_model.measurements import D_MEAS  # noqa: E402

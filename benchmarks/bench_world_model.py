@@ -27,7 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from crispdrive.policy.style import StyleSpace  # noqa: E402
+from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.sim.env import AGENT_FEATURES  # noqa: E402
 from crispdrive.sim.reward import RAW_NAMES  # noqa: E402
 from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss  # noqa: E402

@@ -17,13 +17,13 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..core.style import NAMED_STYLES, check_style
 from ..sim.config import SimConfig
 from .agents import Agent, CameraObservation, make_agent
 from .bench import Bench, RouteSpec
@@ -34,7 +34,6 @@ from ..utils.backends import BackendSpec, check_backend, make_backend
 from ..utils.workers import Interrupted
 from .log import RouteLog
 
-NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
 RESULTS_FORMAT = "crispdrive-leaderboard-checkpoint"
 RESULTS_VERSION = 1
 
@@ -48,9 +47,7 @@ def parse_style(spec: str) -> tuple[str, float]:
         s = float(key)
     except ValueError:
         raise ValueError(f"--style {spec!r}: use conservative, moderate, aggressive or a number in [0, 1]") from None
-    if not (math.isfinite(s) and 0.0 <= s <= 1.0):
-        raise ValueError(f"--style {spec!r}: a style value must be a finite number in [0, 1]")
-    return f"s={s:g}", s
+    return f"s={s:g}", check_style(s, f"--style {spec!r}: a style value")
 
 
 # ---------------------------------------------------------------------------------------------------- one route
