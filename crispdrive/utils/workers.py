@@ -105,3 +105,9 @@ def stop_pool(pool: ProcessPoolExecutor, grace_s: float = STOP_GRACE_S) -> None:
         if p.is_alive():
             p.kill()
             p.join(1.0)
+    # The executor's manager thread closes the pool's wake-up pipe once its workers are gone; joined here, that close
+    # is over before the interpreter's exit hook (concurrent.futures' _python_exit) writes to the pipe from the main
+    # thread — racing it printed "Exception ignored ... Bad file descriptor" after a Ctrl-C.
+    manager = getattr(pool, "_executor_manager_thread", None)
+    if manager is not None and manager.is_alive():
+        manager.join(max(1.0, deadline - time.monotonic()))
