@@ -67,7 +67,8 @@ def cmd_openloop(args) -> int:
     res = openloop_metrics(run, args.data, args.segmenter, horizons_s=parse_horizons(args.horizons),
                            context=args.context, episodes=args.episodes, seed=args.seed, inception=args.inception,
                            i3d=args.i3d, clip_len=args.clip_len, windows_per_episode=args.windows,
-                           device=_device(args.device), progress=not args.quiet)
+                           device=_device(args.device), progress=not args.quiet,
+                           posterior_recon=args.posterior_recon)
     out = Path(args.out) if args.out else run / "openloop.json"
     atomic_write_text(out, json.dumps(res, indent=1) + "\n")
     print(format_table(res))
@@ -110,6 +111,8 @@ def register(sub) -> None:
     o.add_argument("--i3d", default=None,
                    help="local TorchScript clip extractor (B,3,L,S,S) in [0,1] -> (B,D); default: clip stats")
     o.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    o.add_argument("--posterior-recon", action="store_true",
+                   help="also decode the posterior state at the compared steps (does the state hold the road users?)")
     o.add_argument("--out", default=None, help="output JSON (default RUN/openloop.json)")
     o.add_argument("--quiet", action="store_true")
     o.set_defaults(fn=cmd_openloop)

@@ -24,9 +24,15 @@ steps ending at H (steps H-L+1 .. H), all cameras, all windows:
   all band frames (sum of intersections over sum of unions). NTA-IoU as a fraction, NTL-IoU in percent (the
   paper's units).
 - MSE: mean squared error of imagined vs real band frames in [0, 1] pixel units.
+- agent_map (world models trained with the road-user map, ``alpha_agent_map > 0``): IoU of the map the decoder draws
+  from the imagined states (cells with logit > 0) against the cells the masks show a road user in
+  (``crispdrive.world_model.agent_map``), pooled over the band; with ``posterior_recon`` also from the posterior states.
 - reference (per horizon, same frames): ``real_frames`` — the segmenter's IoUs on the real frames (at the VAE size),
   the ceiling this segmenter allows; ``vae_recon`` — FID, IoUs and MSE of the VAE's own reconstructions of the real
-  frames, the floor the decoder sets without any dynamics error.
+  frames, the floor the decoder sets without any dynamics error; with ``posterior_recon=True`` also
+  ``posterior_recon`` — IoUs and MSE of the world model's decoding of its *posterior* state at the band steps, having
+  observed every frame of the window (whether the state holds the road users when it sees them: the gap to
+  ``vae_recon`` is the state's loss, the gap from it to the imagined frames the dynamics').
 
 Feature extractors. Default: the pooled encoder features of the project's segmenter (``crispdrive.eval.
 segmentation``; labelled "crispdrive-seg (project-trained, not Inception)" wherever a number is shown). With
@@ -211,7 +217,7 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                      horizons_s: Sequence[float] = (1, 3, 5, 10), context: int = 5, episodes: int | None = None,
                      seed: int = 0, inception: os.PathLike | str | None = None, i3d: os.PathLike | str | None = None,
                      *, clip_len: int = 8, windows_per_episode: int = 1, device: torch.device | str = "cpu",
-                     batch_frames: int = 256, progress: bool = True) -> dict[str, Any]:
+                     batch_frames: int = 256, progress: bool = True, posterior_recon: bool = False) -> dict[str, Any]:
     """Open-loop rollout metrics of the world model in ``wm_dir`` (RUN/world_model, or RUN) on the held-out
     episodes of ``data_dir``; see the module docstring for the definitions. ``extractor``: the segmenter (a
     ``SegNet`` or the path of one written by ``train_segmenter``) — its masks give NTA/NTL-IoU and its pooled
@@ -219,6 +225,8 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
     this many eligible episodes (round-robin over scenarios, name order). Every random draw (window starts, the
     prior samples) is a function of ``seed``. Returns a JSON-able dict (``format_table`` prints it)."""
     from ..data.format import read_static, read_window, scan_episodes
+    from ..world_model.agent_map import agent_cells
+    from ..world_model.losses import batch_measurements
     from ..world_model.measurements import MEAS_KEYS
     from ..world_model.train import load_world_model, load_world_model_config, load_world_model_vae
     from ..world_model.vae import prepare_images
@@ -318,6 +326,9 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
             "union_real": np.zeros(seg.config.n_classes, np.int64),
             "inter_rec": np.zeros(seg.config.n_classes, np.int64),
             "union_rec": np.zeros(seg.config.n_classes, np.int64), "rec_f": [], "sq_rec": 0.0,
+            "map_i": 0, "map_u": 0, "map_i_post": 0, "map_u_post": 0, "map_pos": 0,
+            "inter_post": np.zeros(seg.config.n_classes, np.int64),
+            "union_post": np.zeros(seg.config.n_classes, np.int64), "sq_post": 0.0,
             "gt_agent_px": 0, "gt_lane_px": 0}
            for _ in hs]
     bands = [(k - min(clip_len, k), k) for k in steps_h]  # imagined indices [lo, hi) <-> steps lo+1 .. hi
@@ -351,8 +362,11 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                 lo = int(starts[0])
                 w = to_model_steps(read_window(r.path, lo, int(grid[-1]) - lo + 1, keys), lo, grid, starts, stride)
                 ext = torch.as_tensor(read_static(r.path, ["extrinsics"])["extrinsics"]).float()[None].to(device)
-                # only the frames that are observed (context) or compared (bands) go through the VAE
+                # the frames that are observed (context) or compared (bands) go through the VAE; with
+                # posterior_recon every step (the posterior filters the whole window)
                 enc_steps = list(range(context)) + [context + k for k in band_idx]
+                if posterior_recon:
+                    enc_steps = list(range(need_model))
                 x = prepare_images(w["images"][enc_steps].reshape(-1, H, W, 3), S, name="images", device=device)
                 lat = _batched(lambda b: vae.encode(b).mean, x, batch_frames)
                 if cfg.recon_target == "latent":
@@ -360,23 +374,36 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                 lat = lat.view(len(enc_steps), n_cam, *lat.shape[1:])
                 batch = {k: torch.as_tensor(np.asarray(w[k]))[None, :context].to(device) for k in keys
                          if k not in ("images", "semantic")}
-                meas = None
-                if cfg.use_measurements:
-                    from ..world_model.losses import batch_measurements
-
-                    meas = batch_measurements(batch)
+                meas = batch_measurements(batch) if cfg.use_measurements else None
                 traj = model.observe(lat[None, :context], ext, batch["prev_action"].float(),
                                      batch["is_first"].bool(), meas)
                 actions = torch.as_tensor(w["prev_action"][context:context + h_max]).float().to(device)[:, None]
                 imag = model.imagine(traj, context - 1, h_max, actions=actions, context=context)
                 e_ext = model.encoder.ext(ext[0])
-                pred_lat = model.decoder(imag.features[band_idx].flatten(0, 1), e_ext)  # (nb, N, C, h, w)
+                pred_lat, pred_map = model.decoder.decode(imag.features[band_idx].flatten(0, 1), e_ext)  # (nb, N, ...)
                 pred = _batched(vae.decode, pred_lat.flatten(0, 1), batch_frames).view(len(band_idx), n_cam, 3, S, S)
                 if not bool(torch.isfinite(pred).all()):
                     raise ValueError(f"episode {r.path.name} (start {s0}): the world model imagined non-finite frames")
-                real = x.view(len(enc_steps), n_cam, 3, S, S)[context:]  # aligned with band_idx, like pred
+                real = x.view(len(enc_steps), n_cam, 3, S, S)[context:]
                 lat_b = lat[context:]
                 sem = w["semantic"][enc_steps[context:]]  # (nb, N, H, W) Semantic ids
+                post = None
+                if posterior_recon:  # the posterior's own decoding of the band steps, having seen every frame
+                    full = {k: torch.as_tensor(np.asarray(w[k]))[None].to(device) for k in keys
+                            if k not in ("images", "semantic")}
+                    meas_f = batch_measurements(full) if cfg.use_measurements else None
+                    with torch.random.fork_rng(devices=fork_devices):  # the imagined samples stay those without it
+                        traj_f = model.observe(lat[None], ext, full["prev_action"].float(), full["is_first"].bool(),
+                                               meas_f)
+                    feats_f = model.decision_features(traj_f)[[context + k for k in band_idx], 0]
+                    post_lat, post_map = model.decoder.decode(feats_f, e_ext)
+                    post = _batched(vae.decode, post_lat.flatten(0, 1), batch_frames)
+                    post = post.view(len(band_idx), n_cam, 3, S, S)
+                    sel = [k for k in band_idx]  # every step was encoded: keep the band steps, aligned with pred
+                    real, lat_b, sem = real[sel], lat_b[sel], sem[sel]
+                cells = None
+                if pred_map is not None:  # the road-user map the decoder draws, against the masks' cells
+                    cells = agent_cells(torch.as_tensor(np.ascontiguousarray(sem)), model.latent_hw).bool()
                 for a, (lo, hi) in zip(acc, bands):
                     L = hi - lo
                     b0 = pos[lo]
@@ -401,7 +428,20 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                     gt = group_semantic(sem[b0:b1].reshape(-1, H, W))
                     a["gt_agent_px"] += int((gt == AGENT).sum())
                     a["gt_lane_px"] += int((gt == LANE_MARKING).sum())
-                    for frames, tag in ((ff, ""), (rf, "_real"), (rec, "_rec")):
+                    if cells is not None:
+                        y = cells[b0:b1]
+                        a["map_pos"] += int(y.sum())
+                        maps = [(pred_map[b0:b1], "")] + ([] if post is None else [(post_map[b0:b1], "_post")])
+                        for logits, tag in maps:
+                            hit = logits.cpu() > 0
+                            a["map_i" + tag] += int((hit & y).sum())
+                            a["map_u" + tag] += int((hit | y).sum())
+                    sets = [(ff, ""), (rf, "_real"), (rec, "_rec")]
+                    if post is not None:
+                        pf = post[b0:b1].flatten(0, 1)
+                        a["sq_post"] += float((pf - rf).double().pow(2).sum())
+                        sets.append((pf, "_post"))
+                    for frames, tag in sets:
                         pm = _batched(lambda b: seg.predict(b, size=(H, W)), frames, batch_frames)
                         i, u = iou_counts(pm, gt, seg.config.n_classes)
                         a["inter" + tag] += i
@@ -430,6 +470,9 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
             "iou_frames": int(sum(len(f) for f in a["fake_f"])),
             "gt_agent_pixels": a["gt_agent_px"], "gt_lane_pixels": a["gt_lane_px"],
             "mse": a["sq"] / max(a["n_px"], 1),
+            **({"agent_map": {"iou": a["map_i"] / max(a["map_u"], 1), "positive_cells": a["map_pos"],
+                              **({"posterior_iou": a["map_i_post"] / max(a["map_u_post"], 1)}
+                                 if posterior_recon else {})}} if model.decoder.map_ch else {}),
             "reference": {
                 "real_frames": {"nta_iou": iou(a["inter_real"], a["union_real"], AGENT, 1.0),
                                 "ntl_iou": iou(a["inter_real"], a["union_real"], LANE_MARKING, 100.0)},
@@ -438,6 +481,9 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                               "nta_iou": iou(a["inter_rec"], a["union_rec"], AGENT, 1.0),
                               "ntl_iou": iou(a["inter_rec"], a["union_rec"], LANE_MARKING, 100.0),
                               "mse": a["sq_rec"] / max(a["n_px"], 1)},
+                **({"posterior_recon": {"nta_iou": iou(a["inter_post"], a["union_post"], AGENT, 1.0),
+                                        "ntl_iou": iou(a["inter_post"], a["union_post"], LANE_MARKING, 100.0),
+                                        "mse": a["sq_post"] / max(a["n_px"], 1)}} if posterior_recon else {}),
             },
         }
     ckpt = json.loads((wm / "ckpt" / "latest.json").read_text())
@@ -482,12 +528,22 @@ def format_table(res: dict[str, Any]) -> str:
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 
-    for name, h in res["horizons"].items():
+    posts = [h["reference"].get("posterior_recon") for h in res["horizons"].values()]
+    if any(p is not None for p in posts):
+        lines[-1] += f" {'NTA-post':>8} {'NTL%-post':>9}"
+    for (name, h), post in zip(res["horizons"].items(), posts):
         rec, real = h["reference"]["vae_recon"], h["reference"]["real_frames"]
         lines.append(f"{name:>8} {h['fid']['value']:9.3f} {h['fid']['n_fake']:6d} {h['fvd']['value']:9.3f} "
                      f"{h['fvd']['n_fake']:5d} {f(h['nta_iou'], '.3f'):>8} {f(h['ntl_iou'], '.2f'):>9} "
                      f"{h['mse']:8.4f}  |            {rec['fid']['value']:8.3f} {f(rec['nta_iou'], '.3f'):>8} "
-                     f"{f(rec['ntl_iou'], '.2f'):>8} {f(real['nta_iou'], '.3f'):>8} {f(real['ntl_iou'], '.2f'):>9}")
+                     f"{f(rec['ntl_iou'], '.2f'):>8} {f(real['nta_iou'], '.3f'):>8} {f(real['ntl_iou'], '.2f'):>9}"
+                     + ("" if post is None else f" {f(post['nta_iou'], '.3f'):>8} {f(post['ntl_iou'], '.2f'):>9}"))
+    for name, h in res["horizons"].items():
+        m = h.get("agent_map")
+        if m is not None:
+            post = m.get("posterior_iou")
+            lines.append(f"{name:>8} road-user map IoU: imagined {m['iou']:.3f}"
+                         + ("" if post is None else f", posterior {post:.3f}") + f" [{m['positive_cells']} cells]")
     sk = res["episodes"]
     lines.append(f"skipped episodes: {sk['without_semantic']} without semantic masks, {sk['too_short']} shorter than "
                  f"{sk['min_length']} steps; FID/FVD from few samples are biased (n beside each; see docs/openloop.md)")

@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..sim.scene import Semantic
+from ..sim.scene import ROAD_USER_CLASSES, Semantic
 from ..utils.atomic import atomic_write_bytes
 from ..utils.checkpoint import CorruptCheckpointError
 
@@ -81,7 +81,7 @@ CLASS_MEMBERS: dict[str, tuple[str, ...]] = {
     "background": ("BACKGROUND",),
     "road": ("ROAD",),
     "lane_marking": ("LANE_MARKING",),
-    "agent": ("VEHICLE", "PEDESTRIAN"),
+    "agent": tuple(c.name for c in ROAD_USER_CLASSES),
     "static_object": ("TRAFFIC_LIGHT", "OBSTACLE", "TRAFFIC_SIGN"),
 }
 LANE_MARKING = CLASS_NAMES.index("lane_marking")

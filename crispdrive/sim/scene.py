@@ -27,6 +27,9 @@ class Semantic(IntEnum):
 
 
 SEMANTIC_NAMES = tuple(s.name.lower() for s in Semantic)
+# The other road users among the classes: the open-loop metrics' "agent" class (NTA-IoU, crispdrive.eval.segmentation)
+# and the world model's road-user map (crispdrive.world_model.agent_map).
+ROAD_USER_CLASSES = (Semantic.VEHICLE, Semantic.PEDESTRIAN)
 
 # Palette used to colour semantic masks for people (index = class id).
 SEMANTIC_PALETTE = np.array(

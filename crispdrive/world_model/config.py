@@ -47,6 +47,12 @@ class WorldModelConfig:
     # share of each batch's windows drawn from the windows that hold an episode's terminal step (a collision or the
     # destination reached); the rest uniform. 0 = the paper's uniform windows (docs/design.md "Terminal steps": the heads never see a collision else)
     terminal_fraction: float = 0.0
+    # the road-user map (agent_map.py; docs/design.md "The road-user map"), privileged training-time targets from the
+    # cameras' semantic masks (data collected with --semantic): alpha_agent_map weighs the map decoded from e_t (where
+    # each road user is in each view), agent_recon_weight the extra weight of the latent reconstruction on the cells
+    # that hold a road user. 0, 0 = the paper's L_w
+    alpha_agent_map: float = 0.0
+    agent_recon_weight: float = 0.0
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
@@ -120,7 +126,7 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
         if not (math.isfinite(self.terminal_fraction) and 0 <= self.terminal_fraction < 1):
             raise ValueError(f"WorldModelConfig.terminal_fraction={self.terminal_fraction!r} must be in [0, 1)")
-        for name in ("alpha_lead", "vae_salient_weight"):
+        for name in ("alpha_lead", "vae_salient_weight", "alpha_agent_map", "agent_recon_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")
         if not 0 < self.vae_salient_threshold < 1:
@@ -134,6 +140,11 @@ class WorldModelConfig:
     def model_dt(self) -> float:
         """Seconds of simulated time per world-model step."""
         return 1.0 / self.model_hz
+
+    @property
+    def uses_agent_map(self) -> bool:
+        """Whether training reads the semantic masks (the road-user map's terms are on)."""
+        return self.alpha_agent_map > 0 or self.agent_recon_weight > 0
 
     @property
     def d_env(self) -> int:

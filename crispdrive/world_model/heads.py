@@ -78,19 +78,27 @@ class LatentMapDecoder(nn.Module):
     def __init__(self, cfg: WorldModelConfig, d_e: int, latent_hw: int):
         super().__init__()
         self.c, self.hw, self.ch = cfg.vae_latent_ch, latent_hw, cfg.dec_ch
+        # one more output channel, the road-user map's logits (agent_map.py), when its term is on
+        self.map_ch = 1 if cfg.alpha_agent_map > 0 else 0
         ch = self.ch
         self.w_d = nn.Linear(d_e + cfg.d_ext, ch * (latent_hw // 2) ** 2 if latent_hw >= 2 else ch)
         self.up = nn.Sequential(
             nn.SiLU(), nn.ConvTranspose2d(ch, ch, 4, stride=2, padding=1) if latent_hw >= 2 else nn.Identity(),
-            nn.SiLU(), nn.Conv2d(ch, self.c, 3, padding=1),
+            nn.SiLU(), nn.Conv2d(ch, self.c + self.map_ch, 3, padding=1),
         )
 
-    def forward(self, e: Tensor, e_ext: Tensor) -> Tensor:
-        """e (B, d_e), e_ext (N, d_ext) -> (B, N, C, h, w)."""
+    def decode(self, e: Tensor, e_ext: Tensor) -> tuple[Tensor, Tensor | None]:
+        """e (B, d_e), e_ext (N, d_ext) -> (latent maps (B, N, C, h, w), road-user map logits (B, N, h, w) or None
+        without the map)."""
         import torch
 
         b, n = e.shape[0], e_ext.shape[0]
         x = torch.cat([e[:, None].expand(b, n, -1), e_ext[None].expand(b, n, -1)], -1)
         half = max(self.hw // 2, 1)
         y = self.w_d(x).view(b * n, self.ch, half, half)
-        return self.up(y).view(b, n, self.c, self.hw, self.hw)
+        out = self.up(y).view(b, n, self.c + self.map_ch, self.hw, self.hw)
+        return out[:, :, :self.c], (out[:, :, self.c] if self.map_ch else None)
+
+    def forward(self, e: Tensor, e_ext: Tensor) -> Tensor:
+        """e (B, d_e), e_ext (N, d_ext) -> (B, N, C, h, w)."""
+        return self.decode(e, e_ext)[0]

@@ -29,6 +29,7 @@ from ..core.style import StyleSpace
 from ..data.timescale import STEP_VALID, SUBSTEP_VALID
 from ..sim.reward import RAW_NAMES
 from ..utils.distributed import batch_rand
+from .agent_map import SEMANTIC_KEY, agent_cells, agent_map_bce, cell_weights
 from .measurements import measurement_vector
 from .relevance import relevance_bce
 from .road_users import road_targets
@@ -56,9 +57,23 @@ def kl_with_free_nats(post: Gaussian, prior: Gaussian, free_nats: float, mask: T
     return masked_mean(torch.clamp(kl, min=free_nats) if free_nats > 0 else kl, mask)
 
 
-def mse(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Squared error summed over all but the leading (time, batch) dims, averaged over those."""
-    return masked_mean(((pred - target) ** 2).flatten(2).sum(-1), mask)
+def mse(pred: Tensor, target: Tensor, mask: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
+    """Squared error summed over all but the leading (time, batch) dims, averaged over those; `weight` (broadcast to
+    the error) weighs each element first (the road-user cells, agent_map.cell_weights)."""
+    err = (pred - target) ** 2
+    if weight is not None:
+        err = err * _to_size(weight, err.shape[-2:])
+    return masked_mean(err.flatten(2).sum(-1), mask)
+
+
+def _to_size(weight: Tensor, hw: tuple[int, int]) -> Tensor:
+    """Cell weights (..., h, w) repeated to a finer grid hw (the pixel path weighs pixels by their latent cell)."""
+    h, w = weight.shape[-2:]
+    if (h, w) == tuple(hw):
+        return weight
+    if hw[0] % h or hw[1] % w:
+        raise ValueError(f"cell weights of {h}x{w} do not tile a {hw[0]}x{hw[1]} reconstruction")
+    return weight.repeat_interleave(hw[0] // h, -2).repeat_interleave(hw[1] // w, -1)
 
 
 def terminal_weights(cont: Tensor, terminal_weight: float) -> Tensor:
@@ -117,6 +132,15 @@ def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Gener
     return y
 
 
+def batch_agent_cells(batch: dict, hw: int) -> Tensor:
+    """The road-user cells (T, B, N, hw, hw) of a batch's semantic masks (agent_map.agent_cells); a clear error when
+    the data has no masks."""
+    if SEMANTIC_KEY not in batch:
+        raise ValueError("alpha_agent_map / agent_recon_weight > 0 need the cameras' semantic masks in the data "
+                         f"(step key {SEMANTIC_KEY!r}): collect with crispdrive collect --semantic, or set both to 0")
+    return agent_cells(batch[SEMANTIC_KEY], hw).transpose(0, 1)
+
+
 def batch_measurements(batch: dict) -> Tensor:
     """The ego measurement vectors (B, T, 9) of a batch; a clear error when the data lacks them."""
     missing = [k for k in ("speed", "command", "target_point") if k not in batch]
@@ -163,28 +187,36 @@ def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
 
 def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
                cont_target: Tensor, meas: Tensor | None, road: Tensor | None = None,
-               mask: Tensor | None = None) -> dict[str, Tensor]:
+               mask: Tensor | None = None, cells: Tensor | None = None) -> dict[str, Tensor]:
     """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
     continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
-    auxiliary lead / nearest road-user readout. Shared by every world model with these heads."""
+    auxiliary lead / nearest road-user readout; with `cells` (T, B, N, h, w; agent_map.agent_cells) the road-user
+    map's terms (the map's BCE when the decoder draws it, road-user cells weighted in the reconstruction). Shared by
+    every world model with these heads."""
     t, b = feats.shape[:2]
-    w_term = float(model.cfg.terminal_weight)
-    lat_hat = model.decoder(feats.flatten(0, 1), e_ext)
-    out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target, mask),
+    cfg = model.cfg
+    w_term = float(cfg.terminal_weight)
+    lat_hat, map_logits = model.decoder.decode(feats.flatten(0, 1), e_ext)
+    weight = cell_weights(cells, cfg.agent_recon_weight) if cells is not None and cfg.agent_recon_weight > 0 else None
+    out = {"recon": mse(render(lat_hat.view(t, b, *lat_hat.shape[1:])), recon_target, mask, weight),
            "reward": reward_mse(model.reward(feats, c_alpha), r_target, cont_target, w_term, mask),
            "cont": continuation_nll(model.cont(feats), cont_target, w_term, mask)}
     if meas is not None:
         out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1), mask)
     if road is not None:
         out["lead"] = mse(model.road_head(feats), road, mask)
+    if cells is not None and map_logits is not None:
+        out["agents"] = agent_map_bce(map_logits.view(t, b, *map_logits.shape[1:]), cells, mask)
     return out
 
 
 def weighted_heads(cfg, heads: dict[str, Tensor]) -> Tensor:
-    """alpha_o * recon + alpha_r * reward + continuation (+ alpha_m * measurements) (+ alpha_lead * lead readout)."""
+    """alpha_o * recon + alpha_r * reward + continuation (+ alpha_m * measurements) (+ alpha_lead * lead readout)
+    (+ alpha_agent_map * road-user map)."""
     total = cfg.alpha_o * heads["recon"] + cfg.alpha_r * heads["reward"] + heads["cont"]
     total = total + cfg.alpha_m * heads["meas"] if "meas" in heads else total
-    return total + cfg.alpha_lead * heads["lead"] if "lead" in heads else total
+    total = total + cfg.alpha_lead * heads["lead"] if "lead" in heads else total
+    return total + cfg.alpha_agent_map * heads["agents"] if "agents" in heads else total
 
 
 @dataclass
@@ -216,6 +248,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
+    cells = batch_agent_cells(batch, model.latent_hw).to(lat.device) if cfg.uses_agent_map else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
@@ -231,7 +264,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
         heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
-                           road, mask)
+                           road, mask, cells)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
         if y is not None and dec.rho is not None:

@@ -48,6 +48,7 @@ from ..utils.distributed import Dist, batch_shard, current
 from ..utils.checkpoint import (FILES_KEY, CorruptCheckpointError, check_bytes, check_code_version, read_latest,
                                 read_meta, read_torch, read_weights, resolve_checkpoint, torch_bytes, weights_bytes,
                                 write_checkpoint)
+from .agent_map import SEMANTIC_KEY
 from .baselines import SingleBranchWorldModel, single_branch_loss
 from .config import LEGACY_MODEL_HZ, WorldModelConfig, config_from_record
 from .losses import step_mask, world_model_loss
@@ -69,7 +70,8 @@ def step_keys(cfg: WorldModelConfig) -> list[str]:
     """Step keys a training window needs: the latent path reads `lat_mean` from the latent cache, the pixel path
     reads raw `images` from the dataset."""
     keys = STEP_KEYS if cfg.recon_target == "latent" else ["images"] + STEP_KEYS[1:]
-    return keys + (list(MEAS_KEYS) if cfg.use_measurements else []) + (list(ROAD_KEYS) if cfg.alpha_lead > 0 else [])
+    return keys + (list(MEAS_KEYS) if cfg.use_measurements else []) + (list(ROAD_KEYS) if cfg.alpha_lead > 0 else []) \
+        + ([SEMANTIC_KEY] if cfg.uses_agent_map else [])
 
 
 def make_world_model(cfg: WorldModelConfig, latent_hw: int, control_hz: float = DEFAULT_CONTROL_HZ) -> AnyWorldModel:

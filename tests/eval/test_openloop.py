@@ -37,6 +37,11 @@ def env(tmp_path_factory):
                                             num_cameras=N_CAM, model_hz=10.0)
         train_world_model(train, root / f"run_{tgt}", cfg, torch.device("cpu"), progress=False)
         runs[tgt] = root / f"run_{tgt}"
+    # a world model trained with the road-user map (crispdrive.world_model.agent_map): its decoder draws the map
+    cfg = get_preset("debug").override(steps=2, vae_steps=2, seq_len=8, batch_size=2, num_cameras=N_CAM,
+                                        model_hz=10.0, alpha_agent_map=1.0, agent_recon_weight=1.0)
+    train_world_model(train, root / "run_map", cfg, torch.device("cpu"), progress=False)
+    runs["map"] = root / "run_map"
     torch.manual_seed(0)
     seg_path = root / "seg.safetensors"
     save_segmenter(SegNet(SegmenterConfig(image_size=S, width=8)), seg_path)
@@ -94,6 +99,30 @@ def test_metrics_on_both_paths(env, tgt):
         assert 0 <= rec["nta_iou"] <= 1 and 0 <= real["ntl_iou"] <= 100 and rec["mse"] > 0
     json.dumps(res)  # JSON-able
     assert "FID" in format_table(res)
+
+
+@pytest.mark.parametrize("run", ["latent", "map"])
+def test_posterior_reference_and_road_user_map(env, run):
+    kw = {**KW, "episodes": 2}
+    plain = openloop_metrics(env["runs"][run], env["held"], env["seg"], **kw)
+    res = openloop_metrics(env["runs"][run], env["held"], env["seg"], **kw, posterior_recon=True)
+    for name, h in res["horizons"].items():
+        # the reference only adds numbers: the imagined frames' figures are those of a run without it
+        p = plain["horizons"][name]
+        assert (h["mse"], h["nta_iou"], h["fid"]["value"]) == (p["mse"], p["nta_iou"], p["fid"]["value"])
+        assert h["reference"]["vae_recon"]["mse"] == p["reference"]["vae_recon"]["mse"]
+        post = h["reference"]["posterior_recon"]
+        assert "posterior_recon" not in p["reference"]
+        assert 0 <= post["nta_iou"] <= 1 and 0 <= post["ntl_iou"] <= 100 and post["mse"] > 0
+        assert post["mse"] != h["mse"]  # a decoding of other states than the imagined ones
+        if run == "map":
+            m = h["agent_map"]
+            assert 0 <= m["iou"] <= 1 and 0 <= m["posterior_iou"] <= 1 and m["positive_cells"] > 0
+            assert p["agent_map"]["iou"] == m["iou"] and "posterior_iou" not in p["agent_map"]
+        else:
+            assert "agent_map" not in h
+    table = format_table(res)
+    assert "NTA-post" in table and ("road-user map IoU" in table) == (run == "map")
 
 
 def test_deterministic_and_seed_matters(env):
