@@ -52,6 +52,7 @@ from ..sim.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES, parse_scenarios
 from ..sim.seeds import TRAIN_SEEDS, check_train_seed
 from ..utils.atomic import atomic_write, atomic_write_text
+from ..utils.overrides import parse_overrides as _parse_overrides
 from ..world_model.measurements import D_MEAS, NUM_COMMANDS, measurement_vector
 
 CKPT_DIR = "ckpt"
@@ -202,31 +203,8 @@ def get_preset(name: str) -> ModelFreeConfig:
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:
-    """`--set KEY=VALUE` pairs, each cast to the type of the config field it names (errors name the pair)."""
-    types = {f.name: type(getattr(ModelFreeConfig(), f.name)) for f in fields(ModelFreeConfig)}
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set total_timesteps=20000")
-        k, v = (s.strip() for s in item.split("=", 1))
-        if k not in types:
-            raise ValueError(f"--set {item!r}: unknown option {k!r}; known: {', '.join(sorted(types))}")
-        t = types[k]
-        try:
-            if t is bool:
-                if v.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[k] = v.lower() in ("true", "1")
-            elif t is int:
-                f = float(v.replace("_", ""))
-                if not f.is_integer():
-                    raise ValueError
-                out[k] = int(f)
-            else:
-                out[k] = t(v)
-        except ValueError:
-            raise ValueError(f"--set {item!r}: {k} takes a {t.__name__}, got {v!r}") from None
-    return out
+    """`--set KEY=VALUE` pairs, each cast to the type of the config field it names (crispdrive.utils.overrides)."""
+    return _parse_overrides(items, ModelFreeConfig)
 
 
 # ------------------------------------------------------------------------------------------------ observation

@@ -13,20 +13,22 @@ def cmd_experiment(args) -> int:
     from ..experiments.config import get_preset
     from ..experiments.runner import Workspace, run_table
     from ..experiments.tables import TABLES, get_table
+    from ..policy.config import get_preset as policy_preset_of
+    from ..world_model.config import get_preset as wm_preset_of
     from .main import _parse_overrides
 
     tables = list(TABLES.values()) if args.table == "all" else [get_table(t) for t in args.table.split(",")]
     cfg = get_preset(args.preset)
-    over = _parse_overrides(args.set)
+    over = _parse_overrides(args.set, cfg)
     if args.seeds:
         over["seeds"] = tuple(parse_seeds(args.seeds))
     if args.eval_seeds:
         over["eval_seeds"] = tuple(parse_seeds(args.eval_seeds))
     if args.workers is not None:
         over["workers"] = args.workers
-    if "eval_scenarios" in over and isinstance(over["eval_scenarios"], str):
-        over["eval_scenarios"] = tuple(over["eval_scenarios"].split(","))
-    wm_over, pol_over = _parse_overrides(args.set_wm), _parse_overrides(args.set_policy)
+    wm_over = _parse_overrides(args.set_wm, wm_preset_of(over.get("wm_preset", cfg.wm_preset)), "--set-wm")
+    pol_over = _parse_overrides(args.set_policy, policy_preset_of(over.get("policy_preset", cfg.policy_preset)),
+                                "--set-policy")
     if wm_over:
         over["wm"] = {**cfg.wm, **wm_over}
     if pol_over:

@@ -135,7 +135,9 @@ def cmd_snapshot(args) -> int:
 def cmd_demo(args) -> int:
     """The whole pipeline at demo scale (crispdrive.cli.demo)."""
     from ..eval.bench import parse_seeds
+    from ..policy.config import PolicyConfig
     from ..sim.scenarios import SCENARIO_NAMES
+    from ..world_model.config import WorldModelConfig
     from .demo import run_demo
 
     _check_counts(args, "--episodes", "--workers", "--max-steps")
@@ -143,7 +145,8 @@ def cmd_demo(args) -> int:
     episodes = 4 * len(SCENARIO_NAMES) if args.episodes is None else args.episodes
     summary = run_demo(out, episodes, args.workers,
                        parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
-                       wm_overrides=_parse_overrides(args.set_wm), policy_overrides=_parse_overrides(args.set_policy),
+                       wm_overrides=_parse_overrides(args.set_wm, WorldModelConfig, "--set-wm"),
+                       policy_overrides=_parse_overrides(args.set_policy, PolicyConfig, "--set-policy"),
                        progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
                        eval_scenarios=args.eval_scenarios.split(",") if args.eval_scenarios else None)
     print("\n" + (out / "summary.md").read_text())
@@ -179,22 +182,12 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _parse_overrides(items: list[str] | None) -> dict:
-    """KEY=VALUE pairs -> typed values for WorldModelConfig.override (ints, floats, bools, strings)."""
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set temporal=gru")
-        k, v = item.split("=", 1)
-        for cast in (int, float):
-            try:
-                out[k] = cast(v)
-                break
-            except ValueError:
-                continue
-        else:
-            out[k] = {"true": True, "false": False}.get(v.lower(), v)
-    return out
+def _parse_overrides(items: list[str] | None, config, flag: str = "--set") -> dict:
+    """KEY=VALUE pairs -> keyword arguments for `config`'s override, typed by its fields (crispdrive.utils.overrides:
+    a pair that names no field or does not fit its type fails here, naming it)."""
+    from ..utils.overrides import parse_overrides
+
+    return parse_overrides(items, config, flag=flag)
 
 
 def _torchrun(device_spec: str):
@@ -213,7 +206,8 @@ def cmd_train_world_model(args) -> int:
     data = Path(args.data)
     if not data.is_dir():
         raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
-    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    cfg = get_preset(args.preset)
+    cfg = cfg.override(**_parse_overrides(args.set, cfg))
     env_dist().shard(cfg.batch_size, "batch_size")  # the global batch splits evenly (checked before joining)
     dist, device = _torchrun(args.device)
     try:
@@ -241,7 +235,8 @@ def cmd_train_policy(args) -> int:
     if env_dist().enabled:  # PPO's imagined batch is not yet split across ranks (docs/scaling.md)
         raise ValueError("train-policy under torchrun (WORLD_SIZE > 1): PPO runs in one process; start it without "
                          "torchrun (crispdrive train-policy --device cuda ...)")
-    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    cfg = get_preset(args.preset)
+    cfg = cfg.override(**_parse_overrides(args.set, cfg))
     _check_run(args.run)
     device = resolve_device(args.device)
     m = train_policy(args.run, cfg, device, resume=args.resume, progress=not args.quiet)
@@ -257,7 +252,8 @@ def cmd_finetune(args) -> int:
     from ..policy.grpo import finetune
 
     _check_counts(args, "--workers")
-    cfg = get_preset(args.preset).override(**_parse_overrides(args.set))
+    cfg = get_preset(args.preset)
+    cfg = cfg.override(**_parse_overrides(args.set, cfg))
     if args.workers is not None:
         cfg = cfg.override(workers=args.workers)
     _check_run(args.run)

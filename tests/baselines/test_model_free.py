@@ -209,7 +209,7 @@ def test_bad_input_gives_clear_errors(tmp_path):
         _cli("--out", str(tmp_path / "r"), "--preset", "debug", "--device", "tpu")
     with pytest.raises(ValueError, match="unknown option 'bogus'"):
         parse_overrides(["bogus=1"])
-    with pytest.raises(ValueError, match="n_steps takes a int, got 'abc'"):
+    with pytest.raises(ValueError, match="n_steps takes an int .*got 'abc'"):
         parse_overrides(["n_steps=abc"])
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         parse_overrides(["n_steps"])
