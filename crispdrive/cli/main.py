@@ -285,6 +285,8 @@ def _add_stage_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
+    p.add_argument("--debug", action="store_true",
+                   help="show the full traceback of an error instead of its one-line message (before the command)")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("scenarios", help="list the scenario types and their abilities")
@@ -392,6 +394,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def describe_error(e: BaseException) -> str:
+    """One line for an anticipated failure: the message, with what to do for the operating system's errors (a path
+    that cannot be written, a full disk) and for memory; `crispdrive --debug ...` shows the traceback."""
+    import errno
+
+    if isinstance(e, MemoryError):
+        return ("out of memory" + (f" ({e})" if str(e) else "") + "; use smaller sizes (--image-size, batch, "
+                "workers) or a machine with more memory")
+    if isinstance(e, OSError) and not isinstance(e, (FileNotFoundError, FileExistsError)) and e.errno is not None:
+        where = f" {e.filename!r}" if e.filename else ""
+        reason = e.strerror or str(e)
+        hint = {errno.EACCES: "choose a directory you may write to, or change its permissions",
+                errno.EPERM: "choose a directory you may write to, or change its permissions",
+                errno.EROFS: "the file system is read-only; choose another output directory",
+                errno.ENOSPC: "the disk is full; free space (finished files are kept) and rerun to resume",
+                errno.EDQUOT: "the disk quota is used up; free space and rerun to resume",
+                errno.EISDIR: "give a file path, not a directory",
+                errno.ENOTDIR: "a parent of the path is a file, not a directory"}.get(e.errno)
+        return f"{reason}:{where}" + (f" ({hint})" if hint else "")
+    return str(e) or type(e).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -399,8 +423,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.fn(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError, MissingExtraError) as e:  # e.g. a duplicate episode
-        print(f"crispdrive {args.command}: error: {e}", file=sys.stderr)
+    except (ValueError, OSError, MissingExtraError, MemoryError) as e:  # anticipated: bad input, paths, disk, memory
+        if args.debug:
+            raise
+        print(f"crispdrive {args.command}: error: {describe_error(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         from ..utils.workers import Interrupted

@@ -82,3 +82,4 @@ def test_commands_refuse_a_bad_pair_before_any_work(tmp_path, capsys):
     assert main(["experiment", "table3", "--out", str(tmp_path / "exp"), "--preset", "debug",
                  "--set-policy", "seed=x"]) == 2
     assert "--set-policy 'seed=x': seed takes an int" in capsys.readouterr().err
+
