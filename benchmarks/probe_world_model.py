@@ -14,7 +14,10 @@ to two ground-truth quantities of each step, read from the episodes' privileged 
   * nearest distance: the nearest road user's centre distance, clipped at 30 m,
 
 trained on the world model's own training episodes (its latent cache) and scored (R²) on held-out episodes, encoded
-with the same VAE. The ridge probe's λ is chosen on the held-out set (slightly optimistic, the same for every input).
+with the same VAE. When both sets hold semantic masks (`crispdrive collect --semantic`), also where each road user is
+in each view: ridge probes from the same inputs to the road-user cells of the six cameras (the road-user map's target,
+`crispdrive.world_model.agent_map`), scored by the IoU of the cells predicted > 0.5, and the world model's own map head
+when it was trained with one (`alpha_agent_map > 0`). The ridge probe's λ is chosen on the held-out set (slightly optimistic, the same for every input).
 
 Usage:  .venv/bin/python benchmarks/probe_world_model.py --wm RUN/world_model --heldout DATASET [--json OUT]
                                                          [--mlp-steps 3000]
@@ -36,8 +39,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from crispdrive.data.format import read_static  # noqa: E402
-from crispdrive.eval.probes import lead_and_nearest, mlp_probe, ridge_probe  # noqa: E402
+from crispdrive.eval.probes import lead_and_nearest, mlp_probe, ridge_cells_iou, ridge_probe  # noqa: E402
 from crispdrive.policy.imagination import StartStates, model_rate_sequences  # noqa: E402
+from crispdrive.world_model.agent_map import SEMANTIC_KEY, agent_cells  # noqa: E402
 from crispdrive.world_model.latent_cache import build_latent_cache  # noqa: E402
 from crispdrive.world_model.losses import batch_measurements  # noqa: E402
 from crispdrive.world_model.measurements import MEAS_KEYS  # noqa: E402
@@ -52,12 +56,14 @@ def probe_inputs(model, latent_dir: Path) -> dict[str, torch.Tensor]:
     idx = st.valid
     with torch.no_grad():
         feats = torch.cat([st.decision_features(model, idx[i:i + 1024], "features") for i in range(0, len(idx), 1024)])
-    ys, lats, vs = [], [], []
+    ys, lats, vs, cells = [], [], [], []
     keys = ["lat_mean", "ego", "agents", "agents_mask", *MEAS_KEYS]
     # every phase of every episode at the model rate, in StartStates.build's order
-    for rec, _phase, w in model_rate_sequences(latent_dir, frame_stride(model), CONTEXT, keys):
+    for rec, _phase, w in model_rate_sequences(latent_dir, frame_stride(model), CONTEXT, keys, extra=(SEMANTIC_KEY,)):
         n = len(w["lat_mean"])
         ys.append(lead_and_nearest(np.asarray(w["ego"]), np.asarray(w["agents"]), np.asarray(w["agents_mask"])))
+        if SEMANTIC_KEY in w:  # the road-user cells of each camera (the road-user map's target)
+            cells.append(agent_cells(torch.as_tensor(np.asarray(w[SEMANTIC_KEY])), model.latent_hw).reshape(n, -1))
         lat = torch.as_tensor(np.asarray(w["lat_mean"], np.float32))
         lats.append(lat.reshape(n, -1))
         ext = torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float()
@@ -66,8 +72,16 @@ def probe_inputs(model, latent_dir: Path) -> dict[str, torch.Tensor]:
         with torch.no_grad():
             vs.append(model.encoder(lat, ext.expand(n, *ext.shape), meas))
     cat = lambda xs: torch.cat(xs)[idx]  # noqa: E731
-    return {"measurements": st.meas[idx], "world-model features": feats, "encoder output v": cat(vs),
-            "VAE latents": cat(lats), "y": torch.tensor(np.concatenate(ys)).float()[idx]}
+    out = {"measurements": st.meas[idx], "world-model features": feats, "encoder output v": cat(vs),
+           "VAE latents": cat(lats), "y": torch.tensor(np.concatenate(ys)).float()[idx]}
+    if len(cells) == len(ys):  # every episode holds semantic masks
+        out["cells"] = cat(cells)
+        if model.decoder.map_ch:  # the world model's own road-user map, decoded from its features
+            e_ext = model.encoder.ext(torch.as_tensor(read_static(rec.path, ["extrinsics"])["extrinsics"]).float())
+            with torch.no_grad():
+                out["map logits"] = torch.cat([model.decoder.decode(feats[i:i + 1024], e_ext)[1].flatten(1)
+                                               for i in range(0, len(feats), 1024)])
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -105,6 +119,17 @@ def main(argv: list[str] | None = None) -> dict:
         out["probes"][name] = {"dims": train[name].shape[1], "ridge_lead": rl, "ridge_nearest": rn, "ridge_lambda": lam,
                                "mlp_lead": ml, "mlp_nearest": mn}
         print(f"{name:22s} {train[name].shape[1]:5d} |        {rl:5.3f}  {rn:5.3f}   |      {ml:5.3f}  {mn:5.3f}")
+    if "cells" in train and "cells" in test:  # both sets hold semantic masks: where the road users are lost
+        out["cells"] = {"positive_frac": float(test["cells"].mean()), "ridge_iou": {}}
+        print(f"road-user cells ({100 * out['cells']['positive_frac']:.1f} % of the held-out cells): ridge IoU")
+        for name in ("measurements", "world-model features", "encoder output v", "VAE latents"):
+            iou, lam = ridge_cells_iou(train[name], train["cells"], test[name], test["cells"])
+            out["cells"]["ridge_iou"][name] = {"iou": iou, "lambda": lam}
+            print(f"  {name:22s} {iou:5.3f}")
+        if "map logits" in test:
+            hit, truth = test["map logits"] > 0, test["cells"] > 0.5
+            out["cells"]["map_head_iou"] = float((hit & truth).sum()) / max(float((hit | truth).sum()), 1.0)
+            print(f"  {'the map head itself':22s} {out['cells']['map_head_iou']:5.3f}")
     out["seconds"] = time.time() - t0
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

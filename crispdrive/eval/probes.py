@@ -83,3 +83,24 @@ def mlp_probe(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor, steps: int = 3
     with torch.no_grad():
         p = net(xte)
     return [r2(p[:, k], yte[:, k]) for k in range(yte.shape[1])]
+
+
+def ridge_cells_iou(xtr: Tensor, ytr: Tensor, xte: Tensor, yte: Tensor,
+                    lambdas: tuple[float, ...] = RIDGE_LAMBDAS) -> tuple[float, float]:
+    """Ridge regression on standardised inputs to binary cell targets (the road-user map's cells,
+    `world_model.agent_map.agent_cells`, one column per camera and cell); a cell is called occupied where the
+    prediction exceeds 0.5. Returns (held-out IoU of the occupied cells pooled over steps and cells, the λ of
+    `lambdas` giving the best one)."""
+    _check(xtr, ytr, xte, yte)
+    xtr, xte = _standardise(xtr, xte)
+    a = torch.cat([xtr, torch.ones(len(xtr), 1)], 1).double()
+    b = torch.cat([xte, torch.ones(len(xte), 1)], 1).double()
+    g, rhs = a.T @ a, a.T @ ytr.double()
+    truth = yte > 0.5
+    best: tuple[float, float] | None = None
+    for lam in lambdas:
+        hit = (b @ torch.linalg.solve(g + lam * torch.eye(len(g), dtype=g.dtype), rhs)) > 0.5
+        iou = float((hit & truth).sum()) / max(float((hit | truth).sum()), 1.0)
+        if best is None or iou > best[0]:
+            best = (iou, lam)
+    return best

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from crispdrive.eval.probes import LEAD_MAX, NEAR_MAX, lead_and_nearest, mlp_probe, ridge_probe
+from crispdrive.eval.probes import LEAD_MAX, NEAR_MAX, lead_and_nearest, mlp_probe, ridge_cells_iou, ridge_probe
 
 
 def _agents(rows):
@@ -49,3 +49,16 @@ def test_probes_recover_a_linear_target_and_not_noise():
 def test_probes_name_mismatched_inputs():
     with pytest.raises(ValueError, match="do not match"):
         ridge_probe(torch.zeros(10, 3), torch.zeros(10, 2), torch.zeros(10, 4), torch.zeros(10, 2))
+
+
+def test_the_cells_probe_finds_cells_an_input_holds_and_not_others():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(600, 6, generator=g)
+    cells = torch.stack([x[:, 0] > 0.8, x[:, 1] < -0.8, x[:, 2] > 1.2], 1).float()  # each cell a threshold of x
+    iou, lam = ridge_cells_iou(x[:400], cells[:400], x[400:], cells[400:])
+    assert iou > 0.3 and lam > 0
+    noise = torch.randn(600, 6, generator=g)
+    blind, _ = ridge_cells_iou(noise[:400], cells[:400], noise[400:], cells[400:])
+    assert blind < 0.5 * iou
+    with pytest.raises(ValueError, match="do not match"):
+        ridge_cells_iou(x[:400], cells[:300], x[400:], cells[400:])
