@@ -183,7 +183,9 @@ class Workspace:
             self.stage("camera VAE (shared by every row)")
             pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
                          image_size=base.image_size, seed=0, device=self.device, progress=self.progress,
-                         base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch)
+                         base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch,
+                         salient_weight=base.vae_salient_weight, salient_threshold=base.vae_salient_threshold,
+                         agent_weight=base.vae_agent_weight)
         latents = self.shared / "latents"
         build_latent_cache(data, vae_path, latents, device=self.device, progress=self.progress)
         check_cache(latents, vae_path)

@@ -62,6 +62,10 @@ class WorldModelConfig:
     # users, signs, markings); 0 = the plain pixel MSE of the paper (docs/design.md "VAE salient-pixel term")
     vae_salient_weight: float = 0.0
     vae_salient_threshold: float = SALIENT_THRESHOLD  # colour difference from the row median making a pixel salient
+    # weight of the VAE's road-user term: the pixel MSE over the vehicles and pedestrians of the frames' semantic masks
+    # (privileged, training time; data collected with --semantic); 0 = the paper's plain pixel MSE (docs/design.md
+    # "The road-user map")
+    vae_agent_weight: float = 0.0
     feat_ch: int = 64  # E_img output channels before global average pooling
     encoder_pool: str = "gap"  # ENCODER_POOLS
     d_ext: int = 32  # extrinsics embedding e_ext
@@ -126,7 +130,7 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
         if not (math.isfinite(self.terminal_fraction) and 0 <= self.terminal_fraction < 1):
             raise ValueError(f"WorldModelConfig.terminal_fraction={self.terminal_fraction!r} must be in [0, 1)")
-        for name in ("alpha_lead", "vae_salient_weight", "alpha_agent_map", "agent_recon_weight"):
+        for name in ("alpha_lead", "vae_salient_weight", "alpha_agent_map", "agent_recon_weight", "vae_agent_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")
         if not 0 < self.vae_salient_threshold < 1:

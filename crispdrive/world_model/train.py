@@ -470,7 +470,7 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
                                    image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
                                    resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
                                    salient_weight=cfg.vae_salient_weight,
-                                   salient_threshold=cfg.vae_salient_threshold)
+                                   salient_threshold=cfg.vae_salient_threshold, agent_weight=cfg.vae_agent_weight)
         vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
     latents = wm / "latents"
     if cfg.recon_target == "latent" and dist.is_main:

@@ -269,12 +269,15 @@ class VAELoss:
     kl: Tensor
     beta: float
     salient_mse: Tensor | None = None  # MSE over the salient pixels (None when salient_weight = 0)
+    agent_mse: Tensor | None = None  # MSE over the road users' pixels (None when agent_weight = 0)
 
     def floats(self) -> dict[str, float]:
         out = {"loss": float(self.total.detach()), "recon_mse": float(self.recon_mse.detach()),
                "kl": float(self.kl.detach())}
         if self.salient_mse is not None:
             out["salient_mse"] = float(self.salient_mse.detach())
+        if self.agent_mse is not None:
+            out["agent_mse"] = float(self.agent_mse.detach())
         return out
 
 
@@ -292,9 +295,32 @@ def salient_mask(x: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
 def salient_mse(x: Tensor, recon: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
     """0-d: the squared error per pixel element over the salient pixels of each image (``salient_mask`` of the
     target), averaged over the batch; an image without salient pixels contributes 0."""
-    m = salient_mask(x, threshold).flatten(1)
+    return masked_pixel_mse(x, recon, salient_mask(x, threshold))
+
+
+def masked_pixel_mse(x: Tensor, recon: Tensor, mask: Tensor) -> Tensor:
+    """0-d: the squared error per pixel element over the pixels `mask` (B, H, W) marks in each image, averaged over
+    the batch; an image with no marked pixel contributes 0."""
+    m = mask.to(x.dtype).flatten(1)
     e = (recon - x).pow(2).mean(1).flatten(1)
     return ((m * e).sum(1) / m.sum(1).clamp(min=1.0)).mean()
+
+
+def road_user_pixels(semantic: np.ndarray | Tensor, image_size: int, device: torch.device | str = "cpu") -> Tensor:
+    """(B, S, S) float {0, 1}: the road users' pixels (``agent_map``'s classes) of semantic masks (B, H, W) uint8 at
+    the VAE's size S (a pixel of a downsampled frame is a road user's when any pixel it covers is)."""
+    from .agent_map import road_user_lut
+
+    sem = torch.as_tensor(np.asarray(semantic)).to(device)
+    if sem.dtype != torch.uint8 or sem.dim() != 3:
+        raise ValueError(f"semantic masks must be uint8 (B, H, W), got {sem.dtype} {tuple(sem.shape)}")
+    hit = road_user_lut(sem.device)[sem.long()].float()[:, None]
+    h, w = hit.shape[-2:]
+    if (h, w) != (image_size, image_size):
+        if h % image_size or w % image_size:
+            raise ValueError(f"semantic masks of {h}x{w} do not downsample to the VAE's {image_size}x{image_size}")
+        hit = F.max_pool2d(hit, (h // image_size, w // image_size))
+    return hit[:, 0]
 
 
 def elbo_terms(x: Tensor, recon: Tensor, posterior: Gaussian) -> tuple[Tensor, Tensor]:
@@ -306,11 +332,15 @@ def elbo_terms(x: Tensor, recon: Tensor, posterior: Gaussian) -> tuple[Tensor, T
 
 
 def vae_loss(x: Tensor, out: VAEOutput, beta: float, salient_weight: float = 0.0,
-             salient_threshold: float = SALIENT_THRESHOLD) -> VAELoss:
+             salient_threshold: float = SALIENT_THRESHOLD, agent_weight: float = 0.0,
+             agent_mask: Tensor | None = None) -> VAELoss:
     """The pretraining loss as a pure function of the images and the forward outputs (``recon_mse`` and ``kl`` in
-    ``out`` were computed against ``x``; the salient term reads ``x`` itself)."""
-    if salient_weight < 0:
-        raise ValueError(f"salient_weight={salient_weight} must be >= 0")
+    ``out`` were computed against ``x``; the salient term reads ``x`` itself; the road-user term the frames' road-user
+    pixels ``agent_mask`` (B, S, S), ``road_user_pixels``)."""
+    if salient_weight < 0 or agent_weight < 0:
+        raise ValueError(f"salient_weight={salient_weight} and agent_weight={agent_weight} must be >= 0")
+    if agent_weight > 0 and agent_mask is None:
+        raise ValueError("agent_weight > 0 needs the frames' road-user pixels (agent_mask)")
     recon_mse = out.recon_mse.mean()
     kl = out.kl.mean()
     total = recon_mse + float(beta) * kl
@@ -318,7 +348,11 @@ def vae_loss(x: Tensor, out: VAEOutput, beta: float, salient_weight: float = 0.0
     if salient_weight > 0:
         sal = salient_mse(x, out.recon, salient_threshold)
         total = total + float(salient_weight) * sal
-    return VAELoss(total=total, recon_mse=recon_mse, kl=kl, beta=float(beta), salient_mse=sal)
+    agent = None
+    if agent_weight > 0:
+        agent = masked_pixel_mse(x, out.recon, agent_mask)
+        total = total + float(agent_weight) * agent
+    return VAELoss(total=total, recon_mse=recon_mse, kl=kl, beta=float(beta), salient_mse=sal, agent_mse=agent)
 
 
 class ImageVAE(nn.Module):
@@ -524,8 +558,18 @@ class FrameSampler:
     step's compute if every one of 96 frames needs its own).
     """
 
-    def __init__(self, dataset_dir: os.PathLike | str, cache_bytes: int = DEFAULT_CACHE_BYTES):
-        self.dataset = WindowDataset(dataset_dir, seq_len=1, keys=("images",), stride=1, cache_bytes=cache_bytes)
+    def __init__(self, dataset_dir: os.PathLike | str, cache_bytes: int = DEFAULT_CACHE_BYTES, *,
+                 semantic: bool = False):
+        keys = ("images", "semantic") if semantic else ("images",)
+        self.semantic = semantic
+        try:
+            self.dataset = WindowDataset(dataset_dir, seq_len=1, keys=keys, stride=1, cache_bytes=cache_bytes)
+        except ValueError as e:
+            if not semantic:
+                raise
+            raise ValueError(f"{dataset_dir}: the VAE's road-user term reads the frames' semantic masks, which its "
+                             f"episodes lack ({e}); collect with crispdrive collect --semantic, or set "
+                             "vae_agent_weight=0") from None
         spec = self.dataset.specs["images"]
         if spec.dtype != np.uint8 or len(spec.shape) != 4 or spec.shape[-1] != 3:
             raise ValueError(f"images of {dataset_dir} must be uint8 (N_cam, H, W, 3), got {spec.dtype} "
@@ -545,18 +589,33 @@ class FrameSampler:
     def sample(self, rng: np.random.Generator, n: int, cameras_per_step: int = 1, *,
                return_index: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(n, H, W, 3) uint8 frames; with ``return_index`` also each frame's dataset step index and camera."""
+        out, masks, idx, cams = self._draw(rng, n, cameras_per_step, False)
+        return (out, idx, cams) if return_index else out
+
+    def sample_with_masks(self, rng: np.random.Generator, n: int, cameras_per_step: int = 1
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """(frames (n, H, W, 3) uint8, their semantic masks (n, H, W) uint8): the frames ``sample`` draws from the
+        same ``rng`` state (needs ``semantic=True``)."""
+        if not self.semantic:
+            raise ValueError("FrameSampler(semantic=False) holds no semantic masks")
+        out, masks, _, _ = self._draw(rng, n, cameras_per_step, True)
+        return out, masks
+
+    def _draw(self, rng, n, cameras_per_step, with_masks):
         if n < 1 or cameras_per_step < 1:
             raise ValueError(f"n={n} and cameras_per_step={cameras_per_step} must be >= 1")
         k = min(int(cameras_per_step), self.n_cam)
         idx = rng.integers(0, len(self.dataset), size=-(-n // k))
         out = np.empty((len(idx) * k, self.height, self.width, 3), np.uint8)
+        masks = np.empty((len(idx) * k, self.height, self.width), np.uint8) if with_masks else None
         cams = np.empty((len(idx), k), np.int64)
         for j, i in enumerate(idx.tolist()):
             cams[j] = rng.choice(self.n_cam, size=k, replace=False)
-            out[j * k:(j + 1) * k] = self.dataset[i]["images"][0].numpy()[cams[j]]
-        if return_index:
-            return out[:n], np.repeat(idx, k)[:n], cams.reshape(-1)[:n]
-        return out[:n]
+            item = self.dataset[i]
+            out[j * k:(j + 1) * k] = item["images"][0].numpy()[cams[j]]
+            if with_masks:
+                masks[j * k:(j + 1) * k] = item["semantic"][0].numpy()[cams[j]]
+        return out[:n], (None if masks is None else masks[:n]), np.repeat(idx, k)[:n], cams.reshape(-1)[:n]
 
     def close(self) -> None:
         self.dataset.close()
@@ -606,6 +665,8 @@ class _TrainSettings:
     # absent from the settings of VAEs trained before the salient term existed (= weight 0)
     salient_weight: float = 0.0
     salient_threshold: float = SALIENT_THRESHOLD
+    # absent from the settings of VAEs trained before the road-user term existed (= weight 0)
+    agent_weight: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -680,7 +741,7 @@ def pretrain_vae(dataset_dir: os.PathLike | str, out_path: os.PathLike | str, st
                  progress: bool = True, resume: bool = True, *, base_ch: int = 32, latent_ch: int = 8,
                  n_down: int = 3, ch_mult: Sequence[int] | None = None, beta: float = 1e-4,
                  cameras_per_step: int = 6, salient_weight: float = 0.0,
-                 salient_threshold: float = SALIENT_THRESHOLD,
+                 salient_threshold: float = SALIENT_THRESHOLD, agent_weight: float = 0.0,
                  grad_clip: float | None = 1.0, checkpoint_every: int = 250, cache_bytes: int = DEFAULT_CACHE_BYTES,
                  max_consecutive_skips: int = 20, strip_frames: int = 8) -> dict[str, Any]:
     """Pretrain the shared camera VAE on random single-camera frames of ``dataset_dir``; returns metrics.
@@ -715,13 +776,16 @@ def pretrain_vae(dataset_dir: os.PathLike | str, out_path: os.PathLike | str, st
         raise ValueError(f"cameras_per_step={cameras_per_step} must be >= 1")
     if not (salient_weight >= 0 and math.isfinite(salient_weight)):
         raise ValueError(f"salient_weight={salient_weight} must be a finite number >= 0")
+    if not (agent_weight >= 0 and math.isfinite(agent_weight)):
+        raise ValueError(f"agent_weight={agent_weight} must be a finite number >= 0")
     if not 0 < salient_threshold < 1:
         raise ValueError(f"salient_threshold={salient_threshold} must be in (0, 1) (a colour difference)")
     settings = _TrainSettings(batch_size=int(batch_size), cameras_per_step=int(cameras_per_step), lr=float(lr),
                               beta=float(beta), seed=int(seed),
                               grad_clip=None if grad_clip is None else float(grad_clip),
-                              salient_weight=float(salient_weight), salient_threshold=float(salient_threshold))
-    sampler = FrameSampler(dataset_dir, cache_bytes=cache_bytes)
+                              salient_weight=float(salient_weight), salient_threshold=float(salient_threshold),
+                              agent_weight=float(agent_weight))
+    sampler = FrameSampler(dataset_dir, cache_bytes=cache_bytes, semantic=agent_weight > 0)
     try:
         return _pretrain(sampler, paths, cfg, settings, steps, image_size, seed, device, progress, resume,
                          checkpoint_every, max_consecutive_skips, strip_frames, dataset_dir)
@@ -743,7 +807,8 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
         if state.get("config") != cfg.to_json():
             diffs.append(f"architecture {state.get('config')} != {cfg.to_json()}")
         # a VAE from before the salient term has neither key (its weight was 0)
-        saved = {"salient_weight": 0.0, "salient_threshold": SALIENT_THRESHOLD, **(state.get("train") or {})}
+        saved = {"salient_weight": 0.0, "salient_threshold": SALIENT_THRESHOLD, "agent_weight": 0.0,
+                 **(state.get("train") or {})}
         if saved != settings.to_json():
             diffs.append(f"training settings {state.get('train')} != {settings.to_json()}")
         if diffs:
@@ -788,12 +853,18 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
     try:
         for step in range(start, steps):
             rng, noise_seed = _step_rngs(seed, step)
-            frames = sampler.sample(rng, settings.batch_size, settings.cameras_per_step)
+            agent_mask = None
+            if settings.agent_weight > 0:
+                frames, masks = sampler.sample_with_masks(rng, settings.batch_size, settings.cameras_per_step)
+                agent_mask = road_user_pixels(masks, image_size, device)
+            else:
+                frames = sampler.sample(rng, settings.batch_size, settings.cameras_per_step)
             x = prepare_images(frames, image_size, name="frames", device=device)
             gen = torch.Generator(device=device)
             gen.manual_seed(noise_seed)
             out = model(x, generator=gen)
-            loss = vae_loss(x, out, settings.beta, settings.salient_weight, settings.salient_threshold)
+            loss = vae_loss(x, out, settings.beta, settings.salient_weight, settings.salient_threshold,
+                            settings.agent_weight, agent_mask)
             ok = bool(torch.isfinite(loss.total))
             if ok:
                 opt.zero_grad(set_to_none=True)

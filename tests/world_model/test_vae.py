@@ -25,6 +25,7 @@ from crispdrive.world_model.vae import (
     prepare_images,
     pretrain_vae,
     read_vae_info,
+    road_user_pixels,
     salient_mask,
     salient_mse,
     tensor_to_images,
@@ -370,3 +371,70 @@ def test_load_vae_rejects_bad_files(tmp_path):
         load_vae(other)
     with pytest.raises(ValueError, match=".safetensors"):
         checkpoint_paths(tmp_path / "vae.pt")
+
+
+@pytest.fixture(scope="module")
+def semantic_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vae-sem")
+    collect(root, CollectConfig(episodes=2, scenarios=("HardBrake", "CutIn"), record_semantic=True,
+                                sim=SimConfig(image_width=32, image_height=32), max_steps=30), progress=False)
+    return root
+
+
+def test_road_user_pixels_at_the_vae_size():
+    from crispdrive.sim.scene import Semantic
+
+    sem = np.full((1, 8, 8), int(Semantic.ROAD), np.uint8)
+    sem[0, 1, 1] = Semantic.VEHICLE
+    sem[0, 6, 7] = Semantic.PEDESTRIAN
+    sem[0, 4, 4] = Semantic.TRAFFIC_SIGN
+    full = road_user_pixels(sem, 8)
+    assert full.shape == (1, 8, 8) and int(full.sum()) == 2 and full[0, 1, 1] == 1 and full[0, 4, 4] == 0
+    half = road_user_pixels(sem, 4)  # a downsampled pixel is a road user's when any pixel it covers is
+    assert half.shape == (1, 4, 4) and half[0, 0, 0] == 1 and half[0, 3, 3] == 1 and int(half.sum()) == 2
+    with pytest.raises(ValueError, match="do not downsample"):
+        road_user_pixels(sem, 3)
+    with pytest.raises(ValueError, match="uint8"):
+        road_user_pixels(sem.astype(np.int32), 8)
+
+
+def test_the_sampler_draws_the_same_frames_with_their_masks(semantic_dataset):
+    s = FrameSampler(semantic_dataset, semantic=True)
+    try:
+        plain = s.sample(np.random.default_rng(3), 10, 3)
+        frames, masks = s.sample_with_masks(np.random.default_rng(3), 10, 3)
+        assert np.array_equal(plain, frames) and masks.shape == frames.shape[:3] and masks.dtype == np.uint8
+    finally:
+        s.close()
+    s = FrameSampler(semantic_dataset)
+    try:
+        with pytest.raises(ValueError, match="semantic=False"):
+            s.sample_with_masks(np.random.default_rng(0), 2)
+    finally:
+        s.close()
+
+
+@pytest.mark.filterwarnings("ignore:.*lack the keys:UserWarning")
+def test_pretrain_with_the_road_user_term_records_it_and_needs_masks(semantic_dataset, dataset, tmp_path):
+    kw = dict(batch_size=8, lr=1e-3, seed=1, checkpoint_every=2, **TINY)
+    plain = pretrain_vae(semantic_dataset, tmp_path / "p" / "vae.safetensors", steps=4, resume=False, **kw)
+    out = tmp_path / "a" / "vae.safetensors"
+    agent = pretrain_vae(semantic_dataset, out, steps=4, resume=False, agent_weight=5.0, **kw)
+    assert agent["losses"] != plain["losses"] and all(math.isfinite(v) for v in agent["losses"])
+    assert json.loads(checkpoint_paths(out).sidecar.read_text())["train"]["agent_weight"] == 5.0
+    with pytest.raises(VAECheckpointError, match="cannot resume"):
+        pretrain_vae(semantic_dataset, out, steps=6, resume=True, **kw)  # weight 0 now: other updates
+    with pytest.raises(ValueError, match="semantic masks"):
+        pretrain_vae(dataset, tmp_path / "n" / "vae.safetensors", steps=1, agent_weight=1.0, **kw)
+    with pytest.raises(ValueError, match="agent_weight"):
+        pretrain_vae(semantic_dataset, tmp_path / "b" / "vae.safetensors", steps=1, agent_weight=-1.0, **kw)
+    x = torch.rand(2, 3, 32, 32)
+    m = ImageVAE(image_size=32, base_ch=8, latent_ch=4, n_down=3)
+    o = m(x, sample=False)
+    mask = torch.zeros(2, 32, 32)
+    mask[:, 3:5, 3:5] = 1
+    got = vae_loss(x, o, beta=1e-4, agent_weight=2.0, agent_mask=mask)
+    torch.testing.assert_close(got.total - vae_loss(x, o, beta=1e-4).total,
+                               2.0 * ((o.recon - x) ** 2).mean(1)[:, 3:5, 3:5].mean())
+    with pytest.raises(ValueError, match="agent_mask"):
+        vae_loss(x, o, beta=1e-4, agent_weight=1.0)
