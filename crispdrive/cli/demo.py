@@ -46,7 +46,8 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
 
     stage("collect")
     collect(data, CollectConfig(episodes=episodes, workers=workers, sim=sim, max_steps=max_steps,
-                                expert_styles=expert_styles), progress=progress)
+                                expert_styles=expert_styles, record_semantic=wm_cfg.needs_semantic),
+            progress=progress)
     images = []
     if pictures:
         for ability, (scenario, seed, step) in ABILITY_EXAMPLES.items():

@@ -143,8 +143,11 @@ class Workspace:
         d = self.shared / "data"
         with _locked(self.out, "data"):
             self.stage(f"collect {self.cfg.episodes} expert episodes")
+            # masks when the world model's training reads them (WorldModelConfig.needs_semantic)
+            semantic = self.wm_config(Row("base"), 0).needs_semantic
             collect(d, CollectConfig(episodes=self.cfg.episodes, workers=self.cfg.workers, sim=self.sim(),
-                                     max_steps=self.cfg.collect_max_steps), progress=self.progress)
+                                     max_steps=self.cfg.collect_max_steps, record_semantic=semantic),
+                    progress=self.progress)
         self._data = d
         return d
 

@@ -147,8 +147,14 @@ class WorldModelConfig:
 
     @property
     def uses_agent_map(self) -> bool:
-        """Whether training reads the semantic masks (the road-user map's terms are on)."""
+        """Whether the dynamics' training reads the semantic masks (the road-user map's terms are on)."""
         return self.alpha_agent_map > 0 or self.agent_recon_weight > 0
+
+    @property
+    def needs_semantic(self) -> bool:
+        """Whether this world model's training reads the cameras' semantic masks (the road-user map, or the VAE's
+        road-user term): the data must be collected with them (`demo` and `experiment` then collect them)."""
+        return self.uses_agent_map or self.vae_agent_weight > 0
 
     @property
     def d_env(self) -> int:

@@ -154,3 +154,11 @@ def test_missing_masks_and_bad_weights_are_named_and_step_keys_ask_for_masks_onl
     assert SEMANTIC_KEY not in step_keys(cfg)
     assert SEMANTIC_KEY in step_keys(cfg.override(alpha_agent_map=1.0))
     assert SEMANTIC_KEY in step_keys(cfg.override(agent_recon_weight=1.0, recon_target="pixels"))
+
+
+def test_the_stages_that_collect_know_when_the_masks_are_needed():
+    cfg = get_preset("demo")
+    assert not cfg.needs_semantic  # the default recipe reads no masks: collections stay as small as before
+    assert cfg.override(alpha_agent_map=1.0).needs_semantic
+    assert cfg.override(agent_recon_weight=1.0).needs_semantic
+    assert cfg.override(vae_agent_weight=1.0).needs_semantic and not cfg.override(vae_agent_weight=1.0).uses_agent_map
