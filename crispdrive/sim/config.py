@@ -9,6 +9,9 @@ from typing import Any
 from ..core.reward import RewardWeights  # noqa: F401  (its home is crispdrive.core.reward)
 
 
+# the largest camera side the offscreen renderer draws (its framebuffer); Bench2Drive's cameras are 1600 x 900
+MAX_IMAGE_SIDE = 2048
+
 @dataclass(frozen=True)
 class RelevanceConfig:
     """Relevance pseudo-labels (the paper's y_{t,j}) and their BEV rasterisation."""
@@ -66,8 +69,9 @@ class SimConfig:
             raise ValueError(f"num_cameras={self.num_cameras}: Bench2Drive allows 1 to 8 cameras")
         for name in ("image_width", "image_height"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v <= 0 or v % 2:
-                raise ValueError(f"{name}={v!r} must be a positive even integer")
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0 or v % 2 or v > MAX_IMAGE_SIDE:
+                raise ValueError(f"{name}={v!r} must be a positive even integer <= {MAX_IMAGE_SIDE} (the offscreen "
+                                 "renderer's limit; Bench2Drive's cameras are 1600 x 900)")
 
     @property
     def decision_every(self) -> int:

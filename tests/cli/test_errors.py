@@ -27,3 +27,13 @@ def test_the_error_boundary_gives_one_line_and_debug_the_traceback(tmp_path, cap
         with pytest.raises(OSError):
             main(["--debug", "scenarios"])
     assert "out of memory" in cli.describe_error(MemoryError())
+
+
+@pytest.mark.parametrize("size", ["4096", "100000"])
+def test_a_huge_image_size_is_refused_before_any_work(tmp_path, capsys, size):
+    for cmd in (["collect", "--episodes", "1", "--out", str(tmp_path / "d")],
+                ["snapshot", "--scenario", "CutIn", "--out", str(tmp_path / "s.png")]):
+        assert main([*cmd, "--image-size", size]) == 2
+        err = capsys.readouterr().err
+        assert f"image_width={size} must be a positive even integer <= 2048" in err and "Traceback" not in err
+    assert not (tmp_path / "d").exists() and not (tmp_path / "s.png").exists()
