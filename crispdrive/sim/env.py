@@ -80,6 +80,9 @@ class CrispDriveEnv(gym.Env):
 
     # ------------------------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ValueError(f"reset(seed={seed!r}): the seed must be None or an integer >= 0")
+        seed = None if seed is None else int(seed)  # numpy integers too (gymnasium takes Python ints only)
         super().reset(seed=seed)
         route_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         if options and "route_seed" in options:
@@ -107,6 +110,7 @@ class CrispDriveEnv(gym.Env):
         self._prev_vel = ego.velocity.copy()
         self._prev_yaw = float(ego.heading)
         self._tick = 0
+        self._ended = False
         self._stopped_time = 0.0
         self._ev_blocked_time = 0.0
         self._ev_event_sent = False
@@ -124,6 +128,11 @@ class CrispDriveEnv(gym.Env):
     def step(self, action):
         if self.world is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended:
+            raise RuntimeError("the episode has ended (a step returned terminated or truncated); call reset() "
+                               "before step()")
+        if np.iscomplexobj(action):
+            raise ValueError(f"action {action!r} is complex; steer and throttle_brake must be real numbers in [-1, 1]")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (2,):
             raise ValueError(f"action must have 2 values (steer, throttle_brake), got shape {np.shape(action)}")
@@ -190,6 +199,7 @@ class CrispDriveEnv(gym.Env):
             events.append({"type": "tick_cap", "time": w.time})
             truncated = True
         truncated = truncated and not terminated
+        self._ended = terminated or truncated
         obs = self._observe()
         info = self._info(raw, events, terms=terms)
         return obs, reward, terminated, truncated, info

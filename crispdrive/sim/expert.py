@@ -53,11 +53,16 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         if self.style is not None:
             check_expert_style(self.style)
+        # `not (lo <= v <= hi)` also refuses NaN, which every comparison answers False (a NaN noise turned it off)
         for name in ("perturb_prob", "brake_prob", "brake_level", "inattentive_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
-        if self.noise_std < 0:
-            raise ValueError(f"ExpertConfig.noise_std={self.noise_std!r} must be >= 0")
+        if not 0.0 <= self.noise_std < float("inf"):
+            raise ValueError(f"ExpertConfig.noise_std={self.noise_std!r} must be a finite number >= 0")
+        for name in ("perturb_steer", "margin", "lane_shift_rate"):
+            v = getattr(self, name, 0.0)
+            if not -float("inf") < v < float("inf"):
+                raise ValueError(f"ExpertConfig.{name}={v!r} must be a finite number")
         for name in ("perturb_steps", "brake_steps", "inattentive_steps"):
             lo, hi = getattr(self, name)
             if not 1 <= lo < hi:

@@ -37,3 +37,9 @@ def test_a_huge_image_size_is_refused_before_any_work(tmp_path, capsys, size):
         err = capsys.readouterr().err
         assert f"image_width={size} must be a positive even integer <= 2048" in err and "Traceback" not in err
     assert not (tmp_path / "d").exists() and not (tmp_path / "s.png").exists()
+
+
+@pytest.mark.parametrize("noise", ["nan", "inf", "-0.1"])
+def test_a_noise_that_is_not_a_finite_number_is_refused(tmp_path, capsys, noise):
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "d"), "--noise", noise]) == 2
+    assert "noise_std" in capsys.readouterr().err and not (tmp_path / "d").exists()

@@ -272,3 +272,26 @@ def test_custom_rig_is_validated_and_used():
     many = {"cameras": [dict(rig.to_dict()["cameras"][0], name=f"C{k}") for k in range(9)]}
     with pytest.raises(ValueError, match="8"):
         make_env("HardBrake", rig=many)
+
+
+def test_bad_seeds_complex_actions_and_steps_after_the_end_are_refused():
+    env = make_env("HardBrake", SimConfig(image_width=32, image_height=32, render_cameras=False))
+    for bad in (True, -1, 1.5, "3"):
+        with pytest.raises(ValueError, match="the seed must be None or an integer >= 0"):
+            env.reset(seed=bad)
+    env.reset(seed=np.int64(3))
+    with pytest.raises(ValueError, match="complex"):
+        env.step(np.array([0.1 + 1j, 0.0]))
+    with pytest.raises(ValueError, match="complex"):
+        env.step([0.1 + 0j, 0.0])
+    done = False
+    for _ in range(2000):  # full throttle into the braking car: a collision ends the episode
+        _, _, term, trunc, _ = env.step([0.0, 1.0])
+        if term or trunc:
+            done = True
+            break
+    assert done
+    with pytest.raises(RuntimeError, match="the episode has ended"):
+        env.step([0.0, 0.0])
+    env.reset(seed=3)  # a reset starts the next one
+    env.step([0.0, 0.0])
