@@ -33,6 +33,12 @@ def _sim_config(args):
             rig = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"--rig {path}: not valid JSON ({e})") from None
+        from ..sim.cameras import CameraRig
+
+        try:  # checked here, before a command creates its output directory
+            CameraRig.from_dict(rig)
+        except ValueError as e:
+            raise ValueError(f"--rig {path}: {e}") from None
     return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size, rig=rig)
 
 

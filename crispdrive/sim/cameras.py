@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -291,10 +291,19 @@ class CameraRig:
         if not isinstance(d, dict) or "cameras" not in d:
             raise ValueError("CameraRig.from_dict expects a dict with a 'cameras' list (as written by to_dict)")
         known = {f.name for f in fields(CameraSpec)}
+        required = [f.name for f in fields(CameraSpec) if f.default is MISSING]
+        if not isinstance(d["cameras"], (list, tuple)):
+            raise ValueError(f"CameraRig.from_dict: 'cameras' must be a list of cameras, got {type(d['cameras']).__name__}")
         cams = []
         for i, c in enumerate(d["cameras"]):
+            if not isinstance(c, dict):
+                raise ValueError(f"CameraRig.from_dict: camera {i} must be an object with the fields {required}")
             extra = set(c) - known
             if extra:
                 raise ValueError(f"CameraRig.from_dict: camera {i} has unknown fields {sorted(extra)}")
+            missing = [k for k in required if k not in c]
+            if missing:
+                raise ValueError(f"CameraRig.from_dict: camera {i} ({c.get('name', 'unnamed')!r}) lacks the fields "
+                                 f"{missing}; each camera needs {required} (pitch_deg optional)")
             cams.append(CameraSpec(**c))
         return CameraRig(tuple(cams))

@@ -43,3 +43,17 @@ def test_a_huge_image_size_is_refused_before_any_work(tmp_path, capsys, size):
 def test_a_noise_that_is_not_a_finite_number_is_refused(tmp_path, capsys, noise):
     assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "d"), "--noise", noise]) == 2
     assert "noise_std" in capsys.readouterr().err and not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("rig,words", [
+    ('{"cameras": [{"name": "front"}]}', "camera 0 ('front') lacks the fields ['x', 'y', 'z'"),
+    ('{"cameras": ["front"]}', "camera 0 must be an object"),
+    ('{"cameras": {"name": "front"}}', "'cameras' must be a list"),
+])
+def test_a_rig_file_with_missing_fields_is_one_line(tmp_path, capsys, rig, words):
+    path = tmp_path / "rig.json"
+    path.write_text(rig)
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "d"), "--rig", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert words in err and f"--rig {path}" in err and "Traceback" not in err
+    assert not (tmp_path / "d").exists()  # refused before the collection directory was made
