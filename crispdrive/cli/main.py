@@ -21,6 +21,16 @@ ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
 TORCHRUN_RUN = "whose parser takes --run for its own --run-path"
 
 
+def _check_out_dir(out, flag: str = "--out") -> None:
+    """An output directory argument that names an existing file (or lies under one) is refused by name."""
+    p = Path(out)
+    for q in (p, *p.parents):
+        if q.exists():
+            if not q.is_dir():
+                raise ValueError(f"{flag} {out}: {q} is a file, not a directory; give a directory for the results")
+            return
+
+
 def _sim_config(args):
     from ..sim.config import SimConfig
 
@@ -85,6 +95,7 @@ def cmd_collect(args) -> int:
     from ..sim.scenarios import parse_scenarios
 
     _check_counts(args, "--episodes", "--workers", "--max-steps")
+    _check_out_dir(args.out)
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
@@ -170,6 +181,7 @@ def cmd_evaluate(args) -> int:
     from ..eval.runner import evaluate
 
     _check_counts(args, "--workers", "--max-steps")
+    _check_out_dir(args.out)
     bench = get_bench(args.bench)
     seeds = parse_seeds(args.seeds)
     if seeds is not None:

@@ -57,3 +57,14 @@ def test_a_rig_file_with_missing_fields_is_one_line(tmp_path, capsys, rig, words
     err = capsys.readouterr().err
     assert words in err and f"--rig {path}" in err and "Traceback" not in err
     assert not (tmp_path / "d").exists()  # refused before the collection directory was made
+
+
+def test_an_output_directory_that_is_a_file_is_named(tmp_path, capsys):
+    f = tmp_path / "results"
+    f.write_text("not a directory")
+    for cmd in (["evaluate", "--agent", "expert", "--out", str(f)], ["collect", "--episodes", "1", "--out", str(f)],
+                ["collect", "--episodes", "1", "--out", str(f / "sub")]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert f"{f} is a file, not a directory" in err and "Traceback" not in err
+    assert f.read_text() == "not a directory"
