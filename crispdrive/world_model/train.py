@@ -161,7 +161,15 @@ def load_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optim
 
 
 def _restore(ck: _Read, model: AnyWorldModel, opt: torch.optim.Optimizer | None, vae) -> int:
-    model.load_state_dict(ck.weights)
+    try:
+        model.load_state_dict(ck.weights)
+    except RuntimeError as e:  # another network width / a head more or less: name the settings that differ
+        saved = ck.meta.get("config", {})
+        now = model.cfg.to_dict()
+        diff = [f"{k}={saved[k]!r} there, {now[k]!r} now" for k in now if k in saved and saved[k] != now[k]]
+        raise ValueError(f"the world-model checkpoint (step {ck.meta.get('step')}) holds a network that does not fit "
+                         f"this config ({'; '.join(diff) or str(e).splitlines()[0]}); resume with the checkpoint's "
+                         "settings or start a new run directory") from None
     if vae is not None:
         vae.load_state_dict(ck.vae)
     if opt is not None:

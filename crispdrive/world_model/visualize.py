@@ -51,6 +51,12 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     lat_all = torch.cat([recon, pred]).numpy()
     pix = decode_latents(vae, lat_all)  # (length, N, H, W, 3)
     real = read_model_steps(Path(data_dir) / rec.path.name, rec.length, ["images"], stride, 0, 0, length)["images"]
+    if real.shape[2:4] != pix.shape[2:4]:  # frames recorded larger than the VAE's size: drawn at the VAE's size
+        from .vae import prepare_images, tensor_to_images
+
+        n_t, n_c = real.shape[:2]
+        x = prepare_images(np.asarray(real).reshape(n_t * n_c, *real.shape[2:]), pix.shape[2], name="images")
+        real = tensor_to_images(x).reshape(n_t, n_c, *pix.shape[2:])
     steps = list(range(0, length, every))
     rows = []
     for cam in cameras:
@@ -59,7 +65,7 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     sep = [np.full((3, rows[0].shape[1], 3), 255, np.uint8)]
     img = np.concatenate([x for r in rows for x in (r, sep[0])][:-1])
     # Mark where imagination starts: a red bar above the first imagined column.
-    col_w = real.shape[3] + 1
+    col_w = pix.shape[3] + 1
     k0 = next((i for i, s in enumerate(steps) if s >= context), len(steps))
     img[:2, k0 * col_w:] = (255, 0, 0)
     out_png = Path(out_png)

@@ -68,3 +68,18 @@ def test_an_output_directory_that_is_a_file_is_named(tmp_path, capsys):
         err = capsys.readouterr().err
         assert f"{f} is a file, not a directory" in err and "Traceback" not in err
     assert f.read_text() == "not a directory"
+
+
+def test_the_debug_preset_trains_on_default_64_px_data(tmp_path):
+    """A collection at the default 64 px and the 32-px debug world model: the rollout picture draws the real frames
+    at the VAE's size (it stacked 64-px and 32-px frames and failed after the checkpoint)."""
+    import imageio.v3 as iio
+
+    data = tmp_path / "d64"
+    assert main(["collect", "--episodes", "1", "--scenarios", "CutIn", "--out", str(data), "--max-steps", "60",
+                 "--quiet"]) == 0
+    run = tmp_path / "run"
+    assert main(["train-world-model", "--data", str(data), "--preset", "debug", "--run", str(run), "--quiet",
+                 "--set", "steps=2", "--set", "vae_steps=2"]) == 0
+    img = iio.imread(run / "world_model" / "images" / "rollout.png")
+    assert img.ndim == 3 and img.shape[0] >= 4 * 32

@@ -170,3 +170,10 @@ def test_checkpoint_from_another_version_is_refused(tmp_path):
 
     with pytest.raises(ValueError, match="model version 'other'"):
         load_checkpoint(tmp_path / "c" / "ckpt", WorldModel(cfg(), HW))
+
+
+def test_a_resume_with_another_network_names_the_settings(trained, tmp_path):
+    shutil.copytree(trained, tmp_path / "w")
+    with pytest.raises(ValueError, match=r"does not fit this config \(d_h_env=64 there, 32 now; steps=4 there, 6 now"):
+        train_dynamics(trained.parent / "lat", tmp_path / "w", cfg(d_h_env=32, steps=6), torch.device("cpu"),
+                       progress=False)
