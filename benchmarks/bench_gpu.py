@@ -172,8 +172,8 @@ def main(argv: list[str] | None = None) -> dict:
     device = resolve_device(args.device)
     on_gpu = device.type == "cuda"
     preset = args.preset or ("paper" if on_gpu else "debug")
-    over = {"recon_target": "pixels", **_parse_overrides(args.set)} if not on_gpu and args.preset is None \
-        else _parse_overrides(args.set)
+    parsed = _parse_overrides(args.set, get_preset(preset))
+    over = {"recon_target": "pixels", **parsed} if not on_gpu and args.preset is None else parsed
     if args.amp is not None:
         over["amp"] = args.amp
     cfg = get_preset(preset).override(**over)

@@ -13,13 +13,17 @@ def cmd_experiment(args) -> int:
     from ..experiments.config import get_preset
     from ..experiments.runner import Workspace, run_table
     from ..experiments.tables import TABLES, get_table
+    from ..policy.config import PolicyConfig
     from ..policy.config import get_preset as policy_preset_of
+    from ..world_model.config import WorldModelConfig
     from ..world_model.config import get_preset as wm_preset_of
     from .main import _parse_overrides
 
     tables = list(TABLES.values()) if args.table == "all" else [get_table(t) for t in args.table.split(",")]
     cfg = get_preset(args.preset)
-    over = _parse_overrides(args.set, cfg)
+    # wm.KEY / policy.KEY entries typed by the world-model / policy config (the presets the set names)
+    sections = {"wm": WorldModelConfig, "policy": PolicyConfig}
+    over = _parse_overrides(args.set, cfg, sections=sections)
     if args.seeds:
         over["seeds"] = tuple(parse_seeds(args.seeds))
     if args.eval_seeds:
@@ -29,10 +33,10 @@ def cmd_experiment(args) -> int:
     wm_over = _parse_overrides(args.set_wm, wm_preset_of(over.get("wm_preset", cfg.wm_preset)), "--set-wm")
     pol_over = _parse_overrides(args.set_policy, policy_preset_of(over.get("policy_preset", cfg.policy_preset)),
                                 "--set-policy")
-    if wm_over:
-        over["wm"] = {**cfg.wm, **wm_over}
+    if wm_over:  # over --set wm.KEY=... entries, which are over the preset's own
+        over["wm"] = {**over.get("wm", cfg.wm), **wm_over}
     if pol_over:
-        over["policy"] = {**cfg.policy, **pol_over}
+        over["policy"] = {**over.get("policy", cfg.policy), **pol_over}
     cfg = cfg.override(**over)
     rows = [r.strip() for r in args.rows.split(";")] if args.rows else None
     if rows and len(tables) != 1:

@@ -200,12 +200,12 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _parse_overrides(items: list[str] | None, config, flag: str = "--set") -> dict:
+def _parse_overrides(items: list[str] | None, config, flag: str = "--set", sections: dict | None = None) -> dict:
     """KEY=VALUE pairs -> keyword arguments for `config`'s override, typed by its fields (crispdrive.utils.overrides:
     a pair that names no field or does not fit its type fails here, naming it)."""
     from ..utils.overrides import parse_overrides
 
-    return parse_overrides(items, config, flag=flag)
+    return parse_overrides(items, config, flag=flag, sections=sections)
 
 
 def _torchrun(device_spec: str):

@@ -184,11 +184,19 @@ class Workspace:
                                  f"world model's ({', '.join(f'{k} {a} != {b}' for k, (a, b) in bad.items())})")
         else:  # pretrains, resumes an interrupted pretraining, or finds it finished
             self.stage("camera VAE (shared by every row)")
-            pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
-                         image_size=base.image_size, seed=0, device=self.device, progress=self.progress,
-                         base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch,
-                         salient_weight=base.vae_salient_weight, salient_threshold=base.vae_salient_threshold,
-                         agent_weight=base.vae_agent_weight)
+            from ..world_model.vae import VAECheckpointError
+
+            try:
+                pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
+                             image_size=base.image_size, seed=0, device=self.device, progress=self.progress,
+                             base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch,
+                             salient_weight=base.vae_salient_weight, salient_threshold=base.vae_salient_threshold,
+                             agent_weight=base.vae_agent_weight)
+            except VAECheckpointError as e:  # e.g. a workspace whose VAE was trained before it got the preset's terms
+                raise ValueError(f"the shared VAE of {self.out} was trained with other settings than the "
+                                 f"{self.cfg.wm_preset} preset's ({e}); experiment workspaces made before 2026-12-17 "
+                                 "trained it without the preset's salient term — run into a new --out, or keep that "
+                                 f"VAE with --vae-from {vae_path.parent}") from None
         latents = self.shared / "latents"
         build_latent_cache(data, vae_path, latents, device=self.device, progress=self.progress)
         check_cache(latents, vae_path)

@@ -61,7 +61,11 @@ def cast_value(text: str, t: Any) -> Any:
         raise ValueError("expected true or false")
     if t is int:
         try:
-            f = float(text.replace("_", ""))
+            return int(text.replace("_", ""))  # exact, however large
+        except ValueError:
+            pass
+        try:
+            f = float(text.replace("_", ""))  # 2e3
         except ValueError:
             raise ValueError("expected an integer") from None
         if not (math.isfinite(f) and f.is_integer()):
@@ -87,11 +91,13 @@ def _untyped(text: str) -> Any:
     return {"true": True, "false": False}.get(text.lower(), text)
 
 
-def parse_overrides(items: list[str] | None, config: Any, *, flag: str = "--set") -> dict[str, Any]:
+def parse_overrides(items: list[str] | None, config: Any, *, flag: str = "--set",
+                    sections: dict[str, type] | None = None) -> dict[str, Any]:
     """`flag` KEY=VALUE pairs -> typed keyword arguments for `config`'s ``override`` (a dataclass or its class).
 
     ``a.b=value`` sets entry b of the dict field a (merged over the config's current dict when `config` is an
-    instance); a later pair of the same key wins."""
+    instance); with ``sections[a]`` a dataclass, b must be one of its fields and the value is cast to its type. A
+    dict field is set by its entries only. A later pair of the same key wins."""
     cls = config if isinstance(config, type) else type(config)
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"parse_overrides: {cls!r} is not a dataclass config")
@@ -113,8 +119,19 @@ def parse_overrides(items: list[str] | None, config: Any, *, flag: str = "--set"
             base = out.get(name)
             if base is None:
                 base = dict(getattr(config, name)) if not isinstance(config, type) else {}
-            out[name] = {**base, sub: _untyped(text)}
+            section = (sections or {}).get(name)
+            if section is None:
+                value = _untyped(text)
+            else:
+                try:
+                    value = parse_overrides([f"{sub}={text}"], section, flag="")[sub]
+                except ValueError as e:  # "'sub=text': why" -> named by the whole pair
+                    why = str(e).split(": ", 1)[1]
+                    raise ValueError(f"{flag} {item!r}: in section {name}: {why}") from None
+            out[name] = {**base, sub: value}
             continue
+        if t is dict or typing.get_origin(t) is dict:
+            raise ValueError(f"{flag} {item!r}: {name} is a section; set its entries as {name}.KEY=VALUE")
         try:
             out[name] = cast_value(text, t)
         except ValueError as e:

@@ -256,7 +256,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
-    cells = batch_agent_cells(batch, model.latent_hw).to(lat.device) if cfg.uses_agent_map else None
+    cells = batch_agent_cells(batch, model.latent_hw, lat.device) if cfg.uses_agent_map else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)

@@ -132,13 +132,13 @@ def relevance_targets(batch: dict, kind: str, n_reg: int, generator: torch.Gener
     return y
 
 
-def batch_agent_cells(batch: dict, hw: int) -> Tensor:
-    """The road-user cells (T, B, N, hw, hw) of a batch's semantic masks (agent_map.agent_cells); a clear error when
-    the data has no masks."""
+def batch_agent_cells(batch: dict, hw: int, device: torch.device | str = "cpu") -> Tensor:
+    """The road-user cells (T, B, N, hw, hw) on `device` of a batch's semantic masks (agent_map.agent_cells; the
+    masks are moved first, so the lookup runs there); a clear error when the data has no masks."""
     if SEMANTIC_KEY not in batch:
         raise ValueError("alpha_agent_map / agent_recon_weight > 0 need the cameras' semantic masks in the data "
                          f"(step key {SEMANTIC_KEY!r}): collect with crispdrive collect --semantic, or set both to 0")
-    return agent_cells(batch[SEMANTIC_KEY], hw).transpose(0, 1)
+    return agent_cells(batch[SEMANTIC_KEY].to(device), hw).transpose(0, 1)
 
 
 def batch_measurements(batch: dict) -> Tensor:
@@ -248,7 +248,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
     road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
-    cells = batch_agent_cells(batch, model.latent_hw).to(lat.device) if cfg.uses_agent_map else None
+    cells = batch_agent_cells(batch, model.latent_hw, lat.device) if cfg.uses_agent_map else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)

@@ -64,6 +64,18 @@ def test_every_stage_config_is_typed_by_it():
     assert parse_overrides(["seed=3"], PolicyConfig) == {"seed": 3}
     exp = parse_overrides(["seeds=0,1,2", "eval_scenarios=HardBrake,CutIn", "wm.steps=5"], ExperimentConfig())
     assert exp == {"seeds": (0, 1, 2), "eval_scenarios": ("HardBrake", "CutIn"), "wm": {"steps": 5}}
+    # sections typed by the stage config they configure
+    sections = {"wm": WorldModelConfig, "policy": PolicyConfig}
+    typed = parse_overrides(["policy.updates=1e2", "wm.use_measurements=false", "seeds=9007199254740993"],
+                            ExperimentConfig(), sections=sections)
+    assert typed == {"policy": {"updates": 100}, "wm": {"use_measurements": False}, "seeds": (9007199254740993,)}
+    assert type(typed["policy"]["updates"]) is int
+    with pytest.raises(ValueError, match=r"'wm.stepz=1': in section wm: unknown option 'stepz'"):
+        parse_overrides(["wm.stepz=1"], ExperimentConfig(), sections=sections)
+    with pytest.raises(ValueError, match=r"'policy.updates=1.5': in section policy: updates takes an int"):
+        parse_overrides(["policy.updates=1.5"], ExperimentConfig(), sections=sections)
+    with pytest.raises(ValueError, match="wm is a section; set its entries as wm.KEY=VALUE"):
+        parse_overrides(["wm=abc"], ExperimentConfig())
     with pytest.raises(ValueError, match="seed takes an int"):
         parse_overrides(["seed=one"], PolicyConfig)
 
