@@ -31,8 +31,9 @@ steps ending at H (steps H-L+1 .. H), all cameras, all windows:
   the ceiling this segmenter allows; ``vae_recon`` — FID, IoUs and MSE of the VAE's own reconstructions of the real
   frames, the floor the decoder sets without any dynamics error; with ``posterior_recon=True`` also
   ``posterior_recon`` — IoUs and MSE of the world model's decoding of its *posterior* state at the band steps, having
-  observed every frame of the window (whether the state holds the road users when it sees them: the gap to
-  ``vae_recon`` is the state's loss, the gap from it to the imagined frames the dynamics').
+  observed every frame of the window (are the road users drawn when the state has seen them? the gap to
+  ``vae_recon`` is lost between the state and the decoded frame, the gap from it to the imagined frames by the
+  dynamics; a probe of the state, ``benchmarks/probe_world_model.py``, tells which of state and decoder).
 
 Feature extractors. Default: the pooled encoder features of the project's segmenter (``crispdrive.eval.
 segmentation``; labelled "crispdrive-seg (project-trained, not Inception)" wherever a number is shown). With
@@ -399,8 +400,8 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
                     post_lat, post_map = model.decoder.decode(feats_f, e_ext)
                     post = _batched(vae.decode, post_lat.flatten(0, 1), batch_frames)
                     post = post.view(len(band_idx), n_cam, 3, S, S)
-                    sel = [k for k in band_idx]  # every step was encoded: keep the band steps, aligned with pred
-                    real, lat_b, sem = real[sel], lat_b[sel], sem[sel]
+                    # every step was encoded: keep the band steps, aligned with pred
+                    real, lat_b, sem = real[band_idx], lat_b[band_idx], sem[band_idx]
                 cells = None
                 if pred_map is not None:  # the road-user map the decoder draws, against the masks' cells
                     cells = agent_cells(torch.as_tensor(np.ascontiguousarray(sem)), model.latent_hw).bool()
