@@ -15,6 +15,7 @@ from crispdrive.world_model.losses import mse, world_model_loss
 from crispdrive.world_model.model import WorldModel
 from crispdrive.world_model.train import step_keys
 
+from .synthetic import fit_steps
 from .test_model import HW, batch
 
 BUILD = {"two_branch": (WorldModel, world_model_loss), "single_branch": (SingleBranchWorldModel, single_branch_loss)}
@@ -107,18 +108,11 @@ def test_the_map_is_absent_at_zero_weight_and_trains_when_weighted(arch):
     assert lat.shape == (3, m.cfg.num_cameras, m.cfg.vae_latent_ch, HW, HW)
     assert logits.shape == (3, m.cfg.num_cameras, HW, HW)
     bt = with_masks(batch(m.cfg, b=4, t=8))
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-    first = last = None
-    for step in range(30):
-        torch.manual_seed(step)
-        out = loss(m, bt, StyleSpace(), torch.Generator().manual_seed(step))
-        opt.zero_grad()
-        out.total.backward()
-        if step == 0:
-            first = out.terms
-            assert m.encoder.w_v.weight.grad.abs().sum() > 0  # the map's error reaches the encoder
-        opt.step()
-        last = out.terms
+
+    def reaches_the_encoder(model):
+        assert model.encoder.w_v.weight.grad.abs().sum() > 0  # the map's error reaches the encoder
+
+    first, last = fit_steps(m, loss, bt, on_first_backward=reaches_the_encoder)
     assert "post/agents" in first and "prior/agents" in first
     assert last["post/agents"] < 0.5 * first["post/agents"], (first["post/agents"], last["post/agents"])
 

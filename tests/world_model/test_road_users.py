@@ -16,6 +16,7 @@ from crispdrive.world_model.model import WorldModel
 from crispdrive.world_model.road_users import LEAD_MAX, NEAR_MAX, ROAD_KEYS, lead_and_nearest
 from crispdrive.world_model.train import step_keys
 
+from .synthetic import fit_steps
 from .test_model import HW, batch
 
 BUILD = {"two_branch": (WorldModel, world_model_loss), "single_branch": (SingleBranchWorldModel, single_branch_loss)}
@@ -69,19 +70,12 @@ def test_the_readout_is_absent_at_zero_weight_and_trains_when_weighted(arch):
     torch.manual_seed(0)
     m = cls(get_preset("debug").override(architecture=arch, alpha_lead=10.0), HW)
     bt = with_road_users(batch(m.cfg, b=4, t=8))
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-    first = last = None
-    for step in range(30):
-        torch.manual_seed(step)
-        out = loss(m, bt, StyleSpace(), torch.Generator().manual_seed(step))
-        opt.zero_grad()
-        out.total.backward()
-        if step == 0:
-            first = out.terms
-            assert m.road_head.net[0].weight.grad.abs().sum() > 0
-            assert m.encoder.w_v.weight.grad.abs().sum() > 0  # the readout's error reaches the encoder
-        opt.step()
-        last = out.terms
+
+    def reaches_the_encoder(model):
+        assert model.road_head.net[0].weight.grad.abs().sum() > 0
+        assert model.encoder.w_v.weight.grad.abs().sum() > 0  # the readout's error reaches the encoder
+
+    first, last = fit_steps(m, loss, bt, on_first_backward=reaches_the_encoder)
     assert "post/lead" in first and "prior/lead" in first
     assert last["post/lead"] < 0.5 * first["post/lead"], (first["post/lead"], last["post/lead"])
 
