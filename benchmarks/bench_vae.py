@@ -82,7 +82,7 @@ def bench_e2e(size: int, base_ch: int, device: str, episodes: int, steps_per_ep:
 
     from crispdrive.data.format import synthetic_episode, write_episode
     from crispdrive.world_model.latent_cache import build_latent_cache
-    from crispdrive.world_model.vae import pretrain_vae
+    from crispdrive.world_model.vae_train import pretrain_vae
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-vae-"))
     try:

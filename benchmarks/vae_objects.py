@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from crispdrive.data.dataset import WindowDataset  # noqa: E402
 from crispdrive.sim.scene import Semantic  # noqa: E402
-from crispdrive.world_model.vae import load_vae, prepare_images  # noqa: E402
+from crispdrive.world_model.vae import prepare_images  # noqa: E402
+from crispdrive.world_model.vae_checkpoint import load_vae  # noqa: E402
 
 CLASSES = {
     "vehicle": (Semantic.VEHICLE,), "pedestrian": (Semantic.PEDESTRIAN,), "obstacle": (Semantic.OBSTACLE,),

@@ -154,7 +154,7 @@ class Workspace:
     def vae_and_latents(self) -> tuple[Path, Path]:
         """The experiment's frozen camera VAE (pretrained once, or taken from --vae-from) and its latent cache."""
         from ..world_model.latent_cache import build_latent_cache, check_cache
-        from ..world_model.vae import pretrain_vae
+        from ..world_model.vae_train import pretrain_vae
 
         if self._vae is not None:
             return self._vae
@@ -165,7 +165,7 @@ class Workspace:
 
     def _vae_and_latents(self, data: Path) -> tuple[Path, Path]:
         from ..world_model.latent_cache import build_latent_cache, check_cache
-        from ..world_model.vae import pretrain_vae
+        from ..world_model.vae_train import pretrain_vae
 
         base = self.wm_config(Row("base"), 0)
         vae_dir = self.shared / "vae"
@@ -184,7 +184,7 @@ class Workspace:
                                  f"world model's ({', '.join(f'{k} {a} != {b}' for k, (a, b) in bad.items())})")
         else:  # pretrains, resumes an interrupted pretraining, or finds it finished
             self.stage("camera VAE (shared by every row)")
-            from ..world_model.vae import VAECheckpointError
+            from ..world_model.vae_checkpoint import VAECheckpointError
 
             try:
                 pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,

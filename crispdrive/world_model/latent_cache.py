@@ -42,7 +42,8 @@ from ..data.format import (
     scan_episodes,
     write_episode,
 )
-from .vae import ImageVAE, VAECheckpointInfo, load_vae, prepare_images, read_vae_info, tensor_to_images
+from .vae import ImageVAE, prepare_images, tensor_to_images
+from .vae_checkpoint import VAECheckpointInfo, load_vae, read_vae_info
 
 __all__ = [
     "CACHE_META_KEY",

@@ -111,7 +111,7 @@ def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optim
     step JSON, latest.json last); `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
     files = {".safetensors": weights_bytes(model, {"step": str(step), "code_version": CODE_VERSION})}
     if vae is not None:
-        from .vae import _weights_bytes, vae_digest
+        from .vae_checkpoint import _weights_bytes, vae_digest
 
         files[VAE_SUFFIX] = _weights_bytes(vae, step, vae_digest(vae))
         meta = {**meta, "vae_file": f"step-{step:07d}{VAE_SUFFIX}"}
@@ -179,8 +179,8 @@ def _restore(ck: _Read, model: AnyWorldModel, opt: torch.optim.Optimizer | None,
 
 def _read_checkpoint_vae(stem: Path, meta: dict) -> tuple[dict, object]:
     """The fine-tuned VAE of a pixel-path checkpoint: its file's sha256 checked against the step JSON, then read by
-    `vae._read_weights` (which checks the VAE's own config+weights digest)."""
-    from .vae import _read_weights
+    `vae_checkpoint._read_weights` (which checks the VAE's own config+weights digest)."""
+    from .vae_checkpoint import _read_weights
 
     name = meta.get("vae_file")
     if not name:
@@ -254,7 +254,7 @@ def sample_windows(rng: np.random.Generator, n_windows: int, batch_size: int, te
 def _pixel_setup(data_dir: Path, ds: WindowDataset, cfg: WorldModelConfig, vae_path: str | Path | None,
                  device: torch.device):
     """The pixel path's VAE (initialised from `vae_path`) after checking it against the dataset and the config."""
-    from .vae import load_vae
+    from .vae_checkpoint import load_vae
 
     if vae_path is None:
         raise ValueError("recon_target='pixels' trains through the image VAE: pass vae_path= (the pretrained VAE)")
@@ -338,7 +338,7 @@ def train_dynamics(latent_dir: str | Path, out_dir: str | Path, cfg: WorldModelC
     # what the reward head learns (the policy stages check it), and the data's control rate (the agent's stride)
     meta_extra = {"style_space": style.record(), "control_hz": control_hz}
     if vae is not None:
-        from .vae import read_vae_info
+        from .vae_checkpoint import read_vae_info
 
         meta_extra["vae_init"] = {"path": str(Path(vae_path).resolve()), "digest": read_vae_info(vae_path).digest}
         meta_extra["data_dir"] = str(Path(latent_dir).resolve())  # the policy stages encode it (policy_latents)
@@ -463,7 +463,7 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     """The whole stage: VAE pretraining -> latent cache -> dynamics (latent path), or VAE pretraining -> dynamics on
     raw images through the jointly fine-tuned VAE (pixel path). Each part resumes where it stopped."""
     from .latent_cache import build_latent_cache, check_cache
-    from .vae import pretrain_vae
+    from .vae_train import pretrain_vae
 
     wm = Path(run_dir) / "world_model"
     wm.mkdir(parents=True, exist_ok=True)
@@ -498,7 +498,7 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     metrics = train_dynamics(latents, wm, cfg, device, resume=resume, progress=progress)
     metrics["vae"] = vae_summary
     if dist.is_main:
-        from .vae import load_vae
+        from .vae_checkpoint import load_vae
         from .visualize import rollout_strip
 
         model = load_world_model(wm, device="cpu")
@@ -547,7 +547,8 @@ def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu")
     """The image VAE whose encoder makes the latents the newest checkpoint's model observes (eval mode): the VAE
     fine-tuned with the model (saved in the checkpoint) on the pixel path, the pretrained RUN/world_model/vae on the
     latent path."""
-    from .vae import ImageVAE, load_vae
+    from .vae import ImageVAE
+    from .vae_checkpoint import load_vae
 
     wm_dir = Path(wm_dir)
     stem, meta = _newest_checkpoint(wm_dir)

@@ -19,7 +19,8 @@ from crispdrive.world_model.latent_cache import (
     decode_latents,
     encode_frames,
 )
-from crispdrive.world_model.vae import load_vae, pretrain_vae
+from crispdrive.world_model.vae_checkpoint import load_vae
+from crispdrive.world_model.vae_train import pretrain_vae
 
 TINY = dict(batch_size=8, image_size=32, base_ch=8, latent_ch=4, progress=False, strip_frames=0, resume=False)
 

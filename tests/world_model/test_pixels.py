@@ -26,7 +26,8 @@ from crispdrive.world_model.train import (
     train_dynamics,
     train_world_model,
 )
-from crispdrive.world_model.vae import load_vae, pretrain_vae
+from crispdrive.world_model.vae_checkpoint import load_vae
+from crispdrive.world_model.vae_train import pretrain_vae
 
 from ..utils.corrupt import flip_tensor_bytes
 from .synthetic import road_records

@@ -11,27 +11,22 @@ import torch
 
 from crispdrive.data.collect import CollectConfig, collect
 from crispdrive.sim.config import SimConfig
-from crispdrive.world_model import vae as vae_mod
+from crispdrive.world_model import vae_train as vae_mod
 from crispdrive.world_model.state import Gaussian
 from crispdrive.world_model.vae import (
     STD_MIN,
-    FrameSampler,
     ImageVAE,
-    VAECheckpointError,
     VAELoss,
-    checkpoint_paths,
     images_to_tensor,
-    load_vae,
     prepare_images,
-    pretrain_vae,
-    read_vae_info,
     road_user_pixels,
     salient_mask,
     salient_mse,
     tensor_to_images,
-    vae_digest,
     vae_loss,
 )
+from crispdrive.world_model.vae_checkpoint import VAECheckpointError, checkpoint_paths, load_vae, read_vae_info, vae_digest
+from crispdrive.world_model.vae_train import FrameSampler, pretrain_vae
 
 TINY = dict(image_size=32, base_ch=8, latent_ch=4, progress=False, strip_frames=0)
 
