@@ -36,7 +36,8 @@ from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.utils.device import autocast, resolve_device, to_device
 from crispdrive.world_model.config import WorldModelConfig, get_preset
 from crispdrive.world_model.model import ObservedStates
-from crispdrive.world_model.train import _adam, _loss_fn, make_world_model
+from crispdrive.world_model.checkpoint import make_world_model
+from crispdrive.world_model.train import _adam, _loss_fn
 
 
 def synthetic_batch(cfg: WorldModelConfig, latent_hw: int) -> dict:

@@ -26,7 +26,7 @@ from crispdrive.data.format import read_static  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.policy.imagination import model_rate_sequences  # noqa: E402
 from crispdrive.core.style import StyleSpace  # noqa: E402
-from crispdrive.world_model.train import frame_stride, load_world_model  # noqa: E402
+from crispdrive.world_model.checkpoint import frame_stride, load_world_model  # noqa: E402
 
 
 def windows(x: torch.Tensor, starts: range, length: int) -> torch.Tensor:

@@ -45,7 +45,7 @@ from crispdrive.world_model.agent_map import SEMANTIC_KEY, agent_cells  # noqa: 
 from crispdrive.world_model.latent_cache import build_latent_cache  # noqa: E402
 from crispdrive.world_model.losses import batch_measurements  # noqa: E402
 from crispdrive.world_model.measurements import MEAS_KEYS  # noqa: E402
-from crispdrive.world_model.train import frame_stride, load_world_model  # noqa: E402
+from crispdrive.world_model.checkpoint import frame_stride, load_world_model  # noqa: E402
 
 CONTEXT = 8
 

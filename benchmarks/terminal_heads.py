@@ -25,7 +25,8 @@ from crispdrive.data.dataset import WindowDataset  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.core.style import check_style  # noqa: E402
 from crispdrive.core.style import StyleSpace  # noqa: E402
-from crispdrive.world_model.train import frame_stride, load_world_model, step_keys  # noqa: E402
+from crispdrive.world_model.checkpoint import frame_stride, load_world_model  # noqa: E402
+from crispdrive.world_model.train import step_keys  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:

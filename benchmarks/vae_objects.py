@@ -1,7 +1,7 @@
 """How well image VAEs reconstruct what driving needs: the reconstruction error per semantic class.
 
     python benchmarks/vae_objects.py --data D --vae A.safetensors [B.safetensors ...] [--frames 400] [--json F]
-                                     [--picture PNG --scenario ParkedObstacle]
+                                     [--picture PNG --scenario ParkedObstacle] [--segmenter SEG]
 
 D must hold semantic masks (`crispdrive collect --semantic ...`; held-out episodes, i.e. other seeds than the VAEs'
 training data). For each VAE, `--frames` random camera frames of D (the same frames for every VAE) are encoded and
@@ -10,6 +10,11 @@ gives the mean absolute error per pixel ([0, 1] scale, mean over the channels) a
 class's pixels reconstructed within `--kept` (default 0.05) — "kept". Road users, cones, signs and markings cover ~2 %
 of a frame, so the all-pixel error says little about them; the road's asphalt differs from the grass beside it by
 only ~0.05 (mean over the channels), so a road error near 0.05 means the decoding has lost where the road is.
+
+`--segmenter SEG` (a `crispdrive train-segmenter` file) also scores the frames as `crispdrive openloop` scores its
+reference rows: the segmenter's road-user (NTA) and lane-marking (NTL) IoU, pooled over the frames, on the real frames
+and on each VAE's reconstructions — the ceiling a world model decoding through that VAE can reach in open loop,
+measured without training one.
 
 `--picture PNG` also draws the front camera of the first `--scenario` episode of D as the road user ahead closes in
 (5 frames from where the closest one appears within 40 m to its closest approach): the frames on top, each VAE's decoding below.
@@ -116,6 +121,34 @@ def class_errors(vae_path: Path, ims: np.ndarray, sems: np.ndarray, kept: float,
     return out
 
 
+@torch.no_grad()
+def segmenter_ious(seg_path: Path, vae_paths: list[Path], ims: np.ndarray, sems: np.ndarray, batch: int = 96) -> dict:
+    """NTA-IoU and NTL-IoU % (crispdrive.eval.openloop's definitions) of the segmenter on the real frames and on each
+    VAE's posterior-mean reconstructions."""
+    from crispdrive.eval.segmentation import AGENT, LANE_MARKING, group_semantic, iou_counts, load_segmenter
+
+    seg = load_segmenter(seg_path)
+    gt = group_semantic(sems)
+    h, w = sems.shape[1:]
+    n = seg.config.n_classes
+
+    def score(make) -> dict:
+        inter, union = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        for j in range(0, len(ims), batch):
+            i, u = iou_counts(seg.predict(make(ims[j:j + batch]), size=(h, w)), gt[j:j + batch], n)
+            inter += i
+            union += u
+        return {"nta_iou": float(inter[AGENT] / union[AGENT]) if union[AGENT] else None,
+                "ntl_iou": 100.0 * float(inter[LANE_MARKING] / union[LANE_MARKING]) if union[LANE_MARKING] else None}
+
+    out = {"real_frames": score(lambda f: prepare_images(f, w, name="frames"))}
+    for p in vae_paths:
+        vae = load_vae(p).eval()
+        out[str(p)] = score(lambda f: vae.decode(vae.encode(prepare_images(f, vae.config.image_size,
+                                                                            name="frames")).mean))
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="episodes with semantic masks (collect --semantic)")
@@ -125,6 +158,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", type=Path, help="also write the figures here")
     ap.add_argument("--picture", type=Path, help="also draw the front camera and its decodings here (PNG)")
     ap.add_argument("--scenario", default="ParkedObstacle", help="the picture's scenario type (ParkedObstacle)")
+    ap.add_argument("--segmenter", type=Path, help="also score the frames with this segmenter (NTA / NTL-IoU)")
     args = ap.parse_args(argv)
     if args.frames < 1:
         ap.error(f"--frames {args.frames} must be >= 1")
@@ -133,6 +167,8 @@ def main(argv: list[str] | None = None) -> dict:
     for p in args.vae:
         if not p.is_file():
             ap.error(f"--vae {p} is not a file")
+    if args.segmenter is not None and not args.segmenter.is_file():
+        ap.error(f"--segmenter {args.segmenter} is not a file")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     ims, sems = frames(args.data, args.frames)
     results = {str(p): class_errors(p, ims, sems, args.kept) for p in args.vae}
@@ -144,9 +180,16 @@ def main(argv: list[str] | None = None) -> dict:
         cells = ["—" if r[k]["mae"] is None else f"{r[k]['mae']:.3f} ({100 * r[k]['kept']:.0f} %)" for k in names]
         print(f"| {p} | " + " | ".join(cells) + " |")
     print("pixels per class: " + ", ".join(f"{k} {next(iter(results.values()))[k]['pixels']}" for k in names))
+    out = {"data": str(args.data), "frames": len(ims), "kept": args.kept, "results": results}
+    if args.segmenter is not None:
+        out["segmenter"] = {"path": str(args.segmenter), **segmenter_ious(args.segmenter, args.vae, ims, sems)}
+        print(f"segmenter {args.segmenter}: NTA-IoU / NTL-IoU % (pooled over the frames)")
+        for k, v in out["segmenter"].items():
+            if k != "path":
+                print(f"| {k} | {v['nta_iou'] if v['nta_iou'] is None else round(v['nta_iou'], 3)} | "
+                      f"{v['ntl_iou'] if v['ntl_iou'] is None else round(v['ntl_iou'], 1)} |")
     if args.picture:
         picture(args.data, args.scenario, args.vae, args.picture)
-    out = {"data": str(args.data), "frames": len(ims), "kept": args.kept, "results": results}
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return out

@@ -26,7 +26,8 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
     from ..policy.ppo import train_policy
     from ..sim.config import SimConfig
     from ..world_model.config import get_preset as wm_preset_of
-    from ..world_model.train import resolve_device, train_world_model
+    from ..utils.device import resolve_device
+    from ..world_model.train import train_world_model
     from .main import ABILITY_EXAMPLES, write_snapshot
 
     out.mkdir(parents=True, exist_ok=True)

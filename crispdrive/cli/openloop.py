@@ -29,7 +29,7 @@ def parse_horizons(text: str) -> tuple[float, ...]:
 
 
 def _device(spec: str):
-    from ..world_model.train import resolve_device
+    from ..utils.device import resolve_device
 
     return resolve_device(spec)
 

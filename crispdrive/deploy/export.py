@@ -121,7 +121,7 @@ def untrained_agent(wm_preset: str = "demo", policy_preset: str = "demo", archit
     from ..policy.config import get_preset as get_policy_preset
     from ..policy.ppo import build_actor_critic
     from ..world_model.config import get_preset as get_wm_preset
-    from ..world_model.train import make_world_model
+    from ..world_model.checkpoint import make_world_model
     from ..world_model.vae import ImageVAE
 
     cfg = get_wm_preset(wm_preset).override(architecture=architecture)

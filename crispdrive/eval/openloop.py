@@ -201,7 +201,7 @@ def _interleave(recs: list) -> list:
 
 def _device(spec: torch.device | str) -> torch.device:
     if isinstance(spec, str):
-        from ..world_model.train import resolve_device
+        from ..utils.device import resolve_device
 
         return resolve_device(spec)  # auto | cpu | cuda | cuda:N, ValueError otherwise
     return torch.device(spec)
@@ -229,7 +229,7 @@ def openloop_metrics(wm_dir: os.PathLike | str, data_dir: os.PathLike | str, ext
     from ..world_model.agent_map import agent_cells
     from ..world_model.losses import batch_measurements
     from ..world_model.measurements import MEAS_KEYS
-    from ..world_model.train import load_world_model, load_world_model_config, load_world_model_vae
+    from ..world_model.checkpoint import load_world_model, load_world_model_config, load_world_model_vae
     from ..world_model.vae import prepare_images
 
     t_start = time.time()

@@ -412,7 +412,7 @@ def train_segmenter(data_dir: os.PathLike | str, out_path: os.PathLike | str, st
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr={lr} must be a positive finite number")
     if isinstance(device, str):
-        from ..world_model.train import resolve_device
+        from ..utils.device import resolve_device
 
         device = resolve_device(device)  # auto | cpu | cuda | cuda:N
     device = torch.device(device)

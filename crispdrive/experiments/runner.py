@@ -79,7 +79,7 @@ class Workspace:
 
     def __init__(self, out: str | Path, cfg: ExperimentConfig, device: str = "auto", progress: bool = True,
                  data: str | Path | None = None, vae_from: str | Path | None = None):
-        from ..world_model.train import resolve_device
+        from ..utils.device import resolve_device
 
         self.out, self.cfg, self.progress = Path(out), cfg, progress
         self.device = resolve_device(device)
@@ -441,7 +441,7 @@ def imagination_latency(run: Path, cfg, repeats: int) -> dict:
     from ..policy.imagination import StartStates, imagine_batch
     from ..policy.ppo import load_policy
     from ..core.style import StyleSpace
-    from ..world_model.train import load_world_model
+    from ..world_model.checkpoint import load_world_model
 
     model = load_world_model(run / "world_model").eval()
     ac, pcfg, _ = load_policy(run, "ppo")

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..world_model.measurements import measurement_vector
-from ..world_model.train import check_world_model_styles, frame_stride, load_world_model, load_world_model_vae
+from ..world_model.checkpoint import check_world_model_styles, frame_stride, load_world_model, load_world_model_vae
 from ..world_model.vae import prepare_images
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig

@@ -198,7 +198,7 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     """GRPO from the PPO policy of RUN; writes RUN/grpo. The fields that define the policy's network and its input
     (`NETWORK_FIELDS`) are taken from the PPO policy, whatever `cfg` says: GRPO fine-tunes that network. The
     rollouts run on `backend` (default local); `crash_marker` (tests) kills the worker of the first rollout."""
-    from ..world_model.train import check_world_model_styles, load_world_model_config
+    from ..world_model.checkpoint import check_world_model_styles, load_world_model_config
 
     backend = check_backend(backend)
     if crash_marker is not None:

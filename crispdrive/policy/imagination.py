@@ -27,7 +27,7 @@ from ..data.format import read_static, scan_episodes
 from ..data.timescale import model_grid, read_model_steps
 from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
-from ..world_model.train import AnyWorldModel, frame_stride
+from ..world_model.checkpoint import AnyWorldModel, frame_stride
 from .actor_critic import ActorCritic, style_tensor
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
@@ -113,7 +113,7 @@ class StartStates:
         if recurrence not in START_STATES:
             raise ValueError(f"start_states={recurrence!r}; allowed: {', '.join(START_STATES)}")
         stride = frame_stride(model)
-        # a latent cache on either path (the pixel path's: world_model.train.policy_latents)
+        # a latent cache on either path (the pixel path's: world_model.checkpoint.policy_latents)
         keys = ["lat_mean", "prev_action", "is_first", "speed", "command", "target_point"]
         recs = [r for r in scan_episodes(latent_dir) if len(model_grid(r.length, stride)) >= context]
         if not recs:

@@ -27,8 +27,8 @@ import torch
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
-from ..world_model.train import (AnyWorldModel, check_world_model_styles, load_world_model, load_world_model_config,
-                                 policy_latents)
+from ..world_model.checkpoint import (AnyWorldModel, check_world_model_styles, load_world_model,
+                                      load_world_model_config, policy_latents)
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input

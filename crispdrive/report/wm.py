@@ -36,7 +36,7 @@ def _control_hz(meta: dict) -> float:
 
 
 def _load(run: Path):
-    from ..world_model.train import load_world_model, load_world_model_vae
+    from ..world_model.checkpoint import load_world_model, load_world_model_vae
 
     wm = run / "world_model"
     if not (wm / "ckpt" / "latest.json").is_file():
@@ -74,7 +74,7 @@ def camera_strip(run: Path, data: Path | None, out_png: Path, horizon_s: float =
         raise Skip(f"--data {data}: has no episode {rec.path.name} (the run's world model was trained on another "
                    "dataset; pass the dataset it was trained on)")
     from ..data.timescale import model_grid
-    from ..world_model.train import frame_stride
+    from ..world_model.checkpoint import frame_stride
 
     hz = float(model.cfg.model_hz)  # the strip's steps are world-model steps (crispdrive.data.timescale)
     horizon = max(1, int(round(horizon_s * hz)))
@@ -157,7 +157,7 @@ def _episode_inputs(model, vae, rec, pixels: bool):
     import torch
 
     from ..data.timescale import interval_starts, model_grid, to_model_steps
-    from ..world_model.train import frame_stride
+    from ..world_model.checkpoint import frame_stride
 
     from ..data.format import read_static, read_window
     from ..world_model.latent_cache import encode_frames

@@ -10,7 +10,7 @@ Training (`crispdrive.world_model.train.train_dynamics` with `vae_path=`) reads 
 the dataset directory (no latent cache). The VAE pretrained by `pretrain_vae` initialises encoder and decoder; both
 are then fine-tuned jointly with the world model (one Adam over both, one gradient clip) and saved with each
 checkpoint as ``RUN/world_model/ckpt/step-XXXXXXX.vae.safetensors`` — a regular VAE file that `load_vae` reads.
-`crispdrive.world_model.train.load_world_model_vae` returns the VAE a checkpoint's model observes through.
+`crispdrive.world_model.checkpoint.load_world_model_vae` returns the VAE a checkpoint's model observes through.
 
 Memory: a batch is B * T * N frames (16 * 64 * 6 = 6144 at the paper's settings), each through the VAE encoder and,
 per head path, the VAE decoder; keeping every full-resolution activation for the backward pass would need hundreds
@@ -95,7 +95,7 @@ def pixel_rollout_strip(model: WorldModel, vae: ImageVAE, data_dir: str | Path, 
         raise ValueError(f"{data_dir}: no episodes to draw")
     rec = max(recs, key=lambda r: r.length)
     from ..data.timescale import model_grid, read_model_steps
-    from .train import frame_stride
+    from .checkpoint import frame_stride
 
     stride = frame_stride(model)
     n_model = len(model_grid(rec.length, stride))

@@ -22,6 +22,8 @@ Run directory layout (RUN is shared with the later stages):
 checkpoints, resume, TensorBoard and metrics.json are the same for both. A checkpoint records its architecture in its
 config (checkpoints written before the field existed are two-branch); resuming with the other one is refused.
 
+The checkpoint files, and loading a trained RUN/world_model for the later stages: `checkpoint.py`.
+
 Exact resume: the batch of step k and every random draw of step k are functions of (seed, k) only, so a run killed
 after checkpoint k and resumed computes the same step k+1 as an uninterrupted run.
 """
@@ -32,7 +34,6 @@ import json
 import logging
 import time
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,27 +44,22 @@ from ..data.format import scan_episodes
 from ..data.timescale import DEFAULT_CONTROL_HZ, episode_control_hz, model_stride
 from ..core.style import StyleSpace, check_style_space
 from ..sim.reward import RAW_NAMES
-from ..utils.device import autocast, resolve_device, to_device  # noqa: F401 (resolve_device: re-exported)
+from ..utils.device import autocast, to_device
 from ..utils.distributed import Dist, batch_shard, current
-from ..utils.checkpoint import (FILES_KEY, CorruptCheckpointError, check_bytes, check_code_version, read_latest,
-                                read_meta, read_torch, read_weights, resolve_checkpoint, torch_bytes, weights_bytes,
-                                write_checkpoint)
+from ..utils.checkpoint import resolve_checkpoint
 from .agent_map import SEMANTIC_KEY
-from .baselines import SingleBranchWorldModel, single_branch_loss
-from .config import LEGACY_MODEL_HZ, WorldModelConfig, config_from_record
+from .baselines import single_branch_loss
+from .checkpoint import (AnyWorldModel, _read, _restore, load_world_model, load_world_model_vae, make_world_model,
+                         save_checkpoint)
+from .config import WorldModelConfig
 from .losses import step_mask, world_model_loss
 from .measurements import MEAS_KEYS
-from .model import WorldModel
 from .road_users import ROAD_KEYS
 
 _log = logging.getLogger(__name__)
 
-AnyWorldModel = WorldModel | SingleBranchWorldModel
-
-CODE_VERSION = "crispdrive-wm-2"
 STEP_KEYS = ["lat_mean", "prev_action", "is_first", "is_terminal", "rel_grid_dist", "rel_grid_ttc"] + \
     [f"rt_{k}" for k in RAW_NAMES]
-VAE_SUFFIX = ".vae.safetensors"  # the fine-tuned VAE of a pixel-path checkpoint, beside step-XXXXXXX.safetensors
 
 
 def step_keys(cfg: WorldModelConfig) -> list[str]:
@@ -72,18 +68,6 @@ def step_keys(cfg: WorldModelConfig) -> list[str]:
     keys = STEP_KEYS if cfg.recon_target == "latent" else ["images"] + STEP_KEYS[1:]
     return keys + (list(MEAS_KEYS) if cfg.use_measurements else []) + (list(ROAD_KEYS) if cfg.alpha_lead > 0 else []) \
         + ([SEMANTIC_KEY] if cfg.uses_agent_map else [])
-
-
-def make_world_model(cfg: WorldModelConfig, latent_hw: int, control_hz: float = DEFAULT_CONTROL_HZ) -> AnyWorldModel:
-    """The world model class `cfg.architecture` names, for data recorded at `control_hz`."""
-    model = SingleBranchWorldModel(cfg, latent_hw) if cfg.architecture == "single_branch" else WorldModel(cfg, latent_hw)
-    model.control_hz = float(control_hz)
-    return model
-
-
-def frame_stride(model: AnyWorldModel) -> int:
-    """Control steps per world-model step of `model` (its data's control rate over cfg.model_hz)."""
-    return model_stride(getattr(model, "control_hz", DEFAULT_CONTROL_HZ), model.cfg.model_hz)
 
 
 def data_stride(data_dir: str | Path, cfg: WorldModelConfig) -> tuple[int, float]:
@@ -103,94 +87,6 @@ def data_stride(data_dir: str | Path, cfg: WorldModelConfig) -> tuple[int, float
 def _loss_fn(cfg: WorldModelConfig):
     """The loss of `cfg.architecture` (looked up at call time, so tests can patch the module's names)."""
     return single_branch_loss if cfg.architecture == "single_branch" else world_model_loss
-
-
-def save_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer, step: int, meta: dict,
-                    vae=None) -> Path:
-    """Write checkpoint `step` (crispdrive.utils.checkpoint.write_checkpoint: atomic files, their sha256 in the
-    step JSON, latest.json last); `vae` (pixel path) is saved beside it as a VAE file `load_vae` reads."""
-    files = {".safetensors": weights_bytes(model, {"step": str(step), "code_version": CODE_VERSION})}
-    if vae is not None:
-        from .vae_checkpoint import _weights_bytes, vae_digest
-
-        files[VAE_SUFFIX] = _weights_bytes(vae, step, vae_digest(vae))
-        meta = {**meta, "vae_file": f"step-{step:07d}{VAE_SUFFIX}"}
-    files[".opt.pt"] = torch_bytes(opt.state_dict())
-    # the step JSON's ckpt_id: the policy stages record it (crispdrive.utils.checkpoint.checkpoint_identity)
-    return write_checkpoint(ckpt_dir, step, files, meta, CODE_VERSION)
-
-
-@dataclass(frozen=True)
-class _Read:
-    """A world-model checkpoint read and verified: metadata, weights, optimiser state and VAE (when asked for)."""
-
-    meta: dict
-    weights: dict
-    opt: dict | None = None
-    vae: dict | None = None
-
-
-def _read(stem: Path, cfg: WorldModelConfig | None, opt: bool = False, vae: bool = False) -> _Read:
-    """Read checkpoint `stem` (every file's digest checked; CorruptCheckpointError naming a damaged one) and refuse
-    another code version, or (with `cfg`, the run's config) another architecture or recon_target."""
-    meta = read_meta(stem)
-    check_code_version(stem, meta, CODE_VERSION, "start a new run directory")
-    if cfg is not None:
-        for name, default in (("architecture", "two_branch"), ("recon_target", "latent"),
-                              ("model_hz", LEGACY_MODEL_HZ)):
-            saved = meta.get("config", {}).get(name, default)
-            if saved != getattr(cfg, name):
-                raise ValueError(f"checkpoint {stem} was trained with {name}={saved!r}, this run has "
-                                 f"{name}={getattr(cfg, name)!r} (start a new run directory)")
-    weights = read_weights(stem, meta)
-    return _Read(meta, weights, read_torch(stem, meta) if opt else None,
-                 _read_checkpoint_vae(stem, meta)[0] if vae else None)
-
-
-def load_checkpoint(ckpt_dir: Path, model: AnyWorldModel, opt: torch.optim.Optimizer | None = None,
-                    vae=None, resume: bool | None = None) -> int:
-    """Load the checkpoint `resolve_checkpoint` picks (crispdrive.utils.checkpoint: when resuming — `resume`,
-    by default whether `opt` is given — a corrupt newest checkpoint is skipped for the newest intact older one; for
-    use it is refused by name); returns its step (0 when there is none). With `vae` (pixel path), also load the
-    checkpoint's fine-tuned VAE into it."""
-    resume = opt is not None if resume is None else resume
-    found = resolve_checkpoint(ckpt_dir, lambda s: _read(s, model.cfg, opt is not None, vae is not None), resume)
-    if found is None:
-        return 0
-    return _restore(found[1], model, opt, vae)
-
-
-def _restore(ck: _Read, model: AnyWorldModel, opt: torch.optim.Optimizer | None, vae) -> int:
-    try:
-        model.load_state_dict(ck.weights)
-    except RuntimeError as e:  # another network width / a head more or less: name the settings that differ
-        saved = ck.meta.get("config", {})
-        now = model.cfg.to_dict()
-        diff = [f"{k}={saved[k]!r} there, {now[k]!r} now" for k in now if k in saved and saved[k] != now[k]]
-        raise ValueError(f"the world-model checkpoint (step {ck.meta.get('step')}) holds a network that does not fit "
-                         f"this config ({'; '.join(diff) or str(e).splitlines()[0]}); resume with the checkpoint's "
-                         "settings or start a new run directory") from None
-    if vae is not None:
-        vae.load_state_dict(ck.vae)
-    if opt is not None:
-        opt.load_state_dict(ck.opt)
-    return int(ck.meta["step"])
-
-
-def _read_checkpoint_vae(stem: Path, meta: dict) -> tuple[dict, object]:
-    """The fine-tuned VAE of a pixel-path checkpoint: its file's sha256 checked against the step JSON, then read by
-    `vae_checkpoint._read_weights` (which checks the VAE's own config+weights digest)."""
-    from .vae_checkpoint import _read_weights
-
-    name = meta.get("vae_file")
-    if not name:
-        raise ValueError(f"checkpoint {stem} holds no VAE (not a recon_target='pixels' checkpoint)")
-    path = stem.parent / name
-    if path.is_file():
-        check_bytes(path, path.read_bytes(), meta.get(FILES_KEY, {}).get(name))
-    elif not path.exists():
-        raise CorruptCheckpointError(f"checkpoint file {path} is missing (incomplete checkpoint)")
-    return _read_weights(path)
 
 
 def _batch(ds: WindowDataset, idx: np.ndarray, device: torch.device) -> dict:
@@ -507,85 +403,3 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
         (wm / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 
-
-def _newest_checkpoint(wm_dir: Path) -> tuple[Path, dict]:
-    """(stem, metadata) of the newest checkpoint of RUN/world_model (its weights are not read)."""
-    latest = read_latest(wm_dir / "ckpt")
-    if latest is None:
-        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
-    stem = wm_dir / "ckpt" / latest["stem"]
-    return stem, read_meta(stem)
-
-
-def check_world_model_styles(wm_dir: str | Path) -> None:
-    """Refuse RUN/world_model when its reward head learned another style space than this code's (policy stages)."""
-    check_style_space(_newest_checkpoint(Path(wm_dir))[1].get("style_space"), f"the world model in {wm_dir}")
-
-
-def load_world_model_config(wm_dir: str | Path) -> WorldModelConfig:
-    """The config of the newest checkpoint of RUN/world_model (without loading the weights)."""
-    return config_from_record(_newest_checkpoint(Path(wm_dir))[1]["config"])
-
-
-def load_world_model(wm_dir: str | Path, device: str | torch.device = "cpu") -> AnyWorldModel:
-    """The newest checkpoint of RUN/world_model as the model class its config's `architecture` names: a WorldModel
-    (two_branch) or a SingleBranchWorldModel (single_branch). A corrupt newest checkpoint is refused by name (the
-    message names an older intact step, if any), never replaced by an older one (resolve_checkpoint)."""
-    wm_dir = Path(wm_dir)
-    found = resolve_checkpoint(wm_dir / "ckpt", lambda s: _read(s, None), fallback=False)
-    if found is None:
-        raise ValueError(f"{wm_dir}: no world-model checkpoint (run crispdrive train-world-model first)")
-    ck = found[1]
-    cfg = config_from_record(ck.meta["config"])
-    model = make_world_model(cfg, latent_hw=_latent_hw(ck.weights, cfg),
-                             control_hz=float(ck.meta.get("control_hz", DEFAULT_CONTROL_HZ)))
-    _restore(ck, model, None, None)
-    return model.to(device)
-
-
-def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu"):
-    """The image VAE whose encoder makes the latents the newest checkpoint's model observes (eval mode): the VAE
-    fine-tuned with the model (saved in the checkpoint) on the pixel path, the pretrained RUN/world_model/vae on the
-    latent path."""
-    from .vae import ImageVAE
-    from .vae_checkpoint import load_vae
-
-    wm_dir = Path(wm_dir)
-    stem, meta = _newest_checkpoint(wm_dir)
-    if meta.get("config", {}).get("recon_target", "latent") != "pixels":
-        return load_vae(wm_dir / "vae" / "vae.safetensors", device)
-    # the newest checkpoint's VAE, refused by name when damaged (resolve_checkpoint, as load_world_model)
-    tensors, info = resolve_checkpoint(wm_dir / "ckpt", lambda s: _read_checkpoint_vae(s, read_meta(s)), False)[1]
-    vae = ImageVAE.from_config(info.config)
-    vae.load_state_dict(tensors)
-    return vae.to(device).eval()
-
-
-def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progress: bool = False) -> Path:
-    """The latent cache the policy stages read start states from: RUN/world_model/latents on the latent path; on
-    the pixel path (the `paper` preset) the training dataset encoded once with the newest checkpoint's jointly
-    fine-tuned VAE, into RUN/world_model/latents-step-XXXXXXX (built on first use, resumable, refused when stale)."""
-    from .latent_cache import build_latent_cache, check_cache
-
-    wm_dir = Path(wm_dir)
-    stem, meta = _newest_checkpoint(wm_dir)
-    if meta.get("config", {}).get("recon_target", "latent") != "pixels":
-        latents = wm_dir / "latents"
-        if not latents.is_dir():
-            raise ValueError(f"{latents}: no latent cache (run crispdrive train-world-model)")
-        return latents
-    data = meta.get("data_dir")
-    if not data or not Path(data).is_dir():
-        raise ValueError(f"the pixel-path world model {stem} records no readable training dataset "
-                         f"(data_dir={data!r}); PPO's start states are encoded from it")
-    vae_file = stem.parent / meta.get("vae_file", stem.name + VAE_SUFFIX)
-    out = wm_dir / f"latents-{stem.name}"
-    build_latent_cache(data, vae_file, out, device=device, progress=progress)
-    check_cache(out, vae_file, data)
-    return out
-
-
-def _latent_hw(weights: dict, cfg: WorldModelConfig) -> int:
-    # The decoder's first layer maps to dec_ch * (hw/2)^2 features.
-    n = weights["decoder.w_d.weight"].shape[0] // cfg.dec_ch
-    return int(round(n ** 0.5)) * 2

@@ -25,7 +25,7 @@ def rollout_strip(model: WorldModel, vae, latent_dir: str | Path, data_dir: str 
     if not recs:
         raise ValueError(f"{latent_dir}: no cached episodes to draw")
     rec = max(recs, key=lambda r: r.length)
-    from .train import frame_stride
+    from .checkpoint import frame_stride
 
     stride = frame_stride(model)
     n_model = len(model_grid(rec.length, stride))

@@ -244,6 +244,25 @@ def test_vae_objects(wm_run, heldout, tmp_path):
     assert json.loads(out_json.read_text())["frames"] == 12
 
 
+def test_vae_objects_scores_with_a_segmenter(wm_run, heldout, tmp_path):
+    """--segmenter: the segmenter's IoUs on the real frames and on the VAE's reconstructions, as openloop's reference."""
+    from crispdrive.eval.segmentation import train_segmenter
+
+    seg = tmp_path / "seg.safetensors"
+    train_segmenter(heldout, seg, steps=5, batch_size=8, seed=0, width=8, progress=False)
+    vae = wm_run / "world_model" / "vae" / "vae.safetensors"
+    out = load_script("vae_objects").main(["--data", str(heldout), "--vae", str(vae), "--frames", "12",
+                                           "--segmenter", str(seg)])
+    scores = out["segmenter"]
+    assert scores["path"] == str(seg) and set(scores) == {"path", "real_frames", str(vae)}
+    for row in ("real_frames", str(vae)):
+        for key, top in (("nta_iou", 1.0), ("ntl_iou", 100.0)):
+            assert scores[row][key] is None or 0.0 <= scores[row][key] <= top
+    with pytest.raises(SystemExit):
+        load_script("vae_objects").main(["--data", str(heldout), "--vae", str(vae), "--segmenter",
+                                         str(tmp_path / "missing.safetensors")])
+
+
 @pytest.mark.parametrize("script,argv,named", [
     ("bench_data", ["--levels", "1,12"], "--levels"),
     ("bench_env", ["--vector-workers", "0"], "--vector-workers"),

@@ -21,7 +21,7 @@ def wm_run(tmp_path_factory):
 def sequence_lengths(model, latent_dir, context):
     """Model steps of every (episode, phase) sequence of a latent cache, in StartStates.build's order."""
     from crispdrive.policy.imagination import model_rate_sequences
-    from crispdrive.world_model.train import frame_stride
+    from crispdrive.world_model.checkpoint import frame_stride
 
     return [len(w["is_first"]) for _, _, w in model_rate_sequences(latent_dir, frame_stride(model), context,
                                                                      ["is_first"])]

@@ -20,7 +20,8 @@ from crispdrive.policy.imagination import StartStates
 from crispdrive.policy.ppo import load_policy, train_policy
 from crispdrive.world_model.baselines import SingleBranchWorldModel, SingleObservedStates
 from crispdrive.world_model.config import get_preset as wm_preset
-from crispdrive.world_model.train import load_world_model, train_world_model
+from crispdrive.world_model.checkpoint import load_world_model
+from crispdrive.world_model.train import train_world_model
 
 CPU = torch.device("cpu")
 

@@ -15,7 +15,7 @@ from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS, observed_measurements, with_observed
 from crispdrive.policy.ppo import build_actor_critic, load_policy, train_policy
 from crispdrive.core.style import StyleSpace
-from crispdrive.world_model.train import load_world_model
+from crispdrive.world_model.checkpoint import load_world_model
 
 CPU = torch.device("cpu")
 
@@ -47,7 +47,7 @@ def test_start_states_hold_the_logged_measurements(wm_run):
     st = StartStates.build(model, lat, context=4)
     rec = scan_episodes(lat)[0]
     from crispdrive.data.timescale import read_model_steps
-    from crispdrive.world_model.train import frame_stride
+    from crispdrive.world_model.checkpoint import frame_stride
 
     w = read_model_steps(rec.path, rec.length, ["speed", "command", "target_point"], frame_stride(model), 0)
     k = 3  # model step 3 of the first sequence (phase 0 of the first episode)

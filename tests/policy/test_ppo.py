@@ -14,7 +14,7 @@ from crispdrive.policy.imagination import Rollout, StartStates
 from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
 from crispdrive.core.style import StyleSpace
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
-from crispdrive.world_model.train import load_world_model
+from crispdrive.world_model.checkpoint import load_world_model
 
 from ..utils.corrupt import flip_tensor_bytes
 
@@ -230,7 +230,7 @@ def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run
     from crispdrive.data.format import read_static, scan_episodes
     from crispdrive.data.timescale import read_model_steps
     from crispdrive.world_model.measurements import measurement_vector
-    from crispdrive.world_model.train import frame_stride
+    from crispdrive.world_model.checkpoint import frame_stride
 
     model = load_world_model(wm_run / "world_model").eval()
     lat_dir = wm_run / "world_model" / "latents"
@@ -275,7 +275,7 @@ def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
 
     from crispdrive.data.format import scan_episodes
     from crispdrive.data.timescale import read_model_steps
-    from crispdrive.world_model.train import frame_stride
+    from crispdrive.world_model.checkpoint import frame_stride
 
     model = load_world_model(wm_run / "world_model")
     lat = wm_run / "world_model" / "latents"
@@ -337,7 +337,7 @@ def test_expert_steps_are_imitated_in_the_style_their_expert_drove(wm_run):
     lat = wm_run / "world_model" / "latents"
     st = StartStates.build(model, lat, context=4)
     from crispdrive.policy.imagination import model_rate_sequences
-    from crispdrive.world_model.train import frame_stride
+    from crispdrive.world_model.checkpoint import frame_stride
 
     want = torch.cat([torch.full((len(w["is_first"]),), float(r.meta["expert_style"]))
                       for r, _, w in model_rate_sequences(lat, frame_stride(model), 4, ["is_first"])])

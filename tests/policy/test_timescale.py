@@ -12,7 +12,7 @@ from crispdrive.policy.agent import PolicyAgent, load_parts
 from crispdrive.policy.config import get_preset
 from crispdrive.policy.imagination import StartStates
 from crispdrive.policy.ppo import build_actor_critic
-from crispdrive.world_model.train import frame_stride
+from crispdrive.world_model.checkpoint import frame_stride
 
 from .conftest import sequence_lengths
 

@@ -228,7 +228,8 @@ def _cfg(**kw):
 def test_train_dynamics_single_branch_resumes_exactly_and_loads_as_its_class(tmp_path):
     import json
 
-    from crispdrive.world_model.train import load_world_model, train_dynamics
+    from crispdrive.world_model.checkpoint import load_world_model
+    from crispdrive.world_model.train import train_dynamics
 
     from .test_train import make_cache
 
@@ -255,7 +256,8 @@ def test_a_checkpoint_of_the_other_architecture_is_refused_and_old_ones_load(tmp
     import json
 
     from crispdrive.world_model.model import WorldModel
-    from crispdrive.world_model.train import load_world_model, train_dynamics
+    from crispdrive.world_model.checkpoint import load_world_model
+    from crispdrive.world_model.train import train_dynamics
 
     from .test_train import make_cache
 
@@ -279,7 +281,8 @@ def test_a_checkpoint_of_the_other_architecture_is_refused_and_old_ones_load(tmp
 
 
 def test_single_branch_trains_on_the_pixel_path(tmp_path):
-    from crispdrive.world_model.train import load_world_model, load_world_model_vae, train_world_model
+    from crispdrive.world_model.checkpoint import load_world_model, load_world_model_vae
+    from crispdrive.world_model.train import train_world_model
 
     from .test_pixels import make_raw
 

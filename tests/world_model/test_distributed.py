@@ -15,7 +15,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from crispdrive.world_model.train import load_world_model, make_world_model, train_dynamics
+from crispdrive.world_model.checkpoint import load_world_model, make_world_model
+from crispdrive.world_model.train import train_dynamics
 
 from .test_train import cfg, make_cache
 

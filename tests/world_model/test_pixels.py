@@ -18,14 +18,8 @@ from crispdrive.world_model.config import get_preset
 from crispdrive.world_model.losses import world_model_loss
 from crispdrive.world_model.model import WorldModel
 from crispdrive.world_model.pixels import PixelRecon
-from crispdrive.world_model.train import (
-    load_checkpoint,
-    load_world_model,
-    load_world_model_vae,
-    step_keys,
-    train_dynamics,
-    train_world_model,
-)
+from crispdrive.world_model.checkpoint import load_checkpoint, load_world_model, load_world_model_vae
+from crispdrive.world_model.train import step_keys, train_dynamics, train_world_model
 from crispdrive.world_model.vae_checkpoint import load_vae
 from crispdrive.world_model.vae_train import pretrain_vae
 

@@ -15,8 +15,8 @@ from crispdrive.core.style import StyleSpace
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.config import PRESETS, config_from_record, get_preset
 from crispdrive.world_model.losses import reward_targets, world_model_loss
-from crispdrive.world_model.train import (data_stride, frame_stride, load_world_model, make_world_model,
-                                          step_keys, train_dynamics)
+from crispdrive.world_model.checkpoint import frame_stride, load_world_model, make_world_model
+from crispdrive.world_model.train import data_stride, step_keys, train_dynamics
 
 from .test_train import make_cache
 

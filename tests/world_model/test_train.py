@@ -13,7 +13,9 @@ from crispdrive.data.format import Episode, write_episode
 from crispdrive.sim.reward import RAW_NAMES
 from crispdrive.world_model.config import get_preset
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
-from crispdrive.world_model.train import load_checkpoint, load_world_model, resolve_device, train_dynamics
+from crispdrive.world_model.checkpoint import load_checkpoint, load_world_model
+from crispdrive.utils.device import resolve_device
+from crispdrive.world_model.train import train_dynamics
 
 from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate
 from .synthetic import road_records

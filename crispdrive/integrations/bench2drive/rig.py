@@ -120,7 +120,7 @@ def trained_geometry(run_dir: str | Path) -> TrainedGeometry:
     """The geometry recorded by the first training episode of RUN's world model (the latent cache of the latent
     path, the dataset the checkpoint names on the pixel path)."""
     from ...data.format import scan_episodes
-    from ...world_model.train import _newest_checkpoint
+    from ...world_model.checkpoint import _newest_checkpoint
 
     wm = Path(run_dir) / "world_model"
     candidates = [wm / "latents"]
