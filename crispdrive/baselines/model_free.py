@@ -18,6 +18,10 @@ The same simulator, scenario types, camera rig, observation and reward as Crisp-
   (DummyVecEnv for one), deterministic seeds, TensorBoard under RUN/tb, SB3 .zip checkpoints written atomically
   under RUN/ckpt and resumable, the resolved config in RUN/config.json, RUN/metrics.json at the end.
 - `SB3Agent`: the trained policy behind the evaluation `Agent` interface (camera-only, deterministic).
+
+Why one module of this length: it is the whole baseline — config, environment wrapper, network, checkpoints,
+training loop and agent — read as one unit beside docs/baselines.md; the rest of crispdrive uses only its config,
+`train_model_free` and `SB3Agent`.
 """
 
 from __future__ import annotations

@@ -43,6 +43,9 @@ clips already imported), `clip`, `town`, `route`, `weather`, `source: "bench2dri
 CARLA tags (0.9.14+ numbering, Bench2Drive's 0.9.15) mapped onto crispdrive's classes (`CARLA_TAGS`: road, road
 line -> lane marking, vehicles, walkers and riders, lights, signs, static / dynamic props -> obstacle, all else
 background), resized nearest-neighbour.
+
+Why one module of this length: it holds one external dataset layout — reading, validating and converting it — and
+its checks and error messages must agree with the layout written above.
 """
 
 from __future__ import annotations

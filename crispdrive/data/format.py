@@ -33,6 +33,10 @@ its workers with it and skips the episodes a rerun finds).
 Dreamer convention for steps (index t): observation o_t, ``prev_action`` a_{t-1} (zeros at t=0), ``reward`` r_t for
 the transition into o_t (0 at t=0), ``is_first`` (t==0), ``is_last`` (t==T-1), ``is_terminal`` (a true terminal state,
 only where ``is_last``), and ``action`` a_t, the action taken at t.
+
+Why one module of this length: it is the one definition of the episode file format — the writer, the reader, the
+header's validation and the directory rules change together with its format_version, and split they would hold one
+format in two places.
 """
 
 from __future__ import annotations

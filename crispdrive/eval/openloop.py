@@ -42,6 +42,9 @@ segmentation``; labelled "crispdrive-seg (project-trained, not Inception)" where
 (B, D) (trailing singleton dims are flattened). With ``i3d=PATH``: a TorchScript module taking clips
 (B, 3, L, S_in, S_in) in [0, 1], S_in = its ``input_size`` attribute or 224, returning (B, D). Modules that want
 other normalisation ([-1, 1], ImageNet mean/std) must do it inside (wrap and re-script them).
+
+Why one module of this length: one pass over the held-out windows accumulates every metric at once (FID, FVD, the
+IoUs, MSE and the references), so each frame is decoded and segmented once; the definitions are in docs/openloop.md.
 """
 
 from __future__ import annotations

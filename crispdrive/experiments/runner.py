@@ -13,6 +13,9 @@ Layout of an experiment directory (every part resumes; nothing is trained twice)
 
 The camera VAE is trained once per experiment and shared by every row and seed: it is the frozen perception
 front-end, so the rows differ only in what the table varies (docs/experiments.md).
+
+Why one module of this length: the workspace (what rows share) and the row runner are one resumable job, and the
+directory layout above is the contract between them.
 """
 
 from __future__ import annotations

@@ -1,6 +1,11 @@
 """`build_report`: read the inputs, make every table and picture they allow, and write OUT/report.html (one
 self-contained file), OUT/report.md with OUT/images/*.png, and OUT/report.json (what went in, what was left out and
-why, how long each part took)."""
+why, how long each part took).
+
+Why one module of this length: one function per report section, in the order the report shows them, over the
+inputs `sources.py` reads; what the sections share (tables, figures, HTML) lives in `tables.py`, `figures.py` and
+`html.py`.
+"""
 
 from __future__ import annotations
 

@@ -13,6 +13,10 @@ data holds the collisions (and late recoveries) an expert never has; the label s
 acceleration and wider lateral margins towards 0; faster and closer towards 1; s = 0.5 (or None) is the expert
 unchanged. Collected with styles, the demonstrations of the policy's expert-action term carry the style the policy
 is asked to drive in (docs/design.md, "Style-conditioned demonstrations").
+
+Why one module of this length: the lateral and the longitudinal planner read the same driving corridor and the same
+planned offset every step, and the noise and inattention bursts act on both; split, each would reach into the
+other's state.
 """
 
 from __future__ import annotations
