@@ -24,6 +24,7 @@ is its own state [h; z], so the window changes nothing there but is kept the sam
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,24 @@ def load_parts(run_dir: Path) -> tuple:
     check_world_model_styles(wm_dir)
     return load_world_model(wm_dir).eval(), load_world_model_vae(wm_dir)
 
+
+
+@dataclass
+class PolicyTrace:
+    """What a recording agent (`record=True`) decided at each control step: the policy input, the action, its
+    log-probability under the sampling policy (GRPO's rollouts)."""
+
+    inputs: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    logp: list[float] = field(default_factory=list)
+
+    def record(self, inputs: np.ndarray, action: np.ndarray, logp: float) -> None:
+        self.inputs.append(inputs)
+        self.actions.append(action)
+        self.logp.append(logp)
+
+    def __len__(self) -> int:
+        return len(self.logp)
 
 class PolicyAgent(Agent):
     needs_images = True
@@ -83,7 +102,7 @@ class PolicyAgent(Agent):
         # per phase: the model's ObservedStates / SingleObservedStates of its last `context` model steps
         self.slots: list[list | None] = [None] * self.stride
         self.executed: list[torch.Tensor] = []  # the actions of the last `stride` control steps
-        self.trace: dict[str, list] = {"inputs": [], "actions": [], "logp": []}
+        self.trace = PolicyTrace()
         if self.sample:
             self.generator.manual_seed(self.sample_seed * 1_000_003 + int(seed))
 
@@ -134,9 +153,7 @@ class PolicyAgent(Agent):
             a = dist.mode()
         a = a.clamp(-1, 1)
         if self.record:
-            self.trace["inputs"].append(feat[0].numpy().copy())
-            self.trace["actions"].append(a[0].numpy().copy())
-            self.trace["logp"].append(float(dist.log_prob(a)[0]))
+            self.trace.record(feat[0].numpy().copy(), a[0].numpy().copy(), float(dist.log_prob(a)[0]))
         self.commit(a)
         return a[0].numpy().astype(np.float32)
 

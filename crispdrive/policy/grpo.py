@@ -69,7 +69,22 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def run_rollout(task: RolloutTask) -> dict:
+@dataclass
+class ClosedLoopRollout:
+    """One closed-loop rollout of the sampling policy (GRPO's trajectory): per control step the policy input, the
+    action and its log-probability under the sampling policy, and the style reward; the route's scores."""
+
+    inputs: np.ndarray  # (T, d_feature) float32
+    actions: np.ndarray  # (T, 2)
+    logp: np.ndarray  # (T,) float32
+    rewards: np.ndarray  # (T,) float32, the style reward of the rollout's style
+    driving_score: float
+    completion: float
+    collided: bool
+    steps: int
+
+
+def run_rollout(task: RolloutTask) -> ClosedLoopRollout:
     """One closed-loop rollout of the sampling policy; per-step policy inputs, actions, log-probs and rewards."""
     from ..eval.bench import RouteSpec
     from ..eval.criteria import score_route
@@ -95,10 +110,10 @@ def run_rollout(task: RolloutTask) -> dict:
     log = run_route(agent, route, task.sim, task.style, max_steps=task.max_steps, on_step=on_step)
     rec = score_route(log)
     tr = agent.trace
-    return {"inputs": np.stack(tr["inputs"]).astype(np.float32), "actions": np.stack(tr["actions"]),
-            "logp": np.asarray(tr["logp"], np.float32), "rewards": np.asarray(rewards, np.float32),
-            "driving_score": float(rec.scores["score_composed"]), "completion": float(rec.score_route),
-            "collided": any(ev["type"] == "collision" for ev in log.events), "steps": len(rewards)}
+    return ClosedLoopRollout(inputs=np.stack(tr.inputs).astype(np.float32), actions=np.stack(tr.actions),
+                             logp=np.asarray(tr.logp, np.float32), rewards=np.asarray(rewards, np.float32),
+                             driving_score=float(rec.scores["score_composed"]), completion=float(rec.score_route),
+                             collided=any(ev["type"] == "collision" for ev in log.events), steps=len(rewards))
 
 
 class RolloutPool:
@@ -112,7 +127,7 @@ class RolloutPool:
     def restarts(self) -> int:
         return self.backend.restarts
 
-    def run_groups(self, groups: list[list[RolloutTask]]) -> list[list[dict]]:
+    def run_groups(self, groups: list[list[RolloutTask]]) -> list[list[ClosedLoopRollout]]:
         flat = self.backend.map(run_rollout, [t for g in groups for t in g])
         out, k = [], 0
         for g in groups:
@@ -128,19 +143,19 @@ class RolloutPool:
         self.backend.stop()
 
 
-def group_advantages(groups: list[list[dict]], gamma: float) -> tuple[list[np.ndarray], int]:
+def group_advantages(groups: list[list[ClosedLoopRollout]], gamma: float) -> tuple[list[np.ndarray], int]:
     """Per-trajectory normalised returns (one array (K,) per group) and the number of zero-variance groups. (The
     rollouts' arrays are copied into tensors: from Ray they arrive read-only.)"""
     out, zero = [], 0
     for g in groups:
-        returns = torch.stack([discounted_return(torch.tensor(r["rewards"]), gamma) for r in g])
+        returns = torch.stack([discounted_return(torch.tensor(r.rewards), gamma) for r in g])
         adv, zv = group_normalise(returns)
         zero += int(zv)
         out.append(adv.numpy())
     return out, zero
 
 
-def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, groups: list[list[dict]],
+def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, groups: list[list[ClosedLoopRollout]],
               styles: list[float], cfg: PolicyConfig) -> dict:
     advs, zero = group_advantages(groups, cfg.gamma)
     space = StyleSpace()
@@ -148,9 +163,9 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     for g, adv, s in zip(groups, advs, styles):
         _, an = style_tensor(space, s)
         for r, A in zip(g, adv):
-            n = len(r["logp"])
-            x.append(torch.tensor(r["inputs"])), a.append(torch.tensor(r["actions"]))
-            lp.append(torch.tensor(r["logp"])), ad.append(torch.full((n,), float(A)))
+            n = len(r.logp)
+            x.append(torch.tensor(r.inputs)), a.append(torch.tensor(r.actions))
+            lp.append(torch.tensor(r.logp)), ad.append(torch.full((n,), float(A)))
             al.append(an[None].expand(n, -1))
     x, a, lp, ad, al = (torch.cat(v) for v in (x, a, lp, ad, al))
     with torch.no_grad():
@@ -170,10 +185,10 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     flat = [r for g in groups for r in g]
     out = {k: float(np.mean(v)) for k, v in stats.items()}
     out.update(zero_var_groups=zero, groups=len(groups), rollouts=len(flat), steps=int(x.shape[0]),
-               mean_return=float(np.mean([r["rewards"].sum() for r in flat])),
-               driving_score=float(np.mean([r["driving_score"] for r in flat])),
-               completion=float(np.mean([r["completion"] for r in flat])),
-               collision_rate=float(np.mean([r["collided"] for r in flat])))
+               mean_return=float(np.mean([r.rewards.sum() for r in flat])),
+               driving_score=float(np.mean([r.driving_score for r in flat])),
+               completion=float(np.mean([r.completion for r in flat])),
+               collision_rate=float(np.mean([r.collided for r in flat])))
     return out
 
 

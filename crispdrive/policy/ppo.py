@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -77,24 +78,51 @@ def return_scale(returns: torch.Tensor) -> torch.Tensor:
     return torch.clamp(q[1] - q[0], min=1.0)
 
 
-def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
-               generator: torch.Generator, bc: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-               bc_weight: float = 0.0) -> dict[str, float]:
-    """One PPO update on an imagined batch. `bc` = (features, expert actions, normalised alpha) of observed steps
-    adds the (optional, not in the paper) expert-action term -bc_weight * log pi(a_expert | h)."""
+class ExpertBatch(NamedTuple):
+    """Observed dataset steps for the (optional, not in the paper) expert-action term: the policy inputs (N, d), the
+    expert's actions (N, 2), the normalised style alpha of each (N, 5)."""
+
+    features: torch.Tensor
+    actions: torch.Tensor
+    alpha: torch.Tensor
+
+
+class FlatRollout(NamedTuple):
+    """An imagined batch flattened over (tau, B) into the tau * B samples PPO's minibatches draw from."""
+
+    x: torch.Tensor  # policy inputs (n, d)
+    a: torch.Tensor  # actions (n, 2)
+    logp: torch.Tensor  # log-probabilities under the rollout policy (n,)
+    adv: torch.Tensor  # advantages (n,), normalised as cfg says
+    ret: torch.Tensor  # value targets (n,)
+    v_old: torch.Tensor  # the critic's values during the rollout (n,)
+    alpha: torch.Tensor  # normalised style alpha (n, 5)
+    w: torch.Tensor  # the predicted chance each step is reached (n,); 1 everywhere when weight_by_continuation is off
+
+
+def flatten_rollout(ro: Rollout, cfg: PolicyConfig) -> FlatRollout:
+    """The advantages and value targets of `ro` (`advantages`), normalised per cfg.adv_norm, and the batch flattened."""
     adv, ret = advantages(ro, cfg)
     tau, b = ro.actions.shape[:2]
-    flat = {"x": ro.inputs[:-1].reshape(tau * b, -1), "a": ro.actions.reshape(tau * b, -1),
-            "logp": ro.logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1),
-            "v_old": ro.values[:-1].reshape(-1), "alpha": ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1),
-            # each imagined step weighted by the predicted chance it is reached (1 everywhere when switched off)
-            "w": (continuation_weights(ro.continues) if cfg.weight_by_continuation
-                  else torch.ones_like(ro.continues)).reshape(-1)}
+    flat = FlatRollout(
+        x=ro.inputs[:-1].reshape(tau * b, -1), a=ro.actions.reshape(tau * b, -1), logp=ro.logp.reshape(-1),
+        adv=adv.reshape(-1), ret=ret.reshape(-1), v_old=ro.values[:-1].reshape(-1),
+        alpha=ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1),
+        w=(continuation_weights(ro.continues) if cfg.weight_by_continuation
+           else torch.ones_like(ro.continues)).reshape(-1))
     if cfg.variant != "trajectory_return":
-        if cfg.adv_norm == "batch":
-            flat["adv"] = normalise_advantages(flat["adv"])
-        else:
-            flat["adv"] = flat["adv"] / return_scale(flat["ret"])
+        flat = flat._replace(adv=normalise_advantages(flat.adv) if cfg.adv_norm == "batch"
+                             else flat.adv / return_scale(flat.ret))
+    return flat
+
+
+def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
+               generator: torch.Generator, bc: ExpertBatch | None = None,
+               bc_weight: float = 0.0) -> dict[str, float]:
+    """One PPO update on an imagined batch. `bc` (observed steps and the expert's actions) adds the (optional, not in
+    the paper) expert-action term -bc_weight * log pi(a_expert | h)."""
+    flat = flatten_rollout(ro, cfg)
+    tau, b = ro.actions.shape[:2]
     n = tau * b
     mb = n // cfg.minibatches
     # the statistics stay on the device (0-d tensors) and reach the host once per update, not per minibatch
@@ -103,19 +131,19 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
         perm = torch.randperm(n, generator=generator)
         for i in range(cfg.minibatches):
             j = perm[i * mb:(i + 1) * mb]
-            h = ac.policy_feature(flat["x"][j], flat["alpha"][j])
+            h = ac.policy_feature(flat.x[j], flat.alpha[j])
             d = ac.dist(h)
-            w = flat["w"][j] if cfg.weight_by_continuation else None
-            pl, st = ppo_policy_loss(d.log_prob(flat["a"][j]), flat["logp"][j], flat["adv"][j], cfg.clip_eps, w,
+            w = flat.w[j] if cfg.weight_by_continuation else None
+            pl, st = ppo_policy_loss(d.log_prob(flat.a[j]), flat.logp[j], flat.adv[j], cfg.clip_eps, w,
                                      as_tensors=True)
-            vl = (value_loss(ac.value(h), flat["ret"][j], flat["v_old"][j], cfg.value_clip, w) if cfg.value_clip > 0
-                  else value_loss(ac.value(h), flat["ret"][j], weights=w))
+            vl = (value_loss(ac.value(h), flat.ret[j], flat.v_old[j], cfg.value_clip, w) if cfg.value_clip > 0
+                  else value_loss(ac.value(h), flat.ret[j], weights=w))
             ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
             loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
             if bc is not None and bc_weight > 0:
-                k = torch.randint(bc[0].shape[0], (mb,), generator=generator)
-                nll = expert_action_nll(ac.dist(ac.policy_feature(bc[0][k], bc[2][k])).log_prob_dims(bc[1][k]),
-                                        cfg.bc_dims)
+                k = torch.randint(bc.features.shape[0], (mb,), generator=generator)
+                nll = expert_action_nll(ac.dist(ac.policy_feature(bc.features[k], bc.alpha[k]))
+                                        .log_prob_dims(bc.actions[k]), cfg.bc_dims)
                 loss = loss + bc_weight * nll
                 stats.setdefault("bc_nll", []).append(nll.detach())
             opt.zero_grad(set_to_none=True)
@@ -206,7 +234,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                 feats = starts.decision_features(model, idx.to(device), cfg.policy_input, cfg.obs_measurements)
                 s_bc = starts.imitation_styles(idx, torch.rand(cfg.batch, generator=gen), cfg.bc_style)
                 _, an = style_tensor(space, s_bc.cpu())
-                bc = (feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip), an.to(device))
+                bc = ExpertBatch(feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip),
+                                 an.to(device))
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
             step += 1
             history.append(stats)

@@ -12,7 +12,7 @@ from crispdrive.policy.actor_critic import ActorCritic
 from crispdrive.core.style import check_style
 from crispdrive.policy.agent import PolicyAgent
 from crispdrive.policy.config import PolicyConfig, get_preset
-from crispdrive.policy.grpo import finetune, group_advantages, grpo_step
+from crispdrive.policy.grpo import ClosedLoopRollout, finetune, group_advantages, grpo_step
 from crispdrive.policy.ppo import load_policy, train_policy
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 
@@ -23,9 +23,10 @@ CPU = torch.device("cpu")
 
 def _traj(n, d, ret, seed):
     g = np.random.default_rng(seed)
-    return {"inputs": g.normal(size=(n, d)).astype(np.float32), "actions": g.uniform(-0.9, 0.9, (n, 2)).astype(np.float32),
-            "logp": np.zeros(n, np.float32), "rewards": np.full(n, ret / n, np.float32), "driving_score": 0.0,
-            "completion": 0.0, "collided": False, "steps": n}
+    return ClosedLoopRollout(inputs=g.normal(size=(n, d)).astype(np.float32),
+                             actions=g.uniform(-0.9, 0.9, (n, 2)).astype(np.float32), logp=np.zeros(n, np.float32),
+                             rewards=np.full(n, ret / n, np.float32), driving_score=0.0, completion=0.0,
+                             collided=False, steps=n)
 
 
 def test_group_advantages_normalise_within_each_group_and_count_flat_groups():
@@ -49,17 +50,17 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
     _, an = style_tensor(StyleSpace(), 0.3)
     with torch.no_grad():
         for r in group:
-            r["logp"] = ac.dist(ac.policy_feature(torch.as_tensor(r["inputs"]), an[None])).log_prob(
-                torch.as_tensor(r["actions"])).numpy()
+            r.logp = ac.dist(ac.policy_feature(torch.as_tensor(r.inputs), an[None])).log_prob(
+                torch.as_tensor(r.actions)).numpy()
     critic_before = {k: v.clone() for k, v in ac.critic.state_dict().items()}
     opt = torch.optim.Adam(list(ac.actor.parameters()) + list(ac.style.parameters()), lr=1e-2)
     cfg = PolicyConfig(grpo_epochs=5, beta_kl=0.0)
     stats = grpo_step(ac, ref, opt, [group], [0.3], cfg)
     assert stats["zero_var_groups"] == 0 and stats["steps"] == 40
     with torch.no_grad():
-        lp = [float(ac.dist(ac.policy_feature(torch.as_tensor(r["inputs"]), an[None])).log_prob(
-            torch.as_tensor(r["actions"])).sum()) for r in group]
-    assert lp[1] - lp[0] > float(group[1]["logp"].sum() - group[0]["logp"].sum()) + 1.0
+        lp = [float(ac.dist(ac.policy_feature(torch.as_tensor(r.inputs), an[None])).log_prob(
+            torch.as_tensor(r.actions)).sum()) for r in group]
+    assert lp[1] - lp[0] > float(group[1].logp.sum() - group[0].logp.sum()) + 1.0
     for k, v in ac.critic.state_dict().items():
         assert torch.equal(v, critic_before[k])
     # With a KL weight the policy stays closer to the reference.
@@ -67,7 +68,7 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
     ac2.load_state_dict(ref.state_dict())
     opt2 = torch.optim.Adam(list(ac2.actor.parameters()) + list(ac2.style.parameters()), lr=1e-2)
     stats2 = grpo_step(ac2, ref, opt2, [group], [0.3], PolicyConfig(grpo_epochs=5, beta_kl=5.0))
-    x = torch.as_tensor(np.concatenate([r["inputs"] for r in group]))
+    x = torch.as_tensor(np.concatenate([r.inputs for r in group]))
     with torch.no_grad():
         def kl(m):
             return float(m.dist(m.policy_feature(x, an[None])).kl(ref.dist(ref.policy_feature(x, an[None]))).mean())

@@ -90,7 +90,7 @@ def test_policy_with_observed_measurements_trains_and_drives_on_its_observation(
     obs = CameraObservation(imgs, ext, np.tile(np.eye(3), (mcfg.num_cameras, 1, 1)), 4.0, 2,
                             np.array([12.0, 3.0], np.float32), 0.0)
     agent.act(obs)
-    recorded = torch.as_tensor(agent.trace["inputs"][0][-D_MEAS:])
+    recorded = torch.as_tensor(agent.trace.inputs[0][-D_MEAS:])
     expect = observed_measurements(torch.tensor([4.0]), torch.tensor([2]), torch.tensor([[12.0, 3.0]]))[0]
     assert torch.allclose(recorded, expect)
 

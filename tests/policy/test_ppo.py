@@ -11,7 +11,8 @@ import torch
 from crispdrive.policy.actor_critic import ActorCritic
 from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.imagination import Rollout, StartStates
-from crispdrive.policy.ppo import CODE_VERSION, advantages, load_policy, ppo_update, train_policy
+from crispdrive.policy.ppo import (CODE_VERSION, ExpertBatch, advantages, flatten_rollout, load_policy, ppo_update,
+                                   train_policy)
 from crispdrive.core.style import StyleSpace
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.checkpoint import load_world_model
@@ -116,6 +117,23 @@ def test_trajectory_return_variant_gives_one_advantage_per_trajectory():
     assert not torch.allclose(gae_adv, gae_adv[:1].expand_as(gae_adv))
 
 
+def test_flatten_rollout_keeps_each_sample_with_its_own_step_and_trajectory():
+    tau, b = 3, 64
+    ro = _rollout(tau, b)
+    ro.continues = torch.rand(tau, b, generator=torch.Generator().manual_seed(5))
+    cfg = PolicyConfig(adv_norm="batch")
+    flat = flatten_rollout(ro, cfg)
+    adv, ret = advantages(ro, cfg)
+    t, i = 2, 17  # sample n = t * B + i is step t of trajectory i
+    n = t * b + i
+    assert torch.equal(flat.x[n], ro.inputs[t, i]) and torch.equal(flat.a[n], ro.actions[t, i])
+    assert torch.equal(flat.alpha[n], ro.alpha_norm[i]) and torch.equal(flat.ret[n], ret[t, i])
+    assert torch.allclose(flat.adv, (adv.reshape(-1) - adv.mean()) / (adv.std(unbiased=False) + 1e-8), atol=1e-4)
+    assert flat.w[0] == 1.0 and 0 < float(flat.w[n]) < 1  # reached with the product of earlier continuations
+    off = flatten_rollout(ro, cfg.override(weight_by_continuation=False))
+    assert torch.equal(off.w, torch.ones(tau * b))
+
+
 def test_ppo_longer_and_bad_options():
     assert PolicyConfig(variant="ppo_longer", updates=10, longer_factor=2.0).ppo_updates == 20
     with pytest.raises(ValueError, match="variant='sac'"):
@@ -164,7 +182,7 @@ def test_expert_action_term_pulls_the_actor_towards_the_expert():
     cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
     for k in range(5):
-        stats = ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), (feats, expert, an), bc_weight=1.0)
+        stats = ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), ExpertBatch(feats, expert, an), bc_weight=1.0)
     with torch.no_grad():
         after = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
     assert after > before + 0.5 and "bc_nll" in stats
@@ -298,7 +316,7 @@ def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
         cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, bc_dims=dims, entropy_coef=0.0)
         opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
         for k in range(5):
-            ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), (feats, expert, an), bc_weight=1.0)
+            ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), ExpertBatch(feats, expert, an), bc_weight=1.0)
         with torch.no_grad():
             gains[dims] = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0) - before
     assert gains["steer"][0] > 0.5 and gains["both"][0] > 0.5 and gains["both"][1] > 0.5
