@@ -27,14 +27,15 @@ from ..data.format import read_static, scan_episodes
 from ..data.timescale import model_grid, read_model_steps
 from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
-from ..world_model.checkpoint import AnyWorldModel, frame_stride
+from ..world_model.checkpoint import frame_stride
+from ..world_model.interface import PolicyWorldModel
 from .actor_critic import ActorCritic, style_tensor
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
 from ..core.style import StyleSpace
 
 
-def _agent_filter(model: AnyWorldModel, batch: dict):
+def _agent_filter(model: PolicyWorldModel, batch: dict):
     """The states of one episode (batch of 1, from its first step) as the driving agent computes them: one
     `filter_step` per step, the recurrence driven by posterior means and the logged previous actions."""
     from ..world_model.losses import batch_measurements
@@ -104,7 +105,7 @@ class StartStates:
 
     @classmethod
     @torch.no_grad()
-    def build(cls, model: AnyWorldModel, latent_dir: str | Path, context: int, max_steps: int = 100_000,
+    def build(cls, model: PolicyWorldModel, latent_dir: str | Path, context: int, max_steps: int = 100_000,
               progress: bool = False, recurrence: str = "samples") -> "StartStates":
         """The observed states of every cached step. `recurrence="samples"`: the training-time filter
         (`observe_batch`, the recurrence driven by posterior samples), keeping the posterior means; "means": the
@@ -154,7 +155,7 @@ class StartStates:
                    speed=torch.cat(speed), meas=torch.cat(meas), expert_style=torch.cat(styles))
 
     @torch.no_grad()
-    def decision_features(self, model: AnyWorldModel, idx: Tensor, policy_input: str,
+    def decision_features(self, model: PolicyWorldModel, idx: Tensor, policy_input: str,
                           obs_measurements: bool = False) -> Tensor:
         """The policy's input at the observed steps `idx` (B,): the world-model input from their causal context —
         what the driving agent computes there — and, with `obs_measurements`, the steps' observed m_t."""
@@ -210,13 +211,13 @@ class Rollout:
     alpha_norm: Tensor  # (B, 5)
 
 
-def select_input(model: AnyWorldModel, features: Tensor, kind: str) -> Tensor:
+def select_input(model: PolicyWorldModel, features: Tensor, kind: str) -> Tensor:
     """The policy's world-model input (`model.policy_input`): all head features, or e~ alone (two-branch only)."""
     return model.policy_input(features, kind)
 
 
 @torch.no_grad()
-def imagine_batch(model: AnyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
+def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
                   horizon: int, policy_input: str, generator: torch.Generator,
                   obs_measurements: bool = False) -> Rollout:
     """`obs_measurements`: the policy also reads the start step's observed m_t, held over the horizon

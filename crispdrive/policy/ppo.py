@@ -28,7 +28,8 @@ import torch
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
-from ..world_model.checkpoint import (AnyWorldModel, check_world_model_styles, load_world_model,
+from ..world_model.interface import PolicyWorldModel
+from ..world_model.checkpoint import (check_world_model_styles, load_world_model,
                                       load_world_model_config, policy_latents)
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
@@ -42,7 +43,7 @@ from ..core.style import StyleSpace
 CODE_VERSION = "crispdrive-policy-1"
 
 
-def build_actor_critic(model: AnyWorldModel, cfg: PolicyConfig) -> ActorCritic:
+def build_actor_critic(model: PolicyWorldModel, cfg: PolicyConfig) -> ActorCritic:
     """An actor-critic whose input is the world model's `policy_input(features, cfg.policy_input)`, followed by the
     observed measurements m_t when `cfg.obs_measurements` (crispdrive.policy.inputs)."""
     d_in = model.policy_input_dim(cfg.policy_input) + (D_MEAS if cfg.obs_measurements else 0)

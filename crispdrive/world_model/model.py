@@ -7,17 +7,8 @@ Two paths through the same modules (docs/design.md, "which states the heads read
   imagination runs on, and the one the paper's loss reads.
 The recurrence is driven by posterior samples while observing and by refined priors while imagining.
 
-The policy stage (crispdrive.policy) reads any world model through one small interface, which `WorldModel` and the
-single-branch baseline (`baselines.SingleBranchWorldModel`) both implement:
-
-    observe_batch(batch) -> trajectory           the posterior filter over dataset windows
-    observed_states(trajectory) -> states        posterior means (+ prior means) of every observed step, compact
-    filter_step(prev_states | None, v, a) -> states   one posterior update (the driving agent, per control step)
-    states.trajectory()                          a time-major trajectory to imagine from
-    decision_features(trajectory | states)       (T, B, d_e) the features of each step, from its causal prefix
-    imagine(trajectory, start, horizon, policy=|actions=, context=) -> object with .features (horizon, B, d_e)
-    policy_input(features, kind), policy_input_dim(kind)   the policy's world-model input
-    reward, cont, style_embedding, encoder, cfg, d_e
+The policy stage (crispdrive.policy) reads any world model through one small interface, `interface.PolicyWorldModel`,
+which `WorldModel` and the single-branch baseline (`baselines.SingleBranchWorldModel`) both implement.
 """
 
 from __future__ import annotations
