@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.agent import Agent, CameraObservation
-from ..core.style import DEFAULT_STYLE, check_style  # noqa: F401 (re-exported: the style an agent defaults to)
+from ..core.style import DEFAULT_STYLE, check_style  # noqa: F401 (DEFAULT_STYLE re-exported: an agent's default)
 from . import require
 
 # This module imports neither torch nor the model code: a vehicle computer needs numpy and onnxruntime only.
@@ -94,9 +94,7 @@ class OnnxPolicy:
         cmd = int(out["command"].reshape(-1)[0])
         if not 0 <= cmd <= 5:
             raise ValueError(f"input 'command' = {cmd}: must be in 0..5 (the Bench2Drive road option minus 1)")
-        s = float(out["style"].reshape(-1)[0])
-        if not 0.0 <= s <= 1.0:
-            raise ValueError(f"input 'style' = {s}: must be in [0, 1] (0 conservative, 1 aggressive)")
+        check_style(float(out["style"].reshape(-1)[0]), "input 'style' =")
         return out
 
     def step(self, **arrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

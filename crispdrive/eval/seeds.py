@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.style import NAMED_STYLES
 from .diversity import COLLISION_KEYS, paired_style_difference, sign_test
 from .metrics import aggregate
 from .runner import load_results, style_summary
 
-STYLES = ("conservative", "moderate", "aggressive")
+STYLES = tuple(NAMED_STYLES)  # the named styles, conservative to aggressive (crispdrive.core.style)
 CHECKS = ("jerk_ordered", "efficiency_ordered", "clearance_mean", "clearance_collision_free")
 
 

@@ -11,7 +11,9 @@ import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-STYLES = ("conservative", "moderate", "aggressive")
+from ..core.style import NAMED_STYLES
+
+STYLES = tuple(NAMED_STYLES)  # the named styles, conservative to aggressive (crispdrive.core.style)
 
 
 @dataclass(frozen=True)

@@ -149,7 +149,7 @@ def test_bad_input_is_refused_naming_it(policy_run, exported, tmp_path, capsys):
                      (dict(state=np.zeros((3, state.shape[1]))), r"input 'state': shape \(3, \d+\)"),
                      (dict(target_point=[1.0, 2.0, 3.0]), r"input 'target_point': shape \(3,\)"),
                      (dict(command=7), "input 'command' = 7: must be in 0..5"),
-                     (dict(style=1.5), r"input 'style' = 1.5: must be in \[0, 1\]"),
+                     (dict(style=1.5), r"input 'style' = 1.5 must be finite and in \[0, 1\]"),
                      (dict(speed=float("nan")), "input 'speed' contains NaN")):
         with pytest.raises(ValueError, match=msg):
             pol.step(**{**good, **bad})
