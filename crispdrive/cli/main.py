@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    from . import baseline, bench2drive, experiment, export, openloop, report
+    from . import baseline, bench2drive, experiment, export, openloop, report, show_config
 
     bench2drive.register(sub)
     openloop.register(sub)
@@ -409,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     baseline.register(sub)
     experiment.register(sub)
     report.register(sub)
+    show_config.register(sub)
     return p
 
 

@@ -156,9 +156,6 @@ class Workspace:
 
     def vae_and_latents(self) -> tuple[Path, Path]:
         """The experiment's frozen camera VAE (pretrained once, or taken from --vae-from) and its latent cache."""
-        from ..world_model.latent_cache import build_latent_cache, check_cache
-        from ..world_model.vae_train import pretrain_vae
-
         if self._vae is not None:
             return self._vae
         data = self.data()
@@ -168,7 +165,7 @@ class Workspace:
 
     def _vae_and_latents(self, data: Path) -> tuple[Path, Path]:
         from ..world_model.latent_cache import build_latent_cache, check_cache
-        from ..world_model.vae_train import pretrain_vae
+        from ..world_model.vae_train import pretrain_vae_for
 
         base = self.wm_config(Row("base"), 0)
         vae_dir = self.shared / "vae"
@@ -180,7 +177,8 @@ class Workspace:
                     if f.is_file() and f.name.startswith("vae."):
                         shutil.copy2(f, vae_dir / f.name)
             got = json.loads((vae_dir / "vae.json").read_text())["config"]
-            want = {"image_size": base.image_size, "base_ch": base.vae_base_ch, "latent_ch": base.vae_latent_ch}
+            want = {"image_size": base.image_size, "base_ch": base.vae_base_ch, "latent_ch": base.vae_latent_ch,
+                    "n_down": base.vae_n_down}
             bad = {k: (got.get(k), v) for k, v in want.items() if got.get(k) != v}
             if bad:
                 raise ValueError(f"--vae-from {self._vae_from}: its VAE differs from the {self.cfg.wm_preset} "
@@ -190,11 +188,7 @@ class Workspace:
             from ..world_model.vae_checkpoint import VAECheckpointError
 
             try:
-                pretrain_vae(data, vae_path, steps=base.vae_steps, batch_size=base.vae_batch,
-                             image_size=base.image_size, seed=0, device=self.device, progress=self.progress,
-                             base_ch=base.vae_base_ch, latent_ch=base.vae_latent_ch,
-                             salient_weight=base.vae_salient_weight, salient_threshold=base.vae_salient_threshold,
-                             agent_weight=base.vae_agent_weight)
+                pretrain_vae_for(base, data, vae_path, seed=0, device=self.device, progress=self.progress)
             except VAECheckpointError as e:  # e.g. a workspace whose VAE was trained before it got the preset's terms
                 raise ValueError(f"the shared VAE of {self.out} was trained with other settings than the "
                                  f"{self.cfg.wm_preset} preset's ({e}); experiment workspaces made before 2026-12-17 "

@@ -56,8 +56,11 @@ class WorldModelConfig:
     # image VAE (shared by all cameras) and the trainable feature head on its latent map
     vae_base_ch: int = 32
     vae_latent_ch: int = 8
+    vae_n_down: int = 3  # stride-2 levels: the latent map is image_size / 2**vae_n_down a side (3: 8x8 at 64 px)
     vae_steps: int = 1500  # VAE pretraining steps (frames of random cameras)
     vae_batch: int = 96
+    vae_lr: float = 1e-3  # Adam's learning rate of the VAE pretraining (constant)
+    vae_beta: float = 1e-4  # the KL weight of the VAE loss (vae.vae_loss: per-element means, so ~ a pixel sigma 0.035)
     # weight of the VAE's salient-pixel term (vae.salient_mse: pixels that stand out of their image row, i.e. road
     # users, signs, markings); 0 = the plain pixel MSE of the paper (docs/design.md "VAE salient-pixel term")
     vae_salient_weight: float = 0.0
@@ -130,6 +133,13 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig.terminal_weight={self.terminal_weight!r} must be a finite weight > 0")
         if not (math.isfinite(self.terminal_fraction) and 0 <= self.terminal_fraction < 1):
             raise ValueError(f"WorldModelConfig.terminal_fraction={self.terminal_fraction!r} must be in [0, 1)")
+        if not 1 <= self.vae_n_down <= 6 or self.image_size % (2 ** self.vae_n_down):
+            raise ValueError(f"WorldModelConfig.vae_n_down={self.vae_n_down!r} must be in 1..6 with image_size="
+                             f"{self.image_size} divisible by 2**vae_n_down")
+        for name in ("vae_lr", "vae_beta"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"WorldModelConfig.{name}={v!r} must be a finite number > 0")
         for name in ("alpha_lead", "vae_salient_weight", "alpha_agent_map", "agent_recon_weight", "vae_agent_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={getattr(self, name)!r} must be a finite weight >= 0")

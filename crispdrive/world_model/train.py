@@ -359,7 +359,7 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     """The whole stage: VAE pretraining -> latent cache -> dynamics (latent path), or VAE pretraining -> dynamics on
     raw images through the jointly fine-tuned VAE (pixel path). Each part resumes where it stopped."""
     from .latent_cache import build_latent_cache, check_cache
-    from .vae_train import pretrain_vae
+    from .vae_train import pretrain_vae_for
 
     wm = Path(run_dir) / "world_model"
     wm.mkdir(parents=True, exist_ok=True)
@@ -370,11 +370,7 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     # Under torchrun rank 0 pretrains the VAE and builds the latent cache while the others wait; the dynamics then
     # train on every rank (train_dynamics). Only rank 0 draws the pictures and writes metrics.json.
     if dist.is_main:
-        vae_metrics = pretrain_vae(data_dir, vae_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch,
-                                   image_size=cfg.image_size, seed=cfg.seed, device=device, progress=progress,
-                                   resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
-                                   salient_weight=cfg.vae_salient_weight,
-                                   salient_threshold=cfg.vae_salient_threshold, agent_weight=cfg.vae_agent_weight)
+        vae_metrics = pretrain_vae_for(cfg, data_dir, vae_path, device=device, progress=progress, resume=resume)
         vae_summary = {k: v for k, v in vae_metrics.items() if isinstance(v, (int, float, str, type(None)))}
     latents = wm / "latents"
     if cfg.recon_target == "latent" and dist.is_main:

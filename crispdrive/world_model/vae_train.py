@@ -25,12 +25,12 @@ import torch
 
 from ..data.dataset import DEFAULT_CACHE_BYTES, WindowDataset
 from ..utils.atomic import atomic_write_bytes as _atomic_write
-from .config import SALIENT_THRESHOLD
+from .config import SALIENT_THRESHOLD, WorldModelConfig
 from .vae import ImageVAE, VAEConfig, prepare_images, road_user_pixels, tensor_to_images, vae_loss
 from .vae_checkpoint import (CheckpointPaths, VAECheckpointError, _load_train_state, _save_checkpoint,
                              checkpoint_paths, vae_digest)
 
-__all__ = ["FrameSampler", "pretrain_vae", "recon_strip"]
+__all__ = ["FrameSampler", "pretrain_vae", "pretrain_vae_for", "recon_strip"]
 
 
 # --------------------------------------------------------------------------------------------------- frame sampler
@@ -356,3 +356,15 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
         "seconds": elapsed, "eval_mse": eval_mse, "digest": digest,
         "paths": {k: os.fspath(v) for k, v in dataclasses.asdict(paths).items()},
     }
+
+
+def pretrain_vae_for(cfg: WorldModelConfig, dataset_dir: os.PathLike | str, out_path: os.PathLike | str, *,
+                     seed: int | None = None, device: torch.device | str = "cpu", progress: bool = True,
+                     resume: bool = True) -> dict[str, Any]:
+    """`pretrain_vae` with the VAE settings of a world-model config (its `vae_*` fields and image_size; the seed
+    `cfg.seed` unless given): the one place that maps the config onto the pretraining."""
+    return pretrain_vae(dataset_dir, out_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch, lr=cfg.vae_lr,
+                        image_size=cfg.image_size, seed=cfg.seed if seed is None else seed, device=device,
+                        progress=progress, resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
+                        n_down=cfg.vae_n_down, beta=cfg.vae_beta, salient_weight=cfg.vae_salient_weight,
+                        salient_threshold=cfg.vae_salient_threshold, agent_weight=cfg.vae_agent_weight)

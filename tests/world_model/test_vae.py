@@ -433,3 +433,20 @@ def test_pretrain_with_the_road_user_term_records_it_and_needs_masks(semantic_da
                                2.0 * ((o.recon - x) ** 2).mean(1)[:, 3:5, 3:5].mean())
     with pytest.raises(ValueError, match="agent_mask"):
         vae_loss(x, o, beta=1e-4, agent_weight=1.0)
+
+
+def test_pretrain_vae_for_takes_every_vae_setting_from_the_world_model_config(dataset, tmp_path):
+    from crispdrive.world_model.config import get_preset
+    from crispdrive.world_model.vae_train import pretrain_vae_for
+
+    cfg = get_preset("debug").override(vae_steps=2, vae_batch=4, vae_n_down=2, vae_lr=3e-4, vae_beta=2e-3)
+    out = tmp_path / "v" / "vae.safetensors"
+    pretrain_vae_for(cfg, dataset, out, progress=False)
+    info = read_vae_info(out)
+    assert info.config.n_down == 2 and info.config.latent_size == cfg.image_size // 4
+    assert info.config.base_ch == cfg.vae_base_ch and info.config.latent_ch == cfg.vae_latent_ch
+    train = json.loads(checkpoint_paths(out).sidecar.read_text())["train"]
+    assert train["lr"] == 3e-4 and train["beta"] == 2e-3 and train["salient_weight"] == cfg.vae_salient_weight
+    for bad in (dict(vae_n_down=0), dict(vae_n_down=6), dict(vae_lr=0.0), dict(vae_beta=float("nan"))):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            cfg.override(**bad)
