@@ -96,6 +96,10 @@ def cmd_collect(args) -> int:
 
     _check_counts(args, "--episodes", "--workers", "--max-steps")
     _check_out_dir(args.out)
+    for flag, v in (("--perturb", args.perturb), ("--brake-perturb", args.brake_perturb),
+                    ("--inattention", args.inattention)):
+        if not 0.0 <= v <= 1.0:  # also NaN
+            raise ValueError(f"{flag} {v!r}: a chance per step, in [0, 1]")
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
@@ -144,6 +148,8 @@ def cmd_snapshot(args) -> int:
 
     get_scenario(args.scenario)
     _check_counts(args, "--step", low=0)
+    if Path(args.out).is_dir() or Path(args.out).suffix.lower() != ".png":
+        raise ValueError(f"--out {args.out}: the picture's file name, ending in .png")
     path = write_snapshot(args.scenario, args.seed, args.step, Path(args.out), args.image_size, args.cameras)
     print(f"wrote {path}")
     return 0
@@ -158,10 +164,15 @@ def cmd_demo(args) -> int:
     from .demo import run_demo
 
     _check_counts(args, "--episodes", "--workers", "--max-steps")
+    unknown = [s for s in (args.eval_scenarios or "").split(",") if s and s not in SCENARIO_NAMES]
+    if unknown:
+        raise ValueError(f"--eval-scenarios: unknown scenario type(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(SCENARIO_NAMES)}")
     out = Path(args.out)
     episodes = 4 * len(SCENARIO_NAMES) if args.episodes is None else args.episodes
     summary = run_demo(out, episodes, args.workers,
-                       parse_seeds(args.eval_seeds) or [1_000_000], wm_preset=args.preset, policy_preset=args.preset,
+                       parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None) or [1_000_000], wm_preset=args.preset,
+                       policy_preset=args.preset,
                        wm_overrides=_parse_overrides(args.set_wm, WorldModelConfig, "--set-wm"),
                        policy_overrides=_parse_overrides(args.set_policy, PolicyConfig, "--set-policy"),
                        progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
@@ -183,7 +194,7 @@ def cmd_evaluate(args) -> int:
     _check_counts(args, "--workers", "--max-steps")
     _check_out_dir(args.out)
     bench = get_bench(args.bench)
-    seeds = parse_seeds(args.seeds)
+    seeds = parse_seeds(args.seeds, allow_training=args.training_seeds)
     if seeds is not None:
         bench = bench.with_seeds(seeds)
     styles = [s for s in args.style.split(",")] if args.style else None
@@ -353,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="conservative | moderate | aggressive | a number in [0, 1]; comma-separate several")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--seeds", default=None, help="replace the bench's seeds: every scenario type x each seed")
+    e.add_argument("--training-seeds", action="store_true",
+                   help="allow --seeds below 1000000 (training routes: the score is not an evaluation)")
     e.add_argument("--mode", default="bench2drive", choices=["bench2drive", "corrected"],
                    help="comfort computed as Bench2Drive's script does (default) or corrected")
     e.add_argument("--video", action="store_true", help="write a GIF of cameras and BEV per route")

@@ -56,13 +56,23 @@ def get_bench(name: str) -> Bench:
         raise ValueError(f"unknown bench {name!r}; known benches: {', '.join(BENCHES)}") from None
 
 
-def parse_seeds(spec: str | None) -> list[int] | None:
+def parse_seeds(spec: str | None, flag: str = "--seeds", allow_training: bool = False,
+                override_flag: str | None = "--training-seeds") -> list[int] | None:
+    """Comma-separated route seeds; evaluation seeds only (crispdrive.sim.seeds) unless `allow_training` — a
+    training seed's routes are the ones the data was collected on, so a score on them is not an evaluation."""
     if spec is None:
         return None
     try:
         seeds = [int(s) for s in spec.split(",") if s.strip()]
     except ValueError:
-        raise ValueError(f"--seeds {spec!r}: expected comma-separated integers like 1000000,1000001") from None
+        raise ValueError(f"{flag} {spec!r}: expected comma-separated integers like 1000000,1000001") from None
     if not seeds or any(s < 0 for s in seeds):
-        raise ValueError(f"--seeds {spec!r}: expected one or more non-negative integers")
+        raise ValueError(f"{flag} {spec!r}: expected one or more non-negative integers")
+    train = [s for s in seeds if not is_eval_seed(s)]
+    if train and not allow_training:
+        what = "is a training seed" if len(train) == 1 else "are training seeds"
+        raise ValueError(f"{flag} {spec!r}: {', '.join(map(str, train[:3]))} {what} "
+                         f"(evaluation seeds are {EVAL_SEEDS.start}..{EVAL_SEEDS.stop - 1}; the data is collected on "
+                         "the others)" + (f"; pass {override_flag} to evaluate on training routes anyway"
+                                          if override_flag else ""))
     return seeds
