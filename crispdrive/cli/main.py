@@ -170,9 +170,8 @@ def cmd_demo(args) -> int:
                          f"{', '.join(SCENARIO_NAMES)}")
     out = Path(args.out)
     episodes = 4 * len(SCENARIO_NAMES) if args.episodes is None else args.episodes
-    summary = run_demo(out, episodes, args.workers,
-                       parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None) or [1_000_000], wm_preset=args.preset,
-                       policy_preset=args.preset,
+    eval_seeds = parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None) or [1_000_000]
+    summary = run_demo(out, episodes, args.workers, eval_seeds, wm_preset=args.preset, policy_preset=args.preset,
                        wm_overrides=_parse_overrides(args.set_wm, WorldModelConfig, "--set-wm"),
                        policy_overrides=_parse_overrides(args.set_policy, PolicyConfig, "--set-policy"),
                        progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
