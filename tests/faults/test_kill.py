@@ -22,6 +22,8 @@ import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SEED = 20261217
+# kill points per command: 1 in `make test`; a campaign sets more (docs/reliability.md "Fault trials")
+TRIALS = int(os.environ.get("CRISPDRIVE_KILL_TRIALS", "1"))
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="sends SIGKILL")
 
 
@@ -40,18 +42,25 @@ def _run(args: list[str], timeout: float = 600) -> float:
     return time.perf_counter() - t0
 
 
-def _killed_then_rerun(args: list[str], t_full: float, k: int) -> float:
-    """Start `args`, SIGKILL it after a seeded fraction of `t_full`, then rerun it to the end; the kill's delay."""
-    delay = float(np.random.default_rng([SEED, k]).uniform(0.15, 0.85)) * t_full
+def _killed_then_rerun(args: list[str], t_full: float, k: int) -> bool:
+    """Start `args`, SIGKILL it after a seeded fraction of `t_full`, then rerun it to the end; whether the kill landed
+    (False: the run had finished first)."""
+    delay = float(np.random.default_rng([SEED, k]).uniform(0.3, 0.6)) * t_full
     proc = subprocess.Popen(args, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
+    killed = False
     try:
         proc.wait(timeout=delay)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)  # the command and any worker it started
         proc.wait(timeout=30)
+        killed = True
     _run(args)
-    return delay
+    if os.environ.get("CRISPDRIVE_KILL_LOG"):  # the campaign's record (docs/reliability.md "Fault trials")
+        with open(os.environ["CRISPDRIVE_KILL_LOG"], "a") as f:
+            f.write(json.dumps({"command": args[3], "trial": k, "delay_s": round(delay, 2),
+                                "of_s": round(t_full, 2), "killed": killed}) + "\n")
+    return killed
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
@@ -77,42 +86,50 @@ def data(tmp_path_factory) -> Path:
     return out
 
 
+def _wm_args(data: Path, run: Path) -> list[str]:
+    return _cli("train-world-model", "--data", str(data), "--preset", "debug", "--run", str(run), "--device", "cpu",
+                "--quiet", "--set", "steps=12")
+
+
 @pytest.fixture(scope="module")
-def wm_runs(data, tmp_path_factory):
-    """(uninterrupted run, killed-and-rerun run) of train-world-model at debug scale."""
-    root = tmp_path_factory.mktemp("kill_wm")
-    args = lambda run: _cli("train-world-model", "--data", str(data), "--preset", "debug", "--run", str(run),  # noqa: E731
-                            "--device", "cpu", "--quiet", "--set", "steps=12")
-    t_full = _run(args(root / "a"))
-    _killed_then_rerun(args(root / "b"), t_full, 0)
-    return root / "a", root / "b"
+def wm_run(data, tmp_path_factory):
+    """An uninterrupted train-world-model run at debug scale, and how long it took."""
+    run = tmp_path_factory.mktemp("kill_wm") / "a"
+    return run, _run(_wm_args(data, run))
 
 
-def test_train_world_model_killed_and_rerun_ends_where_an_uninterrupted_run_does(wm_runs):
-    a, b = (r / "world_model" for r in wm_runs)
-    assert _equal(_state(a / "vae" / "vae.safetensors"), _state(b / "vae" / "vae.safetensors"))
-    wa, wb = _newest_weights(a / "ckpt"), _newest_weights(b / "ckpt")
-    assert wa.name == wb.name and _equal(_state(wa), _state(wb))
-    assert not list(b.rglob(".tmp-*")) and not list(b.rglob("*.tmp*"))  # no temporary left behind
+def test_train_world_model_killed_and_rerun_ends_where_an_uninterrupted_run_does(data, wm_run, tmp_path):
     from crispdrive.world_model.checkpoint import load_world_model
 
-    load_world_model(b)  # every file's digest checks
+    a = wm_run[0] / "world_model"
+    for k in range(TRIALS):
+        run = tmp_path / f"b{k}"
+        _killed_then_rerun(_wm_args(data, run), wm_run[1], 100 + k)
+        b = run / "world_model"
+        assert _equal(_state(a / "vae" / "vae.safetensors"), _state(b / "vae" / "vae.safetensors"))
+        wa, wb = _newest_weights(a / "ckpt"), _newest_weights(b / "ckpt")
+        assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"trial {k}"
+        assert not list(b.rglob(".tmp-*")) and not list(b.rglob("*.tmp*"))  # no temporary left behind
+        load_world_model(b)  # every file's digest checks
 
 
-def test_train_policy_killed_and_rerun_ends_where_an_uninterrupted_run_does(wm_runs, tmp_path):
-    runs = []
-    for name in ("a", "b"):
+def test_train_policy_killed_and_rerun_ends_where_an_uninterrupted_run_does(wm_run, tmp_path):
+    def run_dir(name: str) -> Path:
         run = tmp_path / name
         run.mkdir()
-        shutil.copytree(wm_runs[0] / "world_model", run / "world_model")
-        runs.append(run)
+        shutil.copytree(wm_run[0] / "world_model", run / "world_model")
+        return run
+
     args = lambda run: _cli("train-policy", "--run", str(run), "--preset", "debug", "--device", "cpu",  # noqa: E731
                             "--quiet", "--set", "updates=6")
-    t_full = _run(args(runs[0]))
-    _killed_then_rerun(args(runs[1]), t_full, 1)
-    wa, wb = (_newest_weights(r / "policy" / "ckpt") for r in runs)
-    assert wa.name == wb.name and _equal(_state(wa), _state(wb))
-    assert not list(runs[1].rglob(".tmp-*"))
+    a = run_dir("a")
+    t_full = _run(args(a))
+    for k in range(TRIALS):
+        b = run_dir(f"b{k}")
+        _killed_then_rerun(args(b), t_full, 200 + k)
+        wa, wb = (_newest_weights(r / "policy" / "ckpt") for r in (a, b))
+        assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"trial {k}"
+        assert not list(b.rglob(".tmp-*"))
 
 
 def _routes(out: Path) -> list[dict]:
@@ -126,9 +143,12 @@ def test_evaluate_killed_and_rerun_scores_every_route_once_as_an_uninterrupted_r
     args = lambda out: _cli("evaluate", "--agent", "lane-keep", "--seeds", "1000000", "--max-steps", "30",  # noqa: E731
                             "--out", str(out), "--workers", "2", "--quiet")
     t_full = _run(args(tmp_path / "a"))
-    _killed_then_rerun(args(tmp_path / "b"), t_full, 2)
-    a, b = _routes(tmp_path / "a"), _routes(tmp_path / "b")
-    assert len(b) == len(a) == 15 and len({r["route_id"] for r in b}) == 15  # every route once
-    assert a == b
-    sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("a", "b"))
-    assert sa["driving_score"] == sb["driving_score"] and sa["num_routes"] == sb["num_routes"]
+    a = _routes(tmp_path / "a")
+    sa = json.loads((tmp_path / "a" / "summary.json").read_text())
+    for k in range(TRIALS):
+        _killed_then_rerun(args(tmp_path / f"b{k}"), t_full, 300 + k)
+        b = _routes(tmp_path / f"b{k}")
+        assert len(b) == len(a) == 15 and len({r["route_id"] for r in b}) == 15  # every route once
+        assert a == b, f"trial {k}"
+        sb = json.loads((tmp_path / f"b{k}" / "summary.json").read_text())
+        assert sa["driving_score"] == sb["driving_score"] and sa["num_routes"] == sb["num_routes"]
