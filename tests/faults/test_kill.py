@@ -1,5 +1,5 @@
-"""Fault injection: `kill -9` at a seeded random point of train-world-model, train-policy and evaluate, then a rerun.
-Nothing finished is lost, nothing is duplicated, no file is left corrupt, and the final result is the one an
+"""Fault injection: `kill -9` at a seeded random point of train-world-model, train-policy, finetune and evaluate,
+then a rerun. Nothing finished is lost, nothing is duplicated, no file is left corrupt, and the final result is the one an
 uninterrupted run gives — bit for bit for training (exact resume), route for route for evaluation. The kill lands
 at a fraction, drawn from a seeded generator, of the time the uninterrupted run took on this machine.
 (`collect` under kill -9: tests/data/test_recorder_collect.py; Ctrl-C: tests/cli/test_cli.py.)"""
@@ -113,11 +113,12 @@ def test_train_world_model_killed_and_rerun_ends_where_an_uninterrupted_run_does
         load_world_model(b)  # every file's digest checks
 
 
-def test_train_policy_killed_and_rerun_ends_where_an_uninterrupted_run_does(wm_run, tmp_path):
-    def run_dir(name: str) -> Path:
+def test_train_policy_and_finetune_killed_and_rerun_end_where_uninterrupted_runs_do(wm_run, tmp_path):
+    def run_dir(name: str, stages=("world_model",), src: Path | None = None) -> Path:
         run = tmp_path / name
         run.mkdir()
-        shutil.copytree(wm_run[0] / "world_model", run / "world_model")
+        for stage in stages:
+            shutil.copytree((src or wm_run[0]) / stage, run / stage)
         return run
 
     args = lambda run: _cli("train-policy", "--run", str(run), "--preset", "debug", "--device", "cpu",  # noqa: E731
@@ -130,6 +131,17 @@ def test_train_policy_killed_and_rerun_ends_where_an_uninterrupted_run_does(wm_r
         wa, wb = (_newest_weights(r / "policy" / "ckpt") for r in (a, b))
         assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"trial {k}"
         assert not list(b.rglob(".tmp-*"))
+    # GRPO from that policy: closed-loop rollouts in a worker, two updates
+    grpo = lambda run: _cli("finetune", "--run", str(run), "--preset", "debug", "--quiet",  # noqa: E731
+                            "--set", "grpo_updates=2")
+    g = run_dir("ga", ("world_model", "policy"), a)
+    t_full = _run(grpo(g))
+    for k in range(TRIALS):
+        h = run_dir(f"gb{k}", ("world_model", "policy"), a)
+        _killed_then_rerun(grpo(h), t_full, 400 + k)
+        wa, wb = (_newest_weights(r / "grpo" / "ckpt") for r in (g, h))
+        assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"GRPO trial {k}"
+        assert not list(h.rglob(".tmp-*"))
 
 
 def _routes(out: Path) -> list[dict]:
