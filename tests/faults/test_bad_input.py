@@ -59,6 +59,8 @@ CLI_CASES = [
     (["collect", "--episodes", "1", "--image-size", "48", "--out", "{data}", "--max-steps", "12"], "image"),
     (["collect", "--episodes", "1", "--semantic", "--out", "{data}", "--max-steps", "12", "--image-size", "32"],
      "semantic"),
+    (["collect", "--episodes", "1", "--cameras", "4", "--out", "{data}", "--max-steps", "12", "--image-size", "32"],
+     "camera"),
     # snapshot
     (["snapshot", "--scenario", "NoSuchScenario", "--out", "{tmp}/s.png"], "NoSuchScenario"),
     (["snapshot", "--scenario", "HardBrake", "--step", "-1", "--out", "{tmp}/s.png"], "--step"),
