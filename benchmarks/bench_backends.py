@@ -38,7 +38,7 @@ def route_records(out: Path) -> list[dict]:
 
 
 def bench_of(seeds: str, scenarios: str | None) -> Bench:
-    bench = get_bench("crisp-bench").with_seeds(parse_seeds(seeds))
+    bench = get_bench("crisp-bench").with_seeds(parse_seeds(seeds, override_flag=None))
     if scenarios:
         keep = set(parse_scenarios(scenarios))
         bench = Bench(bench.name, bench.version, tuple(r for r in bench.routes if r.scenario in keep))

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--workers {args.workers!r} must be comma-separated counts >= 1")
     try:
         scenarios = parse_scenarios(args.scenarios)
-        bench = get_bench("crisp-bench").with_seeds(parse_seeds(args.seeds))
+        bench = get_bench("crisp-bench").with_seeds(parse_seeds(args.seeds, override_flag=None))
     except ValueError as e:
         p.error(str(e))
     bench = Bench(bench.name, bench.version, tuple(r for r in bench.routes if r.scenario in scenarios))

@@ -25,9 +25,9 @@ def cmd_experiment(args) -> int:
     sections = {"wm": WorldModelConfig, "policy": PolicyConfig}
     over = _parse_overrides(args.set, cfg, sections=sections)
     if args.seeds:
-        over["seeds"] = tuple(parse_seeds(args.seeds))
+        over["seeds"] = tuple(parse_seeds(args.seeds, allow_training=True))  # the rows' training seeds
     if args.eval_seeds:
-        over["eval_seeds"] = tuple(parse_seeds(args.eval_seeds))
+        over["eval_seeds"] = tuple(parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None))
     if args.workers is not None:
         over["workers"] = args.workers
     wm_over = _parse_overrides(args.set_wm, wm_preset_of(over.get("wm_preset", cfg.wm_preset)), "--set-wm")

@@ -123,6 +123,9 @@ CLI_CASES = [
     (["export", "{run_empty}", "--format", "tflite", "--out", "{tmp}/a.onnx"], "tflite"),
     (["experiment", "table99", "--out", "{tmp}/x"], "table99"),
     (["experiment", "table3", "--out", "{tmp}/x", "--preset", "huge"], "huge"),
+    # the rows' --seeds are training seeds (accepted); --eval-seeds must be evaluation seeds
+    (["experiment", "table3", "--out", "{tmp}/x", "--preset", "debug", "--seeds", "0,1", "--eval-seeds", "5"],
+     "--eval-seeds '5'"),
     (["report", "{tmp}/norun", "--out", "{tmp}/rep"], "norun"),
     (["import-bench2drive", "{tmp}/noclips", "--out", "{tmp}/b"], "noclips"),
     (["import-bench2drive", "{empty}", "--out", "{tmp}/b", "--image-size", "0"], "image"),
