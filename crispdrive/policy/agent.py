@@ -47,7 +47,6 @@ def load_parts(run_dir: Path) -> tuple:
     return load_world_model(wm_dir).eval(), load_world_model_vae(wm_dir)
 
 
-
 @dataclass
 class PolicyTrace:
     """What a recording agent (`record=True`) decided at each control step: the policy input, the action, its
