@@ -238,8 +238,6 @@ class VAELoss:
         return out
 
 
-
-
 def salient_mask(x: Tensor, threshold: float = SALIENT_THRESHOLD) -> Tensor:
     """(B, S, S) float {0, 1}: the pixels of images ``x`` (B, C, S, S) in [0, 1] whose colour differs from their
     row's median colour (per channel, over the width) by more than ``threshold`` on average over the channels."""
