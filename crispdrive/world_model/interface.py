@@ -55,7 +55,6 @@ class PolicyWorldModel(Protocol):
     def style_embedding(self, alpha_norm: Tensor) -> Tensor: ...
 
 
-# The members of the interface (besides nn.Module's own: parameters(), to(), eval(), ...).
-POLICY_MEMBERS = frozenset({"cfg", "d_e", "latent_hw", "control_hz", "encoder", "reward", "cont", "observe_batch",
-                            "observed_states", "filter_step", "decision_features", "imagine", "policy_input",
-                            "policy_input_dim", "style_embedding"})
+# The members of the interface (besides nn.Module's own: parameters(), to(), eval(), ...), read off the Protocol.
+POLICY_MEMBERS = frozenset(PolicyWorldModel.__annotations__) | frozenset(
+    name for name, v in vars(PolicyWorldModel).items() if callable(v) and not name.startswith("_"))
