@@ -226,7 +226,7 @@ def _mean_meta(records: list[RouteRecord], key: str) -> float | None:
         return None
     if missing:
         raise ValueError(f"meta field '{key}' is missing on {len(missing)} record(s), e.g. route {missing[0]}")
-    return float(np.mean([float(r.meta[key]) for r in records]))
+    return math.fsum(float(r.meta[key]) for r in records) / len(records)
 
 
 def _hashable(v):
@@ -241,7 +241,8 @@ def aggregate(records: Iterable[RouteRecord | Mapping], mode: str = "bench2drive
     benchmark; missing routes count 0) or the number of records. efficiency and comfort (the `mode` variant) are means
     over the records (None if the records carry no such meta). abilities: 100 * ability successes / records with
     the ability (records only: a missing route's abilities are unknown), None for an ability without routes; "mean"
-    averages the abilities that are not None. Values keep full precision. Records must be unique by
+    averages the abilities that are not None. Values keep full precision, and sums are exactly rounded
+    (math.fsum), so the figures do not depend on the records' order (a resumed run appends routes in another order). Records must be unique by
     (route_id, meta["style"]) (ValueError otherwise); n_routes may not be smaller than the number of records.
     """
     check_mode(mode)
@@ -276,10 +277,10 @@ def aggregate(records: Iterable[RouteRecord | Mapping], mode: str = "bench2drive
         abilities[ability] = (100.0 * sum(ability_success(r, ability) for r in members) / len(members)
                               if members else None)
     scored = [v for v in abilities.values() if v is not None]
-    abilities["mean"] = float(np.mean(scored)) if scored else None
+    abilities["mean"] = math.fsum(scored) / len(scored) if scored else None
 
     return {
-        "driving_score": sum(r.score_composed for r in recs) / n,
+        "driving_score": math.fsum(r.score_composed for r in recs) / n,
         "success_rate": 100.0 * sum(successes) / n,
         "efficiency": _mean_meta(recs, "efficiency"),
         "comfort": _mean_meta(recs, f"comfort_{mode}"),

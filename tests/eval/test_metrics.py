@@ -333,3 +333,18 @@ def test_aggregate_properties(logs, extra):
     for v in out["abilities"].values():
         assert v is None or 0.0 <= v <= 100.0
     assert 0.0 <= out["comfort"] <= 1.0
+
+
+def test_aggregate_does_not_depend_on_the_records_order():
+    # a resumed evaluation appends routes in another order; its summary must equal the uninterrupted run's to the bit
+    rng = np.random.default_rng(3)
+    recs = []
+    for i in range(15):
+        r = record(f"r{i}", "Completed", float(rng.uniform(0, 100)), ["merging"], {},
+                   junction_completion=float(rng.uniform(0, 100)))
+        r.meta["efficiency"], r.meta["comfort_bench2drive"] = float(rng.uniform(0, 300)), float(rng.uniform(0, 1))
+        recs.append(r)
+    ref = aggregate(recs)
+    for seed in range(20):
+        perm = [recs[i] for i in np.random.default_rng(seed).permutation(len(recs))]
+        assert aggregate(perm) == ref
