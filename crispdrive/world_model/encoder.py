@@ -81,7 +81,7 @@ class MultiCameraEncoder(nn.Module):
         check_shape("extrinsics", extrinsics, (b, cfg.num_cameras, 3, 4))
         x = latents.flatten(0, 1)
         x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
-        e = self.feature(x)
+        e = self.feature(x.contiguous(memory_format=torch.channels_last))  # oneDNN's faster layout on a CPU
         g = pool(e, cfg.encoder_pool).view(b, n, -1)  # g^(n)
         f = self.w_f(torch.cat([g, self.ext(extrinsics)], -1)).flatten(1)
         if self.meas is not None:

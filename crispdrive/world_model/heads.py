@@ -11,6 +11,8 @@ decoder to pixels, and the loss is on pixels.
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import WorldModelConfig
@@ -45,8 +47,6 @@ class RewardHead(nn.Module):
         self.net = mlp(d_e + d_style, hidden, 1)
 
     def forward(self, e: Tensor, c_alpha: Tensor) -> Tensor:
-        import torch
-
         return self.net(torch.cat([e, c_alpha], -1)).squeeze(-1)
 
 
@@ -90,13 +90,14 @@ class LatentMapDecoder(nn.Module):
     def decode(self, e: Tensor, e_ext: Tensor) -> tuple[Tensor, Tensor | None]:
         """e (B, d_e), e_ext (N, d_ext) -> (latent maps (B, N, C, h, w), road-user map logits (B, N, h, w) or None
         without the map)."""
-        import torch
-
         b, n = e.shape[0], e_ext.shape[0]
-        x = torch.cat([e[:, None].expand(b, n, -1), e_ext[None].expand(b, n, -1)], -1)
         half = max(self.hw // 2, 1)
-        y = self.w_d(x).view(b * n, self.ch, half, half)
-        out = self.up(y).view(b, n, self.c + self.map_ch, self.hw, self.hw)
+        # w_d([e; e_ext]) = W_e e + (W_x e_ext + bias): the state's part once per state, not once per camera
+        d_e = e.shape[-1]
+        y = (F.linear(e, self.w_d.weight[:, :d_e])[:, None]
+             + F.linear(e_ext, self.w_d.weight[:, d_e:], self.w_d.bias)[None]).view(b * n, self.ch, half, half)
+        out = self.up(y.contiguous(memory_format=torch.channels_last))  # oneDNN's faster layout on a CPU
+        out = out.contiguous().view(b, n, self.c + self.map_ch, self.hw, self.hw)
         return out[:, :, :self.c], (out[:, :, self.c] if self.map_ch else None)
 
     def forward(self, e: Tensor, e_ext: Tensor) -> Tensor:

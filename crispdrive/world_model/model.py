@@ -28,6 +28,7 @@ from .relevance import RelevanceOutput, decision_representation, make_relevance
 from .rssm import TwoBranchRSSM
 from .state import Gaussian
 from .temporal import PriorHistory, make_temporal
+from ..utils.distributed import batch_randn
 
 
 @dataclass
@@ -127,7 +128,8 @@ class WorldModel(nn.Module):
         self.decoder = LatentMapDecoder(cfg, self.d_e, latent_hw)
         self.meas_head = MeasurementHead(self.d_e, cfg.head_hidden, D_MEAS) if cfg.use_measurements else None
         self.road_head = MeasurementHead(self.d_e, cfg.head_hidden, D_ROAD) if cfg.alpha_lead > 0 else None
-        self.history = PriorHistory(cfg.history, cfg.d_ego + cfg.d_env)
+        # the history holds the temporal module's encoding of each raw prior mean, computed once when it is pushed
+        self.history = PriorHistory(cfg.history, self.temporal.entry_dim)
 
     # ------------------------------------------------------------------------------------------ observe
     def observe(self, latents: Tensor, extrinsics: Tensor, prev_action: Tensor, is_first: Tensor,
@@ -146,37 +148,54 @@ class WorldModel(nn.Module):
         return self.observe(batch["lat_mean"].float(), batch["extrinsics"].float(), batch["prev_action"].float(),
                             batch["is_first"].bool(), meas)
 
+    def push_prior(self, buf: Tensor, mask: Tensor, mean_ego: Tensor, mean_env: Tensor) -> tuple[Tensor, Tensor]:
+        """The prior history with a step's raw prior means [mean_ego; mean_env] appended (encoded once, here)."""
+        return self.history.push(buf, mask, self.temporal.encode(torch.cat([mean_ego, mean_env], -1)))
+
     def filter(self, v: Tensor, prev_action: Tensor, is_first: Tensor) -> Trajectory:
-        """The recurrence over encoded observations v (B, T, d_v): posterior updates and refined priors."""
+        """The recurrence over encoded observations v (B, T, d_v): posterior updates and refined priors.
+
+        Only the deterministic state and the posterior feed the recurrence; the prior of a step (and its temporal
+        refinement, which reads the priors of earlier steps alone) does not. So the loop runs the recurrence and
+        the prior and its refinement run after it, over all T·B steps at once (`PriorHistory.windows`: the same
+        histories as pushing step by step), and the observations' share of the posterior is computed for all steps
+        before it — the same function, in larger and fewer matrix products. The prior
+        samples' noise is drawn inside the loop, where the step-by-step recurrence drew it, so a seed gives the
+        same numbers."""
         b, t = v.shape[:2]
         st = self.rssm.initial(b, v.device)
         h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
-        buf, mask = self.history.init(b, v.device)
-        out: dict[str, list] = {k: [] for k in ("h_ego", "h_env", "post_ego", "post_env", "prior_ego", "prior_env",
-                                                "z_ego", "z_env", "zr_ego", "zr_env", "gate")}
+        resets = is_first.any(0).tolist()  # the steps where some row starts an episode
+        pv_ego, pv_env = self.rssm.posterior_inputs(v)  # the observations' share of the posterior, every step at once
+        out: dict[str, list] = {k: [] for k in ("h_ego", "h_env", "post_ego", "post_env", "z_ego", "z_env",
+                                                "eps_ego", "eps_env")}
         for k in range(t):
-            keep = (~is_first[:, k]).float()[:, None]
-            h_ego, h_env, z_ego, z_env = h_ego * keep, h_env * keep, z_ego * keep, z_env * keep
-            mask = mask & (keep > 0)
-            a = prev_action[:, k] * keep
+            a = prev_action[:, k]
+            if resets[k]:
+                keep = (~is_first[:, k]).float()[:, None]
+                h_ego, h_env, z_ego, z_env, a = h_ego * keep, h_env * keep, z_ego * keep, z_env * keep, a * keep
             h_ego, h_env = self.rssm.deterministic(h_ego, h_env, z_ego, z_env, a)
-            pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
-            po_ego, po_env = self.rssm.posterior(h_ego, h_env, v[:, k])
-            zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
-            ref = self.temporal(zp_ego, zp_env, buf, mask)
-            # the history holds raw prior *means*, in training as in imagination and driving (docs/design.md)
-            buf, mask = self.history.push(buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
+            po_ego, po_env = self.rssm.posterior_from(h_ego, h_env, (pv_ego[:, k], pv_env[:, k]))
+            eps_ego = batch_randn(h_ego.new_empty(b, self.cfg.d_ego))  # the prior samples' noise, in stream order
+            eps_env = batch_randn(h_env.new_empty(b, self.cfg.d_env))
             z_ego, z_env = po_ego.rsample(), po_env.rsample()
             for name, val in (("h_ego", h_ego), ("h_env", h_env), ("post_ego", po_ego), ("post_env", po_env),
-                              ("prior_ego", pr_ego), ("prior_env", pr_env), ("z_ego", z_ego), ("z_env", z_env),
-                              ("zr_ego", ref.z_ego), ("zr_env", ref.z_env), ("gate", ref.gate)):
+                              ("z_ego", z_ego), ("z_env", z_env), ("eps_ego", eps_ego), ("eps_env", eps_env)):
                 out[name].append(val)
-        gate = torch.stack(out["gate"]) if out["gate"][0] is not None else None
+        hs_ego, hs_env = torch.stack(out["h_ego"]), torch.stack(out["h_env"])
+        pr_ego, pr_env = self.rssm.prior(hs_ego, hs_env)  # (T, B, d), every step at once
+        zp_ego = pr_ego.mean + pr_ego.std * torch.stack(out["eps_ego"])
+        zp_env = pr_env.mean + pr_env.std * torch.stack(out["eps_env"])
+        # the history holds raw prior *means*, in training as in imagination and driving (docs/design.md)
+        entries = self.temporal.encode(torch.cat([pr_ego.mean, pr_env.mean], -1))
+        hist, mask = self.history.windows(entries, is_first.transpose(0, 1))
+        ref = self.temporal.refine_encoded(zp_ego.flatten(0, 1), zp_env.flatten(0, 1), hist.flatten(0, 1),
+                                           mask.flatten(0, 1))
+        gate = None if ref.gate is None else ref.gate.view(t, b, -1)
         return Trajectory(
-            torch.stack(out["h_ego"]), torch.stack(out["h_env"]), _stack_gauss(out["post_ego"]),
-            _stack_gauss(out["post_env"]), _stack_gauss(out["prior_ego"]), _stack_gauss(out["prior_env"]),
-            torch.stack(out["z_ego"]), torch.stack(out["z_env"]), torch.stack(out["zr_ego"]),
-            torch.stack(out["zr_env"]), gate,
+            hs_ego, hs_env, _stack_gauss(out["post_ego"]), _stack_gauss(out["post_env"]), pr_ego, pr_env,
+            torch.stack(out["z_ego"]), torch.stack(out["z_env"]), ref.z_ego.view(t, b, -1), ref.z_env.view(t, b, -1),
+            gate,
         )
 
     # ------------------------------------------------------------------------------------------ policy interface
@@ -238,6 +257,15 @@ class WorldModel(nn.Module):
         feats = torch.cat([e_tilde, h_ego, z_ego, h_env, z_env], -1)
         return Decision(e_tilde, feats, rel.attention, rel.rho)
 
+    def decide_last(self, z_ego: Tensor, z_env: Tensor, h_ego: Tensor, h_env: Tensor, rel: RelevanceOutput,
+                    z_r: Tensor, z_n: Tensor | None) -> Decision:
+        """`decide`'s last step alone, as one-step fields (1, B, ...): the newest step's state (B, ...) and relevance
+        output `rel` (B, ...), and the relevance summaries z_r, z_n (T, B, d_rel) of its whole causal prefix, newest
+        last. Imagination calls it once per step instead of recomputing every earlier row of the prefix."""
+        e_tilde = decision_representation(self.ego_proj(z_ego)[None], z_r, z_n, last_only=True)
+        feats = torch.cat([e_tilde[0], h_ego, z_ego, h_env, z_env], -1)[None]
+        return Decision(e_tilde, feats, rel.attention[None], None if rel.rho is None else rel.rho[None])
+
     def style_embedding(self, alpha_norm: Tensor) -> Tensor:
         return self.style(alpha_norm)
 
@@ -265,31 +293,38 @@ class WorldModel(nn.Module):
         buf, mask = self.history.init(b, h_ego.device)
         lo = max(0, start - self.cfg.history + 1)
         for k in range(lo, start + 1):  # the history holds the raw priors of the observed steps
-            buf, mask = self.history.push(buf, mask, torch.cat([traj.prior_ego.mean[k], traj.prior_env.mean[k]], -1))
+            buf, mask = self.push_prior(buf, mask, traj.prior_ego.mean[k], traj.prior_env.mean[k])
+        # the relevance summaries of the causal prefix: the context steps', then one per new step
         c0 = start + 1 - context
-        seq_ego, seq_env = list(traj.z_ego[c0:start + 1]), list(traj.z_env[c0:start + 1])
-        seq_he, seq_hv = list(traj.h_ego[c0:start + 1]), list(traj.h_env[c0:start + 1])
-        rels = [self.relevance(ze, zv) for ze, zv in zip(seq_ego, seq_env)]  # once per step, reused below
+        rel_ctx = self.relevance(traj.z_ego[c0:start + 1].flatten(0, 1), traj.z_env[c0:start + 1].flatten(0, 1))
+        z_r = list(rel_ctx.z_r.view(context, b, -1))
+        z_n = None if rel_ctx.z_n is None else list(rel_ctx.z_n.view(context, b, -1))
+        rel = RelevanceOutput(*(None if x is None else x.view(context, b, *x.shape[1:])[-1]
+                                for x in (getattr(rel_ctx, f.name) for f in fields(rel_ctx))))
+
+        def last() -> Decision:
+            return self.decide_last(z_ego, z_env, h_ego, h_env, rel, torch.stack(z_r),
+                                    None if z_n is None else torch.stack(z_n))
+
+        out: list[Decision] = []
         for k in range(horizon):
-            if policy is not None:
-                dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv),
-                                  _stack_rel(rels))
-                a = policy(dec.features[-1])
+            if policy is not None:  # the newest step's decision: the start's, then the one the last step appended
+                a = policy((out[-1] if out else last()).features[0])
             else:
                 a = actions[k]
             h_ego, h_env = self.rssm.deterministic(h_ego, h_env, z_ego, z_env, a)
             pr_ego, pr_env = self.rssm.prior(h_ego, h_env)
             zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
-            ref = self.temporal(zp_ego, zp_env, buf, mask)
-            buf, mask = self.history.push(buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
+            ref = self.temporal.refine_encoded(zp_ego, zp_env, buf, mask)
+            buf, mask = self.push_prior(buf, mask, pr_ego.mean, pr_env.mean)
             z_ego, z_env = ref.z_ego, ref.z_env
-            seq_ego.append(z_ego), seq_env.append(z_env), seq_he.append(h_ego), seq_hv.append(h_env)
-            if policy is not None:
-                rels.append(self.relevance(z_ego, z_env))
-        dec = self.decide(torch.stack(seq_ego), torch.stack(seq_env), torch.stack(seq_he), torch.stack(seq_hv),
-                          _stack_rel(rels) if policy is not None else None)
-        return Decision(dec.e_tilde[context:], dec.features[context:], dec.attention[context:],
-                        None if dec.rho is None else dec.rho[context:])
+            rel = self.relevance(z_ego, z_env)  # once per new step: a step's decomposition is its own
+            z_r.append(rel.z_r)
+            if z_n is not None:
+                z_n.append(rel.z_n)
+            out.append(last())
+        return Decision(*(None if getattr(out[0], f.name) is None else torch.cat([getattr(d, f.name) for d in out])
+                          for f in fields(Decision)))
 
 
 READOUT_WIDTH = {"features": 0, "features_meas": D_MEAS, "features_road": D_ROAD}

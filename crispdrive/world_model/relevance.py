@@ -70,6 +70,9 @@ from .temporal import _check_shape
 RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 BCE_CLAMP = 1e-6
 LOGNORM_ASYMPTOTE = 15.0
+# ‖v_j‖² below this (0, or a rounding-negative quadratic form) is taken as this before the square root: finite, and
+# no gradient through a norm of 0 (where v.norm() has none either)
+NORM_SQ_FLOOR = 1e-24
 
 
 @dataclass
@@ -140,7 +143,7 @@ class SplitRelevance(RelevanceModule):
         self.w_v = nn.Linear(d_reg, d_out)
 
     def _forward(self, z_ego: Tensor, regions: Tensor) -> RelevanceOutput:
-        return RelevanceOutput(self.w_v(regions).mean(1), None, self._uniform(regions))
+        return RelevanceOutput(self.w_v(regions.mean(1)), None, self._uniform(regions))  # W_V is affine: mean first
 
 
 class AttentionRelevance(RelevanceModule):
@@ -155,15 +158,20 @@ class AttentionRelevance(RelevanceModule):
         self.w_v = nn.Linear(d_reg, d_out)
 
     def spatial_attention(self, z_ego: Tensor, regions: Tensor) -> Tensor:
-        """A_t (B, N_reg)."""
-        q = self.w_q(z_ego)  # (B, d)
-        k = self.w_k(regions)  # (B, N, d)
-        return (torch.einsum("bd,bnd->bn", q, k) / math.sqrt(self.d_out)).softmax(-1)
+        """A_t (B, N_reg). The score q · (W_K z_env_j) is computed as (W_K^T q) · z_env_j (the same number): the
+        key projection of each of the N_reg regions is never formed."""
+        q = self.w_q(z_ego) @ self.w_k.weight  # (B, d_reg)
+        return (torch.einsum("bc,bnc->bn", q, regions) / math.sqrt(self.d_out)).softmax(-1)
+
+    def pooled_values(self, weights: Tensor, regions: Tensor) -> Tensor:
+        """Σ_j w_j (z_env_j W_V + b_V) (B, d_out) for weights (B, N_reg), computed as (Σ_j w_j z_env_j) W_V +
+        (Σ_j w_j) b_V: W_V is affine, so the regions are pooled before the one projection."""
+        pooled = torch.einsum("bn,bnc->bc", weights, regions)
+        return F.linear(pooled, self.w_v.weight) + weights.sum(-1, keepdim=True) * self.w_v.bias
 
     def _forward(self, z_ego: Tensor, regions: Tensor) -> RelevanceOutput:
         a = self.spatial_attention(z_ego, regions)
-        z_r = torch.einsum("bn,bnd->bd", a, self.w_v(regions))
-        return RelevanceOutput(z_r, None, a)
+        return RelevanceOutput(self.pooled_values(a, regions), None, a)
 
 
 class DecomposedRelevance(AttentionRelevance):
@@ -188,11 +196,16 @@ class DecomposedRelevance(AttentionRelevance):
         self.w_s_env = nn.Linear(d_reg, d_out, bias=False)
 
     def consistency(self, z_ego: Tensor, regions: Tensor) -> Tensor:
-        """ξ (B, N_reg) in [0, 1], exactly eq. semantic_consistency (ε_ξ added to the product of the norms)."""
+        """ξ (B, N_reg) in [0, 1], exactly eq. semantic_consistency (ε_ξ added to the product of the norms).
+
+        With W = W_S^env, v_j = W z_env_j is never formed: ⟨u, v_j⟩ = (W^T u) · z_env_j and
+        ‖v_j‖² = z_env_j^T (W^T W) z_env_j, a d_reg × d_reg quadratic form (the same numbers, d_out / d_reg times
+        fewer operations per region)."""
         u = self.w_s_ego(z_ego)  # (B, d)
-        v = self.w_s_env(regions)  # (B, N, d)
-        dot = torch.einsum("bd,bnd->bn", u, v)
-        norms = u.norm(dim=-1, keepdim=True) * v.norm(dim=-1)
+        w = self.w_s_env.weight  # (d, d_reg)
+        dot = torch.einsum("bc,bnc->bn", u @ w, regions)
+        sq = ((regions @ (w.t() @ w)) * regions).sum(-1)  # ‖v_j‖² (B, N)
+        norms = u.norm(dim=-1, keepdim=True) * sq.clamp_min(NORM_SQ_FLOOR).sqrt()
         return 0.5 * (dot / (norms + self.eps_xi) + 1.0)
 
     def _forward(self, z_ego: Tensor, regions: Tensor) -> RelevanceOutput:
@@ -202,9 +215,7 @@ class DecomposedRelevance(AttentionRelevance):
         ar, an = a * rho, a * (1.0 - rho)
         w_r = ar / (ar.sum(-1, keepdim=True) + self.eps_a)
         w_n = an / (an.sum(-1, keepdim=True) + self.eps_a)
-        v = self.w_v(regions)
-        z_r = torch.einsum("bn,bnd->bd", w_r, v)
-        z_n = torch.einsum("bn,bnd->bd", w_n, v)
+        z_r, z_n = self.pooled_values(w_r, regions), self.pooled_values(w_n, regions)
         return RelevanceOutput(z_r, z_n, a, rho=rho, xi=xi, w_r=w_r, w_n=w_n)
 
 
@@ -259,32 +270,53 @@ def _lognorm_weights(scores: Tensor, causal: Tensor) -> Tensor:
 
 
 def decision_representation(z_ego_seq: Tensor, z_r_seq: Tensor, z_n_seq: Tensor | None = None,
-                            valid: Tensor | None = None) -> Tensor:
+                            valid: Tensor | None = None, last_only: bool = False) -> Tensor:
     """ẽ (T, B, d) over causal prefixes, eq. et_method (see the module docstring for logNorm and the scaling).
 
     ``z_ego_seq``, ``z_r_seq``, ``z_n_seq`` (T, B, d), time first; ẽ_k depends only on steps 0..k.
     ``valid`` (T,) or (T, B) bool: the steps that hold states (None: all). A fixed-size window that is not yet full
     (the exported agent's, crispdrive.deploy) pads its oldest slots with invalid steps, which no step attends to; a
     step's ẽ then equals that of the window without the padding (an invalid step attends only to itself).
+    ``last_only``: ẽ of the last step alone (1, B, d) — the last row of the full result, at the cost of one row; then
+    ``z_ego_seq`` may be that step's (1, B, d) alone (the other rows are never read).
     """
     _check_shape("z_ego_seq", z_ego_seq, (None, None, None), "(T, B, d)")
+    if last_only:
+        z_ego_seq = z_ego_seq[-1:]
+        T, B, d = z_r_seq.shape
+        _check_shape("z_ego_seq", z_ego_seq, (1, B, d), f"(T, {B}, {d}) (d must equal d(z_r))")
+        if z_n_seq is not None:
+            _check_shape("z_n_seq", z_n_seq, (T, B, d), f"({T}, {B}, {d})")
+        return _prefix_attention(z_ego_seq, z_r_seq, z_n_seq, _causal(T, valid, z_r_seq)[..., -1:, :])
     T, B, d = z_ego_seq.shape
     _check_shape("z_r_seq", z_r_seq, (T, B, d), f"({T}, {B}, {d}) (d must equal d(z_ego): project beforehand)")
     if z_n_seq is not None:
         _check_shape("z_n_seq", z_n_seq, (T, B, d), f"({T}, {B}, {d}) (d must equal d(z_ego): project beforehand)")
-    causal = torch.ones(T, T, dtype=torch.bool, device=z_ego_seq.device).tril()  # [k, j]: j <= k
+    return _prefix_attention(z_ego_seq, z_r_seq, z_n_seq, _causal(T, valid, z_ego_seq))
+
+
+def _causal(T: int, valid: Tensor | None, like: Tensor) -> Tensor:
+    """(T, T) or (B or 1, T, T) bool: [k, j] step k attends to step j (j <= k, and j holds a state)."""
+    B = like.shape[1]
+    causal = torch.ones(T, T, dtype=torch.bool, device=like.device).tril()  # [k, j]: j <= k
     if valid is not None:
         if valid.dtype != torch.bool or valid.shape not in ((T,), (T, B)):
             raise ValueError(f"valid must be a bool tensor of shape ({T},) or ({T}, {B}), got {valid.dtype} "
                              f"{tuple(valid.shape)}")
-        steps = torch.arange(T, device=z_ego_seq.device)
+        steps = torch.arange(T, device=like.device)
         eye = steps[:, None] == steps[None, :]  # (not torch.eye: onnxruntime has no bool EyeLike)
         attend = valid.reshape(T, -1).transpose(0, 1)[:, None, :]  # (B or 1, 1, T): [., k, j] step j holds a state
         causal = causal & (attend | eye)  # (B or 1, T, T)
-    q = z_ego_seq.transpose(0, 1)  # (B, T, d)
-    zr = z_r_seq.transpose(0, 1)
+    return causal
+
+
+def _prefix_attention(z_ego_q: Tensor, z_r_seq: Tensor, z_n_seq: Tensor | None, causal: Tensor) -> Tensor:
+    """ẽ of the query steps z_ego_q (R, B, d) over the prefix z_r_seq, z_n_seq (T, B, d); causal (.., R, T)."""
+    d = z_r_seq.shape[-1]
+    q = z_ego_q.transpose(0, 1)  # (B, R, d)
+    zr = z_r_seq.transpose(0, 1)  # (B, T, d)
     scale = 1.0 / math.sqrt(d)
-    s_r = (q @ zr.transpose(1, 2)) * scale  # (B, T, T)
+    s_r = (q @ zr.transpose(1, 2)) * scale  # (B, R, T)
     e = s_r.masked_fill(~causal, float("-inf")).softmax(-1) @ zr
     if z_n_seq is not None:
         zn = z_n_seq.transpose(0, 1)

@@ -28,6 +28,18 @@ class GaussianHead(nn.Module):
         mean, raw = self.net(x).chunk(2, -1)
         return Gaussian(mean, F.softplus(raw) + self.min_std)
 
+    def leading_part(self, x_lead: Tensor) -> Tensor:
+        """The first layer's share of the leading k inputs x_lead (..., k), bias included: for an input [x_lead;
+        x_rest] whose x_lead is known for every step in advance (the posterior's observation v), computed for all
+        steps in one product outside a recurrence; `from_leading` finishes the head."""
+        return F.linear(x_lead, self.net[0].weight[:, :x_lead.shape[-1]], self.net[0].bias)
+
+    def from_leading(self, lead: Tensor, x_rest: Tensor) -> Gaussian:
+        """`forward([x_lead; x_rest])` from `leading_part(x_lead)` (the same function)."""
+        k = self.net[0].in_features - x_rest.shape[-1]
+        mean, raw = self.net[1:](lead + F.linear(x_rest, self.net[0].weight[:, k:])).chunk(2, -1)
+        return Gaussian(mean, F.softplus(raw) + self.min_std)
+
 
 class Recurrent(nn.Module):
     """A GRU cell behind a small input layer (shared shape of both branches)."""
@@ -74,3 +86,12 @@ class TwoBranchRSSM(nn.Module):
 
     def posterior(self, h_ego: Tensor, h_env: Tensor, v: Tensor) -> tuple[Gaussian, Gaussian]:
         return self.post_ego(torch.cat([v, h_ego], -1)), self.post_env(torch.cat([v, h_env], -1))
+
+    def posterior_inputs(self, v: Tensor) -> tuple[Tensor, Tensor]:
+        """The observation's share of both posterior heads' first layers, for encoded observations v (..., d_v) of
+        many steps at once (`posterior_from` finishes each step's posterior)."""
+        return self.post_ego.leading_part(v), self.post_env.leading_part(v)
+
+    def posterior_from(self, h_ego: Tensor, h_env: Tensor, pv: tuple[Tensor, Tensor]) -> tuple[Gaussian, Gaussian]:
+        """`posterior(h_ego, h_env, v)` from `posterior_inputs(v)` (the same function)."""
+        return self.post_ego.from_leading(pv[0], h_ego), self.post_env.from_leading(pv[1], h_env)

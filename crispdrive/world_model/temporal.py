@@ -8,6 +8,13 @@ episode, or before a training window). Which prior samples go into the history (
 the caller's choice; ``PriorHistory`` builds it for rollouts (``push``) and for teacher-forced sequences
 (``windows``).
 
+Encoded history (the same function, computed once per entry). Every variant treats a history entry first by maps of
+that entry alone — ψ, and for the attention variants the key and value projections — so ``forward`` is
+``refine_encoded(z_ego, z_env, encode(history), history_mask)``. A rollout that keeps its history encoded
+(``PriorHistory(m, refiner.entry_dim)``, pushing ``encode(entry)``) projects each entry once, when it is pushed,
+instead of m times (once per later step that reads it); the world model's filter and imagination do so. ``encode``
+of the ``none`` variant is the identity.
+
 Shared rules (enforced in the base class, so every variant obeys them):
 
 * Masked entries cannot influence the output: they are zeroed before any projection and get exactly zero weight
@@ -70,8 +77,8 @@ def _check_shape(name: str, x: Tensor, expected: tuple[int | None, ...], names: 
 class TemporalRefiner(nn.Module):
     """Base class: validates inputs, hides masked history, returns the raw prior where no history is valid.
 
-    Subclasses implement ``_refine`` on inputs where masked history entries are zeroed and every row has at least
-    one valid (possibly zeroed) entry.
+    Subclasses implement ``encode`` (per entry) and ``_refine`` on encoded inputs where masked history entries are
+    zeroed and every row has at least one valid (possibly zeroed) entry.
     """
 
     kind: str = ""
@@ -88,25 +95,44 @@ class TemporalRefiner(nn.Module):
     def d_state(self) -> int:
         return self.d_ego + self.d_env
 
-    def _validate(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor) -> None:
+    def _validate(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor, width: int) -> None:
         _check_shape("z_ego", z_ego, (None, self.d_ego), f"(B, {self.d_ego})")
         B = z_ego.shape[0]
         _check_shape("z_env", z_env, (B, self.d_env), f"({B}, {self.d_env})")
-        _check_shape("history", history, (B, None, self.d_state), f"({B}, m, {self.d_state})")
+        _check_shape("history", history, (B, None, width), f"({B}, m, {width})")
         m = history.shape[1]
         _check_shape("history_mask", history_mask, (B, m), f"({B}, {m})")
         if history_mask.dtype != torch.bool:
             raise ValueError(f"history_mask: expected dtype torch.bool, got {history_mask.dtype}")
 
+    @property
+    def entry_dim(self) -> int:
+        """Width of one encoded history entry (`encode`)."""
+        return self.d_state
+
+    def encode(self, entries: Tensor) -> Tensor:
+        """The per-entry part of the module: raw history entries (..., d_state) -> encoded (..., entry_dim)."""
+        return entries
+
     def forward(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor) -> TemporalOutput:
-        self._validate(z_ego, z_env, history, history_mask)
+        self._validate(z_ego, z_env, history, history_mask, self.d_state)
+        if history.shape[1] and not bool(history_mask.all()):
+            history = history.masked_fill(~history_mask[..., None], 0.0)  # zeroed before any projection
+        return self._refine_checked(z_ego, z_env, self.encode(history), history_mask)
+
+    def refine_encoded(self, z_ego: Tensor, z_env: Tensor, encoded: Tensor, history_mask: Tensor) -> TemporalOutput:
+        """`forward` on a history already encoded (B, m, entry_dim); masked entries are ignored as in `forward`."""
+        self._validate(z_ego, z_env, encoded, history_mask, self.entry_dim)
+        return self._refine_checked(z_ego, z_env, encoded, history_mask)
+
+    def _refine_checked(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor) -> TemporalOutput:
         if history.shape[1] == 0:
             gate = z_ego.new_ones(z_ego.shape[0], self.d_state) if self.has_gate else None
             return TemporalOutput(z_ego, z_env, gate)
         if bool(history_mask.all()):  # the usual case once m steps have passed: nothing to hide or fall back from
-            return self._refine(z_ego, z_env, history, history_mask)
+            return self._refine(z_ego, z_env, history, None)
         has = history_mask.any(1)  # (B,)
-        history = history.masked_fill(~history_mask[..., None], 0.0)
+        history = history.masked_fill(~history_mask[..., None], 0.0)  # (encoded) padding: finite, whatever it held
         safe_mask = history_mask | ~has[:, None]  # rows without history attend over zeroed padding (no NaN)
         out = self._refine(z_ego, z_env, history, safe_mask)
         keep = has[:, None]
@@ -115,7 +141,8 @@ class TemporalRefiner(nn.Module):
             gate = torch.where(keep, out.gate, torch.ones_like(out.gate))
         return TemporalOutput(torch.where(keep, out.z_ego, z_ego), torch.where(keep, out.z_env, z_env), gate)
 
-    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor) -> TemporalOutput:
+    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
+        """The refinement on an encoded history; ``mask`` None when every entry is valid."""
         raise NotImplementedError
 
 
@@ -124,8 +151,7 @@ class IdentityRefiner(TemporalRefiner):
 
     kind = "none"
 
-    def forward(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor) -> TemporalOutput:
-        self._validate(z_ego, z_env, history, history_mask)
+    def _refine_checked(self, z_ego: Tensor, z_env: Tensor, history: Tensor, history_mask: Tensor) -> TemporalOutput:
         return TemporalOutput(z_ego, z_env, None)
 
 
@@ -139,11 +165,18 @@ class _ResidualRefiner(TemporalRefiner):
         self.out_ego = nn.Linear(d_model, d_ego)
         self.out_env = nn.Linear(d_model, d_env)
 
-    def _summary(self, p: Tensor, mask: Tensor) -> Tensor:
+    @property
+    def entry_dim(self) -> int:
+        return self.d_model
+
+    def encode(self, entries: Tensor) -> Tensor:
+        return self.psi(entries)
+
+    def _summary(self, p: Tensor, mask: Tensor | None) -> Tensor:
         raise NotImplementedError
 
-    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor) -> TemporalOutput:
-        s = self._summary(self.psi(history), mask)  # (B, d_model)
+    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
+        s = self._summary(history, mask)  # (B, d_model); history holds ψ(entries)
         return TemporalOutput(z_ego + self.out_ego(s), z_env + self.out_env(s), None)
 
 
@@ -152,7 +185,9 @@ class MeanRefiner(_ResidualRefiner):
 
     kind = "mean"
 
-    def _summary(self, p: Tensor, mask: Tensor) -> Tensor:
+    def _summary(self, p: Tensor, mask: Tensor | None) -> Tensor:
+        if mask is None:
+            return p.mean(1)
         w = mask.to(p.dtype)[..., None]
         return (p * w).sum(1) / w.sum(1).clamp_min(1.0)
 
@@ -166,10 +201,10 @@ class GRURefiner(_ResidualRefiner):
         super().__init__(d_ego, d_env, d_model)
         self.cell = nn.GRUCell(d_model, d_model)
 
-    def _summary(self, p: Tensor, mask: Tensor) -> Tensor:
+    def _summary(self, p: Tensor, mask: Tensor | None) -> Tensor:
         h = p.new_zeros(p.shape[0], self.d_model)
         for k in range(p.shape[1]):  # m is small (a handful of steps)
-            h = torch.where(mask[:, k, None], self.cell(p[:, k], h), h)
+            h = self.cell(p[:, k], h) if mask is None else torch.where(mask[:, k, None], self.cell(p[:, k], h), h)
         return h
 
 
@@ -192,21 +227,33 @@ class CrossAttentionRefiner(TemporalRefiner):
         self.out_ego = nn.Linear(d_model, d_ego)
         self.out_env = nn.Linear(d_model, d_env)
 
-    def attend(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """The attended history (a_ego (B, d_ego), a_env (B, d_env)). ``mask`` must have a valid entry per row."""
+    @property
+    def entry_dim(self) -> int:
+        return 2 * self.d_model
+
+    def encode(self, entries: Tensor) -> Tensor:
+        """[K; V] of each entry: the key and value projections of ψ(entry)."""
+        p = self.psi(entries)
+        return torch.cat([self.k_proj(p), self.v_proj(p)], -1)
+
+    def attend(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The attended history (a_ego (B, d_ego), a_env (B, d_env)) from the encoded history (B, m, 2 d_model).
+        ``mask`` must have a valid entry per row; None: every entry is valid.
+
+        With 2 query tokens and m ≤ a handful of keys per row, the per-head products are written as broadcast
+        multiply-and-sum (B·heads tiny matrix products are slower on a CPU than one pass over (B, 2, m, h, dh))."""
         B, m, _ = history.shape
         h, dh = self.n_heads, self.d_model // self.n_heads
-        p = self.psi(history)  # (B, m, d_model)
-        q = torch.stack([self.q_ego(z_ego), self.q_env(z_env)], 1)  # (B, 2, d_model)
-        q = q.view(B, 2, h, dh).transpose(1, 2)  # (B, h, 2, dh)
-        k = self.k_proj(p).view(B, m, h, dh).transpose(1, 2)  # (B, h, m, dh)
-        v = self.v_proj(p).view(B, m, h, dh).transpose(1, 2)
-        scores = q @ k.transpose(-1, -2) / math.sqrt(dh)  # (B, h, 2, m)
-        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
-        o = (scores.softmax(-1) @ v).transpose(1, 2).reshape(B, 2, self.d_model)  # heads merged by out_*
+        q = torch.stack([self.q_ego(z_ego), self.q_env(z_env)], 1).view(B, 2, 1, h, dh)
+        k = history[..., :self.d_model].reshape(B, 1, m, h, dh)
+        v = history[..., self.d_model:].reshape(B, 1, m, h, dh)
+        scores = (q * k).sum(-1) / math.sqrt(dh)  # (B, 2, m, h)
+        if mask is not None:
+            scores = scores.masked_fill(~mask[:, None, :, None], float("-inf"))
+        o = (scores.softmax(2)[..., None] * v).sum(2).reshape(B, 2, self.d_model)  # heads merged by out_*
         return self.out_ego(o[:, 0]), self.out_env(o[:, 1])
 
-    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor) -> TemporalOutput:
+    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
         a_ego, a_env = self.attend(z_ego, z_env, history, mask)
         return TemporalOutput(z_ego + a_ego, z_env + a_env, None)
 
@@ -215,6 +262,14 @@ def _gate_mlp(d_branch: int, d_hidden: int) -> nn.Sequential:
     mlp = nn.Sequential(nn.Linear(2 * d_branch, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_branch))
     nn.init.constant_(mlp[-1].bias, GATE_BIAS_INIT)
     return mlp
+
+
+def _blend(z: Tensor, a: Tensor, g: Tensor) -> Tensor:
+    """G ⊙ ẑ + (1 − G) ⊙ a: one fused op (a + G ⊙ (ẑ − a)) where the three share a dtype; under autocast
+    (bf16 projections beside float32 states) the promoting formula."""
+    if z.dtype == a.dtype == g.dtype:
+        return torch.lerp(a, z, g)
+    return g * z + (1.0 - g) * a
 
 
 class GatedCrossAttentionRefiner(CrossAttentionRefiner):
@@ -228,15 +283,11 @@ class GatedCrossAttentionRefiner(CrossAttentionRefiner):
         self.phi_ego = _gate_mlp(d_ego, d_model)
         self.phi_env = _gate_mlp(d_env, d_model)
 
-    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor) -> TemporalOutput:
+    def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
         a_ego, a_env = self.attend(z_ego, z_env, history, mask)
         g_ego = torch.sigmoid(self.phi_ego(torch.cat([z_ego, a_ego], -1)))
         g_env = torch.sigmoid(self.phi_env(torch.cat([z_env, a_env], -1)))
-        return TemporalOutput(
-            g_ego * z_ego + (1.0 - g_ego) * a_ego,
-            g_env * z_env + (1.0 - g_env) * a_env,
-            torch.cat([g_ego, g_env], -1),
-        )
+        return TemporalOutput(_blend(z_ego, a_ego, g_ego), _blend(z_env, a_env, g_env), torch.cat([g_ego, g_env], -1))
 
 
 def make_temporal(kind: str, d_ego: int, d_env: int, d_model: int = 64, n_heads: int = 2) -> TemporalRefiner:

@@ -205,10 +205,14 @@ def test_chunked_checkpointed_vae_gives_the_same_loss_and_gradients(raw):
         out.total.backward()
         res.append((out.terms, [p.grad for p in list(model.parameters()) + list(vae.parameters())]))
     assert res[0][0] == pytest.approx(res[1][0], rel=1e-5)
+    # summation order differs between one pass and checkpointed chunks: each gradient is compared by norm, with a
+    # floor at the largest gradient's scale — a conv bias before a GroupNorm has a gradient of 0 in exact arithmetic,
+    # so its float gradient is rounding noise of the terms it cancels (the debug preset's alpha_lead = 1000 makes some
+    # gradients large)
+    big = max(g.norm().item() for g in res[0][1] if g is not None)
     for g0, g1 in zip(res[0][1], res[1][1]):
         if g0 is None:
             assert g1 is None
         else:
-            # summation order differs between one pass and checkpointed chunks: the absolute tolerance scales with
-            # the gradient (the debug preset's alpha_lead = 1000 makes some of them large)
-            torch.testing.assert_close(g0, g1, rtol=1e-4, atol=1e-5 * max(1.0, g0.abs().max().item()))
+            err, scale = (g0 - g1).norm().item(), g0.norm().item()
+            assert err <= 1e-4 * scale + 1e-6 * big, f"|difference| {err:.2e} against |gradient| {scale:.2e}"

@@ -239,6 +239,40 @@ def test_decision_representation_matches_loop():
 
 
 @pytest.mark.parametrize("with_n", [True, False])
+def test_decision_representation_last_only_is_the_last_row(with_n):
+    # imagination computes only its newest step's e~ (WorldModel.decide_last): the last row of the full result
+    ego, zr, zn = seqs()
+    zn = zn if with_n else None
+    for t in range(1, T + 1):
+        full = decision_representation(ego[:t], zr[:t], None if zn is None else zn[:t])
+        last = decision_representation(ego[t - 1:t], zr[:t], None if zn is None else zn[:t], last_only=True)
+        assert last.shape == (1, B, D)
+        torch.testing.assert_close(last[0], full[-1], rtol=1e-6, atol=1e-6)
+    valid = torch.ones(T, B, dtype=torch.bool)
+    valid[:2, 0] = False  # a padded window
+    full = decision_representation(ego, zr, zn, valid=valid)
+    torch.testing.assert_close(decision_representation(ego, zr, zn, valid=valid, last_only=True)[0], full[-1],
+                               rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["split", "attention"])
+def test_pooled_variants_match_the_projected_regions(kind):
+    # the region projections are never formed (scores and values reassociated): the same numbers as forming them
+    mod = make(kind)
+    z_ego, z_env = inputs()
+    out = mod(z_ego, z_env)
+    regions = z_env.view(B, N_REG, D_REG)
+    vals = mod.w_v(regions)  # (B, N, d_out), formed
+    if kind == "split":
+        torch.testing.assert_close(out.z_r, vals.mean(1))
+        return
+    k = mod.w_k(regions)
+    a = torch.softmax(torch.einsum("bd,bnd->bn", mod.w_q(z_ego), k) / math.sqrt(D_OUT), -1)
+    torch.testing.assert_close(out.attention, a)
+    torch.testing.assert_close(out.z_r, torch.einsum("bn,bnd->bd", a, vals))
+
+
+@pytest.mark.parametrize("with_n", [True, False])
 def test_decision_representation_is_causal(with_n):
     ego, zr, zn = seqs()
     zn = zn if with_n else None

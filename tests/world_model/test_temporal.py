@@ -100,7 +100,7 @@ def test_gated_output_is_convex_combination():
     z_ego, z_env, history, mask = inputs()
     mask[3] = True  # give every row a history, so the gate is in use everywhere
     out = mod(z_ego, z_env, history, mask)
-    a_ego, a_env = mod.attend(z_ego, z_env, history.masked_fill(~mask[..., None], 0.0), mask)
+    a_ego, a_env = mod.attend(z_ego, z_env, mod.encode(history.masked_fill(~mask[..., None], 0.0)), mask)
     for z, a, zt in ((z_ego, a_ego, out.z_ego), (z_env, a_env, out.z_env)):
         lo, hi = torch.minimum(z, a), torch.maximum(z, a)
         assert (zt >= lo - 1e-6).all() and (zt <= hi + 1e-6).all()
@@ -115,10 +115,35 @@ def test_xattn_is_residual():
     assert isinstance(mod, CrossAttentionRefiner)
     z_ego, z_env, history, mask = inputs()
     out = mod(z_ego, z_env, history, mask)
-    a_ego, a_env = mod.attend(z_ego, z_env, history, mask | ~mask.any(1, keepdim=True))
+    a_ego, a_env = mod.attend(z_ego, z_env, mod.encode(history), mask | ~mask.any(1, keepdim=True))
     keep = mask.any(1)
     torch.testing.assert_close(out.z_ego[keep], (z_ego + a_ego)[keep])
     torch.testing.assert_close(out.z_env[keep], (z_env + a_env)[keep])
+
+
+@pytest.mark.parametrize("kind", TEMPORAL_KINDS)
+def test_an_encoded_history_gives_the_same_refinement(kind):
+    # a rollout keeps its history encoded (each entry projected once, when pushed): the same function as forward
+    mod = make(kind)
+    z_ego, z_env, history, mask = inputs()
+    out = mod(z_ego, z_env, history, mask)
+    garbage = history.clone()
+    garbage[~mask] = float("nan")  # padding encoded from NaN must not leak either
+    enc = mod.encode(garbage)
+    assert enc.shape == (B, M, mod.entry_dim)
+    out2 = mod.refine_encoded(z_ego, z_env, enc, mask)
+    torch.testing.assert_close(out2.z_ego, out.z_ego, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out2.z_env, out.z_env, rtol=1e-6, atol=1e-6)
+    if out.gate is not None:
+        torch.testing.assert_close(out2.gate, out.gate, rtol=1e-6, atol=1e-6)
+    # pushing encoded entries step by step gives the encoded windows
+    hist = PriorHistory(M, mod.entry_dim)
+    buf, m = hist.init(B)
+    for k in range(M):
+        buf, m = hist.push(buf, m, mod.encode(history[:, k]))
+    torch.testing.assert_close(buf, mod.encode(history))
+    with pytest.raises(ValueError, match="history"):
+        mod.refine_encoded(z_ego, z_env, history[..., :-1] if mod.entry_dim == D else history[..., :3], mask)
 
 
 def test_mean_equals_mean_of_valid_entries():
