@@ -142,6 +142,49 @@ def test_bench_world_model(tmp_path):
     assert len(json.loads(out_json.read_text())["imagine"]) == 6
 
 
+def test_bench_imagination(tmp_path):
+    out_json = tmp_path / "imagination.json"
+    mod = load_script("bench_imagination")
+    res = mod.main(["--preset", "debug", "--batch", "4", "--reps", "1", "--json", str(out_json)])
+    assert [r["batch"] for r in res["ppo"]] == [1, 4] and [r["batch"] for r in res["wm_step"]] == [1, 4]
+    for r in res["ppo"]:
+        assert finite_positive(r["steps_per_s"], r["reference_steps_per_s"], r["no_temporal_steps_per_s"])
+        assert r["max_abs_diff"] < 1e-4  # the faster path computes the reference's numbers
+        assert r["speedup"] == pytest.approx(r["steps_per_s"] / r["reference_steps_per_s"])
+    for r in res["wm_step"]:
+        assert sorted(r["variants"]) == ["gated_xattn", "none"]
+        assert all(finite_positive(*v.values()) for v in r["variants"].values())
+        assert math.isfinite(r["temporal_share"]) and math.isfinite(r["reference_temporal_share"])
+    roof = res["roofline"]
+    assert finite_positive(roof["flops_per_step"], roof["matmul_flops_per_s"], roof["bound_steps_per_s"])
+    assert roof["bound_steps_per_s"] == pytest.approx(roof["matmul_flops_per_s"] / roof["flops_per_step"])
+    assert "imagined steps/s" in mod.markdown(res) and json.loads(out_json.read_text())["preset"] == "debug"
+
+
+def test_against_commit_measures_both_trees(tmp_path):
+    out_json = tmp_path / "against.json"
+    res = load_script("against_commit").main(
+        ["--commit", "HEAD", "--what", "train,imagine", "--preset", "debug", "--rounds", "1", "--train-updates", "1",
+         "--batch", "4", "--profile", "--json", str(out_json)])
+    for w in ("train", "imagine"):
+        r = res["results"][w]
+        assert finite_positive(*r["commit"], *r["checkout"], r["ratio"]) and len(r["round_ratios"]) == 1
+    assert finite_positive(res["results"]["train"]["cpu_ratio"])
+    for side in ("commit", "checkout"):
+        parts, top = res["profile"][side]
+        assert finite_positive(parts["encoder"], parts["PPO rollout"]) and len(top) == 5
+    assert json.loads(out_json.read_text())["commit"] == res["commit"] and len(res["commit"]) == 40
+
+
+def test_against_commit_refuses_a_bad_commit_by_name(capsys):
+    mod = load_script("against_commit")
+    with pytest.raises(SystemExit, match="no-such-ref"):
+        mod.main(["--commit", "no-such-ref", "--what", "train"])
+    with pytest.raises(SystemExit) as exit_:
+        mod.main(["--commit", "HEAD", "--what", "fly"])
+    assert exit_.value.code == 2 and "--what" in capsys.readouterr().err
+
+
 def test_policy_seeds_on_evaluate_output(eval_dirs, tmp_path, capsys):
     """On real `crispdrive evaluate` directories (tests/eval/test_seeds.py checks the figures on hand-made ones)."""
     from crispdrive.eval.seeds import CHECKS
@@ -273,6 +316,9 @@ def test_vae_objects_scores_with_a_segmenter(wm_run, heldout, tmp_path):
     ("bench_vae", ["--sizes", "30"], "--sizes"),
     ("bench_wm_memory", ["--factor", "0"], "--factor"),
     ("bench_world_model", ["--train-presets", "huge"], "--train-presets"),
+    ("bench_imagination", ["--batch", "0"], "--batch"),
+    ("bench_imagination", ["--preset", "huge"], "--preset"),
+    ("against_commit", ["--commit", "HEAD", "--rounds", "0"], "--rounds"),
 ])
 def test_bad_size_arguments_are_refused_by_name(script, argv, named, capsys):
     with pytest.raises(SystemExit) as exit_:
