@@ -131,35 +131,51 @@ def world_model_step(preset: str, batch: int, tau: int, reps: int) -> dict:
             if rep >= 2:  # two warm-up rounds
                 times[key] += t
     ms = {key: 1000 * _median(t) / tau for key, t in times.items()}
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flops = {}
+    for temporal in ("none", "gated_xattn"):
+        with FlopCounterMode(display=False) as fc:
+            runs[temporal, "new"]()
+        flops[temporal] = fc.get_total_flops()
     rows = {k: {"ms_per_step": ms[k, "new"], "reference_ms_per_step": ms[k, "reference"]}
             for k in ("none", "gated_xattn")}
     return {"batch": batch, "tau": tau, "reps": reps, "variants": rows,
             "temporal_share": ms["gated_xattn", "new"] / ms["none", "new"] - 1,
-            "reference_temporal_share": ms["gated_xattn", "reference"] / ms["none", "reference"] - 1}
+            "reference_temporal_share": ms["gated_xattn", "reference"] / ms["none", "reference"] - 1,
+            "temporal_flop_share": flops["gated_xattn"] / flops["none"] - 1}
 
 
 def _one_op_policy(features):
     return torch.tanh(features[:, :2])
 
 
-@torch.inference_mode()
-def roofline(preset: str, batch: int, tau: int) -> dict:
-    """FLOPs per imagined PPO step and the matmul rate of this machine: the bound on imagined steps/s."""
+def _flops_per_step(preset: str, batch: int, tau: int, temporal: str | None = None) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
-    model = _parts(preset)
+    model = _parts(preset, temporal)
     cfg = policy_preset(preset).override(batch=batch, horizon=tau, minibatches=1)
     ac = build_actor_critic(model, cfg)
     starts = _starts(model, max(4 * batch, 64), cfg.context)
     with FlopCounterMode(display=False) as fc:
         imagine_batch(model, ac, starts, StyleSpace(), batch, tau, cfg.policy_input, torch.Generator().manual_seed(0),
                       cfg.obs_measurements)
-    flops_per_step = fc.get_total_flops() / (batch * tau)
+    return fc.get_total_flops() / (batch * tau)
+
+
+@torch.inference_mode()
+def roofline(preset: str, batch: int, tau: int) -> dict:
+    """FLOPs per imagined PPO step (with and without the temporal module) and the matmul rate of this machine: the
+    bound on imagined steps/s, and the temporal module's share of the step's arithmetic."""
+    flops_per_step = _flops_per_step(preset, batch, tau)
+    no_temporal = _flops_per_step(preset, batch, tau, "none")
     x, w = torch.randn(batch, 512), torch.randn(512, 512)
     x @ w
     t = _median(_timed(lambda: [x @ w for _ in range(20)], 5)) / 20
     rate = 2 * batch * 512 * 512 / t
-    return {"flops_per_step": flops_per_step, "matmul_flops_per_s": rate, "bound_steps_per_s": rate / flops_per_step}
+    return {"flops_per_step": flops_per_step, "no_temporal_flops_per_step": no_temporal,
+            "temporal_flop_share": flops_per_step / no_temporal - 1, "matmul_flops_per_s": rate,
+            "bound_steps_per_s": rate / flops_per_step}
 
 
 def markdown(res: dict) -> str:
@@ -171,7 +187,8 @@ def markdown(res: dict) -> str:
                      f"{p['max_abs_diff']:.1e}; without the temporal module {p['no_temporal_steps_per_s']:,.0f} "
                      f"(its share of PPO's imagined step {100 * p['temporal_share']:+.1f} %)")
     lines += [f"roofline: {r['flops_per_step'] / 1e6:.2f} MFLOP per imagined step, matmul "
-              f"{r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s → at most {r['bound_steps_per_s']:,.0f} steps/s", "",
+              f"{r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s → at most {r['bound_steps_per_s']:,.0f} steps/s; the "
+              f"temporal module adds {100 * r['temporal_flop_share']:.1f} % of the step's FLOPs", "",
               "| batch | temporal | ms / imagined step of the world model | reference |", "|---|---|---|---|"]
     for row in w:
         for kind, v in row["variants"].items():
@@ -179,7 +196,8 @@ def markdown(res: dict) -> str:
     lines.append("")
     for row in w:
         lines.append(f"temporal module's share of the world model's step at batch {row['batch']}: "
-                     f"{100 * row['temporal_share']:+.1f} % (reference {100 * row['reference_temporal_share']:+.1f} %)")
+                     f"{100 * row['temporal_share']:+.1f} % (reference {100 * row['reference_temporal_share']:+.1f} %;"
+                     f" in FLOPs {100 * row['temporal_flop_share']:+.1f} %)")
     return "\n".join(lines)
 
 

@@ -158,6 +158,7 @@ def test_bench_imagination(tmp_path):
     roof = res["roofline"]
     assert finite_positive(roof["flops_per_step"], roof["matmul_flops_per_s"], roof["bound_steps_per_s"])
     assert roof["bound_steps_per_s"] == pytest.approx(roof["matmul_flops_per_s"] / roof["flops_per_step"])
+    assert 0 < roof["temporal_flop_share"] < 1  # gated cross-attention adds arithmetic, less than the rest
     assert "imagined steps/s" in mod.markdown(res) and json.loads(out_json.read_text())["preset"] == "debug"
 
 
