@@ -162,6 +162,19 @@ def test_bench_imagination(tmp_path):
     assert "imagined steps/s" in mod.markdown(res) and json.loads(out_json.read_text())["preset"] == "debug"
 
 
+def _git_checkout() -> bool:
+    import subprocess
+
+    from .conftest import BENCHMARKS
+
+    try:
+        return subprocess.run(["git", "-C", str(BENCHMARKS.parent), "rev-parse", "--verify", "HEAD"],
+                              capture_output=True).returncode == 0
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _git_checkout(), reason="not a git checkout: against_commit compares commits of one")
 def test_against_commit_measures_both_trees(tmp_path):
     out_json = tmp_path / "against.json"
     res = load_script("against_commit").main(
@@ -177,6 +190,7 @@ def test_against_commit_measures_both_trees(tmp_path):
     assert json.loads(out_json.read_text())["commit"] == res["commit"] and len(res["commit"]) == 40
 
 
+@pytest.mark.skipif(not _git_checkout(), reason="not a git checkout: against_commit compares commits of one")
 def test_against_commit_refuses_a_bad_commit_by_name(capsys):
     mod = load_script("against_commit")
     with pytest.raises(SystemExit, match="no-such-ref"):
