@@ -159,9 +159,8 @@ class WorldModel(nn.Module):
         refinement, which reads the priors of earlier steps alone) does not. So the loop runs the recurrence and
         the prior and its refinement run after it, over all T·B steps at once (`PriorHistory.windows`: the same
         histories as pushing step by step), and the observations' share of the posterior is computed for all steps
-        before it — the same function, in larger and fewer matrix products. The prior
-        samples' noise is drawn inside the loop, where the step-by-step recurrence drew it, so a seed gives the
-        same numbers."""
+        before it — the same function, in larger and fewer matrix products. The prior samples' noise is drawn inside
+        the loop, where the step-by-step recurrence drew it, so a seed gives the same numbers."""
         b, t = v.shape[:2]
         st = self.rssm.initial(b, v.device)
         h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
