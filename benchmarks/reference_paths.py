@@ -25,17 +25,12 @@ from torch import Tensor
 from crispdrive.world_model.model import Decision, Trajectory, WorldModel, _stack_gauss, _stack_rel
 from crispdrive.world_model.relevance import (AttentionRelevance, DecomposedRelevance, RelevanceOutput,
                                               SplitRelevance)
+from crispdrive.world_model.temporal import PriorHistory
 
 
-def _raw_history(self: WorldModel, b: int, device) -> tuple[Tensor, Tensor]:
-    return (torch.zeros(b, self.cfg.history, self.cfg.d_ego + self.cfg.d_env, device=device),
-            torch.zeros(b, self.cfg.history, dtype=torch.bool, device=device))
-
-
-def _push_raw(self: WorldModel, buf: Tensor, mask: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-    if self.cfg.history == 0:
-        return buf, mask
-    return torch.cat([buf[:, 1:], z[:, None]], 1), torch.cat([mask[:, 1:], mask.new_ones(mask.shape[0], 1)], 1)
+def _raw_history(self: WorldModel) -> PriorHistory:
+    """The history of raw prior means (d_ego + d_env wide) the earlier paths kept."""
+    return PriorHistory(self.cfg.history, self.cfg.d_ego + self.cfg.d_env)
 
 
 def reference_filter(self: WorldModel, v: Tensor, prev_action: Tensor, is_first: Tensor) -> Trajectory:
@@ -43,7 +38,8 @@ def reference_filter(self: WorldModel, v: Tensor, prev_action: Tensor, is_first:
     b, t = v.shape[:2]
     st = self.rssm.initial(b, v.device)
     h_ego, h_env, z_ego, z_env = st.ego.h, st.env.h, st.ego.z, st.env.z
-    buf, mask = _raw_history(self, b, v.device)
+    raw = _raw_history(self)
+    buf, mask = raw.init(b, v.device)
     out: dict[str, list] = {k: [] for k in ("h_ego", "h_env", "post_ego", "post_env", "prior_ego", "prior_env",
                                             "z_ego", "z_env", "zr_ego", "zr_env", "gate")}
     for k in range(t):
@@ -56,7 +52,7 @@ def reference_filter(self: WorldModel, v: Tensor, prev_action: Tensor, is_first:
         po_ego, po_env = self.rssm.posterior(h_ego, h_env, v[:, k])
         zp_ego, zp_env = pr_ego.rsample(), pr_env.rsample()
         ref = self.temporal(zp_ego, zp_env, buf, mask)
-        buf, mask = _push_raw(self, buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
+        buf, mask = raw.push(buf, mask, torch.cat([pr_ego.mean, pr_env.mean], -1))
         z_ego, z_env = po_ego.rsample(), po_env.rsample()
         for name, val in (("h_ego", h_ego), ("h_env", h_env), ("post_ego", po_ego), ("post_env", po_env),
                           ("prior_ego", pr_ego), ("prior_env", pr_env), ("z_ego", z_ego), ("z_env", z_env),
@@ -77,11 +73,9 @@ def reference_imagine(self: WorldModel, traj, start: int, horizon: int, policy=N
     h_ego, h_env = traj.h_ego[start], traj.h_env[start]
     z_ego, z_env = traj.z_ego[start], traj.z_env[start]
     b = h_ego.shape[0]
-    buf, mask = _raw_history(self, b, h_ego.device)
-
-    def push(buf, mask, z):
-        return _push_raw(self, buf, mask, z)
-
+    raw = _raw_history(self)
+    buf, mask = raw.init(b, h_ego.device)
+    push = raw.push
     for k in range(max(0, start - self.cfg.history + 1), start + 1):
         buf, mask = push(buf, mask, torch.cat([traj.prior_ego.mean[k], traj.prior_env.mean[k]], -1))
     c0 = start + 1 - context
