@@ -1,11 +1,16 @@
-"""World-model training throughput under torchrun: N CPU processes (gloo) against 1, same data, same global batch.
+"""Training throughput under torchrun: N CPU processes (gloo) against 1, same data, same global batch.
 
-Writes a synthetic latent cache of the given preset's shapes, then runs `train_dynamics` under
-`torchrun --standalone --nproc_per_node=K` for each K in --procs (one thread per process), alternating the runs
---repeats times so each sees the same load, and prints sequence steps/s (global batch x seq_len / wall second of the
-training loop, metrics.json) and the ratio to 1 process.
+`--stage world_model` (default): writes a synthetic latent cache of the given preset's shapes, then runs
+`train_dynamics` under `torchrun --standalone --nproc_per_node=K` for each K in --procs (one thread per process),
+alternating the runs --repeats times so each sees the same load, and prints sequence steps/s (global batch x seq_len
+/ wall second of the training loop, metrics.json) and the ratio to 1 process.
+
+`--stage policy --run RUN`: PPO in imagination (`train_policy`) on RUN's trained world model, the policy preset
+`--preset` with `--batch` imagined rollouts per update and `--steps` updates; prints imagined steps/s (batch x
+horizon / wall second of the update loop: imagination, the rollouts' exchange and the DDP update) and the ratio.
 
     python benchmarks/bench_torchrun.py [--procs 1,2] [--preset debug] [--batch 8] [--steps 30] [--repeats 2]
+    python benchmarks/bench_torchrun.py --stage policy --run RUN [--preset demo] [--batch 512] [--steps 5]
 """
 
 from __future__ import annotations
@@ -39,6 +44,22 @@ def worker(cache: str, out: str, preset: str, batch: int, steps: int) -> None:
         shutdown()
 
 
+def policy_worker(run: str, preset: str, batch: int, steps: int) -> None:
+    import torch
+
+    from crispdrive.policy.config import get_preset
+    from crispdrive.policy.ppo import train_policy
+    from crispdrive.utils.distributed import setup, shutdown
+
+    torch.set_num_threads(1)
+    _, device = setup("cpu")
+    cfg = get_preset(preset).override(batch=batch, updates=steps, checkpoint_every=10**9)
+    try:
+        train_policy(run, cfg, device, progress=False, resume=False)
+    finally:
+        shutdown()
+
+
 def main(argv: list[str] | None = None) -> dict | None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--procs", default="1,2")
@@ -48,6 +69,9 @@ def main(argv: list[str] | None = None) -> dict | None:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--episodes", type=int, default=8, help="synthetic episodes in the latent cache (8)")
     p.add_argument("--length", type=int, default=200, help="steps per synthetic episode (200)")
+    p.add_argument("--stage", choices=("world_model", "policy"), default="world_model")
+    p.add_argument("--run", help="--stage policy: a run directory with a trained world model (its world_model/ is "
+                                 "linked, never written)")
     p.add_argument("--worker", nargs=2, metavar=("CACHE", "OUT"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     try:
@@ -59,31 +83,43 @@ def main(argv: list[str] | None = None) -> dict | None:
             p.error(f"--{name} {getattr(a, name)} must be >= 1")
     if not a.worker and (not procs or min(procs) < 1 or any(a.batch % k for k in procs)):
         p.error(f"--procs {a.procs!r}: counts >= 1 that divide --batch {a.batch}")
+    if a.stage == "policy" and not a.worker and not (a.run and (Path(a.run) / "world_model" / "ckpt").is_dir()):
+        p.error(f"--stage policy needs --run RUN with a trained world model (RUN/world_model/ckpt); got {a.run!r}")
     if a.worker:
+        if a.stage == "policy":
+            return policy_worker(a.worker[1], a.preset, a.batch, a.steps)
         return worker(a.worker[0], a.worker[1], a.preset, a.batch, a.steps)
-    sys.path.insert(0, str(ROOT))
-    from tests.world_model.test_train import make_cache
-
     tmp = Path(tempfile.mkdtemp(prefix="bench_torchrun_"))
-    cache = make_cache(tmp / "lat", episodes=a.episodes, T=a.length)
+    if a.stage == "policy":
+        cache = Path(a.run).resolve() / "world_model"
+        unit, key = "imagined steps/s", "imagined_steps_per_s"
+    else:
+        sys.path.insert(0, str(ROOT))
+        from tests.world_model.test_train import make_cache
+
+        cache = make_cache(tmp / "lat", episodes=a.episodes, T=a.length)
+        unit, key = "sequence steps/s", "sequence_steps_per_s"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     rates: dict[int, list[float]] = {}
     for r in range(a.repeats):
         for k in procs:
             out = tmp / f"run-{k}-{r}"
+            if a.stage == "policy":  # the trained world model, linked; the policy is written beside it
+                out.mkdir()
+                (out / "world_model").symlink_to(cache, target_is_directory=True)
             cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={k}", __file__,
-                   "--preset", a.preset, "--batch", str(a.batch), "--steps", str(a.steps), "--worker", str(cache),
-                   str(out)]
+                   "--stage", a.stage, "--preset", a.preset, "--batch", str(a.batch), "--steps", str(a.steps),
+                   "--worker", str(cache), str(out)]
             subprocess.run(cmd, check=True, env=env, capture_output=True)
-            m = json.loads((out / "metrics.json").read_text())
-            rates.setdefault(k, []).append(m["sequence_steps_per_s"])
-            print(f"{k} process(es), repeat {r}: {m['sequence_steps_per_s']:.1f} sequence steps/s "
-                  f"({m['steps']} steps of global batch {a.batch}, {m['seconds']:.1f} s)", flush=True)
+            m = json.loads(((out / "policy") if a.stage == "policy" else out).joinpath("metrics.json").read_text())
+            rates.setdefault(k, []).append(m[key])
+            print(f"{k} process(es), repeat {r}: {m[key]:.1f} {unit} ({a.steps} steps of global batch {a.batch}, "
+                  f"{m['seconds']:.1f} s)", flush=True)
     base = statistics.median(rates[min(rates)])
-    out = {"rates": {str(k): v for k, v in sorted(rates.items())}, "ratio": {}}
+    out = {"stage": a.stage, "unit": unit, "rates": {str(k): v for k, v in sorted(rates.items())}, "ratio": {}}
     for k, v in sorted(rates.items()):
         out["ratio"][str(k)] = statistics.median(v) / base
-        print(f"procs={k}: median {statistics.median(v):.1f} sequence steps/s, ratio to {min(rates)} process: "
+        print(f"procs={k}: median {statistics.median(v):.1f} {unit}, ratio to {min(rates)} process: "
               f"{statistics.median(v) / base:.2f}")
     shutil.rmtree(tmp, ignore_errors=True)
     return out

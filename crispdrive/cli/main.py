@@ -257,20 +257,24 @@ def cmd_train_world_model(args) -> int:
 def cmd_train_policy(args) -> int:
     from ..policy.config import get_preset
     from ..policy.ppo import train_policy
-    from ..utils.device import resolve_device
-    from ..utils.distributed import env_dist
+    from ..utils.distributed import env_dist, shutdown
 
-    if env_dist().enabled:  # PPO's imagined batch is not yet split across ranks (docs/scaling.md)
-        raise ValueError("train-policy under torchrun (WORLD_SIZE > 1): PPO runs in one process; start it without "
-                         "torchrun (crispdrive train-policy --device cuda ...)")
     cfg = get_preset(args.preset)
     cfg = cfg.override(**_parse_overrides(args.set, cfg))
+    env_dist().shard(cfg.batch, "batch")  # the imagined batch splits evenly (checked before joining)
     _check_run(args.run)
-    device = resolve_device(args.device)
-    m = train_policy(args.run, cfg, device, resume=args.resume, progress=not args.quiet)
+    dist, device = _torchrun(args.device)
+    try:
+        m = train_policy(args.run, cfg, device, resume=args.resume, progress=not args.quiet and dist.is_main)
+    finally:
+        shutdown()
+    if not dist.is_main:
+        return 0
     last = m.get("last") or {}
-    print(f"policy ({args.preset}, {cfg.variant}) trained by PPO in imagination to update {m['updates']} on {device}: "
-          f"imagined reward {last.get('imagined_reward', float('nan')):.3f}, entropy {last.get('entropy', float('nan')):.2f}")
+    ranks = f" x {dist.world_size} ranks" if dist.enabled else ""
+    print(f"policy ({args.preset}, {cfg.variant}) trained by PPO in imagination to update {m['updates']} on "
+          f"{device}{ranks}: imagined reward {last.get('imagined_reward', float('nan')):.3f}, entropy "
+          f"{last.get('entropy', float('nan')):.2f}")
     print(f"  run: {Path(args.run) / 'policy'}  (checkpoints, tb/, metrics.json)")
     return 0
 

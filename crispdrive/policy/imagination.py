@@ -16,7 +16,7 @@ that interface (`observe_batch`, `observed_states`, `decision_features`, `imagin
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +29,9 @@ from ..world_model.baselines import SingleObservedStates, SingleTrajectory
 from ..world_model.model import ObservedStates, Trajectory
 from ..world_model.checkpoint import frame_stride
 from ..world_model.interface import PolicyWorldModel
+from ..utils.distributed import Dist, batch_sample
 from .actor_critic import ActorCritic, style_tensor
+from .distributions import BetaAction
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
 from ..core.style import StyleSpace
@@ -210,23 +212,46 @@ class Rollout:
     style: Tensor  # (B,) scalar style s
     alpha_norm: Tensor  # (B, 5)
 
+    def gather(self, dist: Dist) -> "Rollout":
+        """Every torchrun rank's rows joined in rank order (the global batch; `self` in one process)."""
+        if not dist.enabled:
+            return self
+
+        dev = self.rewards.device  # NCCL gathers device tensors: the CPU ones (style) travel through it
+
+        def join(t: Tensor, dim: int) -> Tensor:  # all_gather_cat joins along dim 0
+            return dist.all_gather_cat(t.to(dev).movedim(dim, 0)).movedim(0, dim).to(t.device)
+
+        return Rollout(*(join(getattr(self, f.name), 0 if f.name in ("style", "alpha_norm") else 1)
+                         for f in fields(self)))
+
 
 def select_input(model: PolicyWorldModel, features: Tensor, kind: str) -> Tensor:
     """The policy's world-model input (`model.policy_input`): all head features, or e~ alone (two-branch only)."""
     return model.policy_input(features, kind)
 
 
+def _beta_sample(alpha: Tensor, beta: Tensor) -> Tensor:
+    return BetaAction(alpha, beta).sample()
+
+
 @torch.no_grad()
 def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
                   horizon: int, policy_input: str, generator: torch.Generator,
-                  obs_measurements: bool = False) -> Rollout:
-    """`obs_measurements`: the policy also reads the start step's observed m_t, held over the horizon
-    (crispdrive.policy.inputs)."""
+                  obs_measurements: bool = False, rows: slice | None = None) -> Rollout:
+    """`batch` imagined rollouts (start steps and styles drawn from `generator`, the actions' and the priors' noise
+    from torch's global generator). `obs_measurements`: the policy also reads the start step's observed m_t, held
+    over the horizon (crispdrive.policy.inputs).
+
+    `rows`: imagine only these rows of the batch (a torchrun rank's share, inside
+    `crispdrive.utils.distributed.batch_shard(batch, rows)`): every draw is made for the whole batch and this
+    rank's rows kept, so the ranks together imagine exactly the rollouts one process would."""
     dev = starts.valid.device
-    idx = starts.valid[torch.randint(len(starts), (batch,), generator=generator)]
+    rows = slice(0, batch) if rows is None else rows
+    idx = starts.valid[torch.randint(len(starts), (batch,), generator=generator)][rows]
     traj = starts.gather(idx.to(dev))
     held = starts.observed(idx.to(dev)) if obs_measurements else None
-    s = torch.rand(batch, generator=generator)
+    s = torch.rand(batch, generator=generator)[rows]
     _, alpha_norm = style_tensor(space, s)
     alpha_norm = alpha_norm.to(dev)
     inputs, actions, logps = [], [], []
@@ -234,7 +259,7 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     def policy(features: Tensor) -> Tensor:
         x = with_observed(select_input(model, features, policy_input), held)
         d = ac.dist(ac.policy_feature(x, alpha_norm))
-        a = d.sample()
+        a = batch_sample(_beta_sample, d.alpha, d.beta)  # d.sample(), the global batch's draw under torchrun
         inputs.append(x), actions.append(a), logps.append(d.log_prob(a))
         return a
 

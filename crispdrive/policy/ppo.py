@@ -26,6 +26,7 @@ from typing import NamedTuple
 import torch
 
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
+from ..utils.distributed import Dist, batch_shard, current
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
 from ..world_model.interface import PolicyWorldModel
@@ -117,44 +118,76 @@ def flatten_rollout(ro: Rollout, cfg: PolicyConfig) -> FlatRollout:
     return flat
 
 
+class MinibatchObjective(torch.nn.Module):
+    """PPO's loss on one minibatch of imagined steps — clipped surrogate, critic, entropy, and the (optional, not in
+    the paper) expert-action term on a minibatch of expert steps — as a module, so DistributedDataParallel (which
+    hooks a module's forward) can wrap the actor-critic under torchrun. Returns (loss, named 0-d statistics).
+
+    Every term is a plain mean over the rows given, so with equal rows per rank DDP's average of the ranks' gradients
+    is the gradient of the whole minibatch's loss."""
+
+    def __init__(self, ac: ActorCritic, cfg: PolicyConfig):
+        super().__init__()
+        self.ac, self.cfg = ac, cfg
+
+    def forward(self, flat: FlatRollout, bc: ExpertBatch | None = None, bc_weight: float = 0.0):
+        ac, cfg = self.ac, self.cfg
+        h = ac.policy_feature(flat.x, flat.alpha)
+        d = ac.dist(h)
+        w = flat.w if cfg.weight_by_continuation else None
+        pl, st = ppo_policy_loss(d.log_prob(flat.a), flat.logp, flat.adv, cfg.clip_eps, w, as_tensors=True)
+        vl = (value_loss(ac.value(h), flat.ret, flat.v_old, cfg.value_clip, w) if cfg.value_clip > 0
+              else value_loss(ac.value(h), flat.ret, weights=w))
+        ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
+        loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
+        stats = {"policy_loss": pl, "value_loss": vl, "entropy": ent, **st}
+        if bc is not None:
+            nll = expert_action_nll(ac.dist(ac.policy_feature(bc.features, bc.alpha)).log_prob_dims(bc.actions),
+                                    cfg.bc_dims)
+            loss = loss + bc_weight * nll
+            stats["bc_nll"] = nll
+        return loss, stats
+
+
 def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PolicyConfig,
                generator: torch.Generator, bc: ExpertBatch | None = None,
-               bc_weight: float = 0.0) -> dict[str, float]:
+               bc_weight: float = 0.0, dist: Dist = Dist(), net: torch.nn.Module | None = None) -> dict[str, float]:
     """One PPO update on an imagined batch. `bc` (observed steps and the expert's actions) adds the (optional, not in
-    the paper) expert-action term -bc_weight * log pi(a_expert | h)."""
+    the paper) expert-action term -bc_weight * log pi(a_expert | h).
+
+    Under torchrun (`dist`, with `net` the DistributedDataParallel-wrapped `MinibatchObjective` of `ac`) every rank
+    holds the whole batch `ro` and `bc` and draws the same minibatches; each computes its equal share of every
+    minibatch's rows, DDP averages the gradients, and the ranks take the same step — one process's update."""
+    net = MinibatchObjective(ac, cfg) if net is None else net
     flat = flatten_rollout(ro, cfg)
     tau, b = ro.actions.shape[:2]
     n = tau * b
     mb = n // cfg.minibatches
+    part = dist.shard(mb, "the PPO minibatch horizon * batch / minibatches")  # this rank's rows of each minibatch
+    use_bc = bc is not None and bc_weight > 0
     # the statistics stay on the device (0-d tensors) and reach the host once per update, not per minibatch
     stats: dict[str, list[torch.Tensor]] = {}
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator)
         for i in range(cfg.minibatches):
-            j = perm[i * mb:(i + 1) * mb]
-            h = ac.policy_feature(flat.x[j], flat.alpha[j])
-            d = ac.dist(h)
-            w = flat.w[j] if cfg.weight_by_continuation else None
-            pl, st = ppo_policy_loss(d.log_prob(flat.a[j]), flat.logp[j], flat.adv[j], cfg.clip_eps, w,
-                                     as_tensors=True)
-            vl = (value_loss(ac.value(h), flat.ret[j], flat.v_old[j], cfg.value_clip, w) if cfg.value_clip > 0
-                  else value_loss(ac.value(h), flat.ret[j], weights=w))
-            ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
-            loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
-            if bc is not None and bc_weight > 0:
-                k = torch.randint(bc.features.shape[0], (mb,), generator=generator)
-                nll = expert_action_nll(ac.dist(ac.policy_feature(bc.features[k], bc.alpha[k]))
-                                        .log_prob_dims(bc.actions[k]), cfg.bc_dims)
-                loss = loss + bc_weight * nll
-                stats.setdefault("bc_nll", []).append(nll.detach())
+            j = perm[i * mb:(i + 1) * mb][part]
+            expert = None
+            if use_bc:
+                k = torch.randint(bc.features.shape[0], (mb,), generator=generator)[part]
+                expert = ExpertBatch(*(t[k] for t in bc))
+            loss, st = net(FlatRollout(*(t[j] for t in flat)), expert, bc_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
             opt.step()
-            for k, v in (("policy_loss", pl), ("value_loss", vl), ("entropy", ent), ("grad_norm", gn), *st.items()):
+            for k, v in (*st.items(), ("grad_norm", gn)):
                 stats.setdefault(k, []).append(v.detach().float())
-    dev = ro.rewards.device
     means = {k: torch.stack(v).mean() for k, v in stats.items()}
+    if dist.enabled:  # each rank's statistics are of its share of the rows: their mean over the ranks is the batch's
+        names = list(means)
+        joined = dist.all_reduce_sum(torch.stack([means[k] for k in names])) / dist.world_size
+        means = dict(zip(names, joined))
+    dev = ro.rewards.device
     means["imagined_reward"] = ro.rewards.mean()
     for name, lo, hi in (("conservative", 0.0, 1 / 3), ("aggressive", 2 / 3, 1.0)):
         sel = ((ro.style >= lo) & (ro.style <= hi)).to(dev)
@@ -177,15 +210,29 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
 
 def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, resume: bool = True,
                  progress: bool = True, stop_after: int | None = None) -> dict:
-    """PPO in imagination on the world model of RUN; writes RUN/policy."""
+    """PPO in imagination on the world model of RUN; writes RUN/policy.
+
+    Under torchrun (crispdrive.utils.distributed, the process group joined by the caller) every rank runs this with
+    the same arguments: each imagines its share of the global batch `cfg.batch` (every random draw made for the
+    whole batch, this rank's rows kept), the ranks' rollouts are joined, and the update runs under
+    DistributedDataParallel with each rank computing its share of every minibatch (`ppo_update`) — the same update
+    as one process. Rank 0 alone writes config.json, checkpoints, TensorBoard and metrics.json."""
     run_dir = Path(run_dir)
+    dist = current()
+    rows = dist.shard(cfg.batch, "batch")  # this rank's imagined rollouts of every update
+    dist.shard(cfg.horizon * cfg.batch // cfg.minibatches, "the PPO minibatch horizon * batch / minibatches")
     wm_dir = run_dir / "world_model"
     check_world_model_styles(wm_dir)
     model = load_world_model(wm_dir, device="cpu").eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    # the latent cache the world model trained on; a pixel-path one's dataset encoded with its fine-tuned VAE
-    latents = policy_latents(wm_dir, progress=progress)
+    # the latent cache the world model trained on; a pixel-path one's dataset encoded with its fine-tuned VAE (by
+    # rank 0, while the others wait)
+    if dist.is_main:
+        latents = policy_latents(wm_dir, progress=progress)
+    dist.barrier()
+    if not dist.is_main:
+        latents = policy_latents(wm_dir)
     out_dir = run_dir / "policy"
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -193,7 +240,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr, eps=1e-5)
     ckpt = out_dir / "ckpt"
     start = 0
-    # A corrupt newest checkpoint is skipped for the newest intact older one (crispdrive.utils.checkpoint).
+    # A corrupt newest checkpoint is skipped for the newest intact older one (crispdrive.utils.checkpoint); every
+    # rank reads the same one
     found = find_checkpoint(ckpt, CODE_VERSION, resume=True) if resume else None
     if found is not None:
         what = f"the PPO checkpoint {found.stem}"
@@ -201,14 +249,22 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         check_world_model_lineage(found.meta, run_dir, what)
         check_same_network(found.meta.get("config", {}), cfg, what)
         start = restore(found, ac, {"opt": opt})
-    (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    dist.barrier()  # every rank has read the checkpoint before rank 0 may write the next one
+    if dist.is_main:
+        (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, latents, cfg.context, progress=progress,
                                recurrence=cfg.start_states).to(device)
     model.to(device)
     ac.to(device)
+    net = MinibatchObjective(ac, cfg)
+    if dist.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     space = StyleSpace()
     total = cfg.ppo_updates
-    slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress)
+    slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress) if dist.is_main \
+        else None
     meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": world_model_identity(run_dir), "d_feature": ac.d_feature,
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
@@ -223,8 +279,9 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         while step < total:
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             torch.manual_seed(cfg.seed * 7_919 + step)
-            ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen,
-                               cfg.obs_measurements)
+            with batch_shard(cfg.batch, rows):
+                ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen,
+                                   cfg.obs_measurements, rows=rows).gather(dist)
             bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid
@@ -232,28 +289,34 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                     idx = pool[torch.multinomial(bc_probs, cfg.batch, replacement=True, generator=gen)]
                 else:
                     idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
-                feats = starts.decision_features(model, idx.to(device), cfg.policy_input, cfg.obs_measurements)
+                # each rank encodes its rows of the expert steps; every rank holds them all
+                feats = dist.all_gather_cat(starts.decision_features(model, idx[rows].to(device), cfg.policy_input,
+                                                                     cfg.obs_measurements))
                 s_bc = starts.imitation_styles(idx, torch.rand(cfg.batch, generator=gen), cfg.bc_style)
                 _, an = style_tensor(space, s_bc.cpu())
                 bc = ExpertBatch(feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip),
                                  an.to(device))
-            stats = ppo_update(ac, opt, ro, cfg, gen, bc, w)
+            stats = ppo_update(ac, opt, ro, cfg, gen, bc, w, dist=dist, net=net)
             step += 1
             history.append(stats)
-            slog.log(stats, step, reward=f"{stats['imagined_reward']:.3f}", ent=f"{stats['entropy']:.2f}")
-            if step % cfg.checkpoint_every == 0 or step == total:
+            if slog is not None:
+                slog.log(stats, step, reward=f"{stats['imagined_reward']:.3f}", ent=f"{stats['entropy']:.2f}")
+            if (step % cfg.checkpoint_every == 0 or step == total) and dist.is_main:
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
     finally:
-        slog.close()
+        if slog is not None:
+            slog.close()
+    dist.barrier()  # the final checkpoint is on disk before any rank returns
     elapsed = time.time() - t0
     n = len(history)
-    metrics = {"updates": step, "new_updates": n, "seconds": elapsed,
+    metrics = {"updates": step, "new_updates": n, "seconds": elapsed, "world_size": dist.world_size,
                "imagined_steps_per_s": n * cfg.batch * cfg.horizon / elapsed if n and elapsed > 0 else None,
                "start_states": len(starts), "first": history[0] if history else None,
                "last": history[-1] if history else None}
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    if dist.is_main:
+        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
 
 

@@ -171,4 +171,23 @@ def batch_rand(shape: tuple[int, ...], generator: torch.Generator | None = None)
     return out if rows is None else out[rows]
 
 
-__all__ = ["Dist", "env_dist", "current", "setup", "shutdown", "batch_shard", "batch_randn", "batch_rand"]
+def batch_sample(sampler, *params: torch.Tensor) -> torch.Tensor:
+    """`sampler(*params)` (each param batch first; the draw's first dimension the batch's) as one process draws it
+    for the global batch: inside `batch_shard` under torchrun the ranks' params are gathered, every rank draws the
+    global batch's sample from its identically seeded generator and keeps its rows — for samplers whose draws cannot
+    be split by rows (a Beta's rejection sampling consumes a varying amount of randomness per element). A collective:
+    every rank calls it at the same point. In one process (or outside `batch_shard`): `sampler(*params)`."""
+    d = current()
+    if _SHARD is None or not d.enabled:
+        return sampler(*params)
+    total, rows = _SHARD
+    local = rows.stop - rows.start
+    for p in params:
+        if p.shape[0] != local:
+            raise RuntimeError(f"batch_sample inside batch_shard(global_batch={total}, rows={rows.start}:{rows.stop}): "
+                               f"a parameter of shape {tuple(p.shape)} must have this rank's {local} rows first")
+    return sampler(*(d.all_gather_cat(p) for p in params))[rows]
+
+
+__all__ = ["Dist", "env_dist", "current", "setup", "shutdown", "batch_shard", "batch_randn", "batch_rand",
+           "batch_sample"]

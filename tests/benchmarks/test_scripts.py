@@ -367,6 +367,16 @@ def test_bench_torchrun(tmp_path):
         load_script("bench_torchrun").main(["--procs", "3", "--batch", "2"])
 
 
+def test_bench_torchrun_policy(wm_run):
+    out = load_script("bench_torchrun").main(["--stage", "policy", "--run", str(wm_run), "--procs", "1,2",
+                                              "--batch", "8", "--steps", "1", "--repeats", "1"])
+    assert out["stage"] == "policy" and sorted(out["rates"]) == ["1", "2"]
+    assert finite_positive(*out["rates"]["1"], *out["rates"]["2"], out["ratio"]["2"])
+    assert not (wm_run / "policy").exists()  # the run's world model is linked, nothing written beside it
+    with pytest.raises(SystemExit):
+        load_script("bench_torchrun").main(["--stage", "policy", "--run", str(wm_run / "nothing")])
+
+
 def test_bench_bench2drive(tmp_path):
     out_json = tmp_path / "b2d.json"
     out = load_script("bench_bench2drive").main(["--frames", "2", "--repeats", "1", "--json", str(out_json)])

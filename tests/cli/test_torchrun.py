@@ -52,6 +52,15 @@ def test_train_world_model_under_torchrun_two_cpu_ranks(tmp_path):
     assert json.loads((wm / "metrics.json").read_text())["world_size"] == 2
     assert json.loads((wm / "ckpt" / "latest.json").read_text())["step"] == 4
     assert (wm / "images" / "rollout.png").exists() and len(list((wm / "tb").iterdir())) == 1
+    # the next stage under torchrun too: PPO with each rank imagining half of the batch
+    cmd = cmd[:cmd.index("train-world-model")] + ["train-policy", "--run-dir", str(run), "--preset", "debug",
+                                                  "--device", "cpu", "--quiet", "--set", "updates=2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("to update 2") == 1 and "x 2 ranks" in r.stdout
+    policy = run / "policy"
+    assert json.loads((policy / "metrics.json").read_text())["world_size"] == 2
+    assert json.loads((policy / "ckpt" / "latest.json").read_text())["step"] == 2
 
 
 def test_torchrun_errors_name_the_setting(tmp_path, monkeypatch, capsys):
@@ -62,8 +71,8 @@ def test_torchrun_errors_name_the_setting(tmp_path, monkeypatch, capsys):
     args = ["train-world-model", "--data", str(data), "--run", str(tmp_path / "r"), "--preset", "debug", "--quiet"]
     assert main(args) == 2  # the debug preset's global batch of 4 does not split over 3 ranks
     assert "batch_size=4" in (err := capsys.readouterr().err) and "3 torchrun processes" in err
-    assert main(["train-policy", "--run", str(tmp_path / "r"), "--quiet"]) == 2
-    assert "train-policy under torchrun" in capsys.readouterr().err
+    assert main(["train-policy", "--run", str(tmp_path / "r"), "--preset", "debug", "--quiet"]) == 2
+    assert "batch=32" in (err := capsys.readouterr().err) and "3 torchrun processes" in err
     monkeypatch.setenv("RANK", "one")
     assert main(args) == 2
     assert "RANK='one'" in capsys.readouterr().err
