@@ -66,9 +66,7 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
     stage("evaluation")
     bench = get_bench("crisp-bench").with_seeds(eval_seeds)
     if eval_scenarios:
-        from ..eval.bench import Bench
-
-        bench = Bench(bench.name, bench.version, tuple(r for r in bench.routes if r.scenario in eval_scenarios))
+        bench = bench.with_scenarios(eval_scenarios)
     results: dict[str, dict] = {}
     pair = None
     # The GRPO policy (the system's final output) in the three styles and the baselines; PPO vs GRPO over the whole

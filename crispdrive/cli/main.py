@@ -49,7 +49,14 @@ def _sim_config(args):
             CameraRig.from_dict(rig)
         except ValueError as e:
             raise ValueError(f"--rig {path}: {e}") from None
-    return SimConfig(num_cameras=args.cameras, image_width=args.image_size, image_height=args.image_size, rig=rig)
+    size = args.image_size
+    if size is None:  # evaluate: a trained run's agent sees the cameras at its world model's resolution
+        from ..sim.config import DEFAULT_IMAGE_SIZE
+        from ..world_model.checkpoint import run_image_size
+
+        agent = getattr(args, "agent", None)
+        size = (run_image_size(agent.split("#")[0]) if agent else None) or DEFAULT_IMAGE_SIZE
+    return SimConfig(num_cameras=args.cameras, image_width=size, image_height=size, rig=rig)
 
 
 def _check_counts(args, *flags: str, low: int = 1) -> None:
@@ -60,9 +67,16 @@ def _check_counts(args, *flags: str, low: int = 1) -> None:
             raise ValueError(f"{flag} {value}: must be at least {low}")
 
 
-def _add_sim_args(p: argparse.ArgumentParser) -> None:
+def _add_sim_args(p: argparse.ArgumentParser, size_of_run: bool = False) -> None:
+    """The simulator's camera options. `size_of_run`: --image-size defaults to the resolution the agent run's world
+    model reads (evaluate), else to DEFAULT_IMAGE_SIZE."""
+    from ..sim.config import DEFAULT_IMAGE_SIZE
+
     p.add_argument("--cameras", type=int, default=6, help="number of cameras (6 = Bench2Drive rig; 1..8)")
-    p.add_argument("--image-size", type=int, default=64, help="square camera resolution in pixels (even)")
+    default = (f"the resolution a RUN agent's world model reads, else {DEFAULT_IMAGE_SIZE}" if size_of_run
+               else str(DEFAULT_IMAGE_SIZE))
+    p.add_argument("--image-size", type=int, default=None if size_of_run else DEFAULT_IMAGE_SIZE,
+                   help=f"square camera resolution in pixels (even; default {default})")
     p.add_argument("--rig", default=None, help="JSON file of a custom camera rig (overrides --cameras/--image-size)")
 
 
@@ -196,6 +210,11 @@ def cmd_evaluate(args) -> int:
     seeds = parse_seeds(args.seeds, allow_training=args.training_seeds)
     if seeds is not None:
         bench = bench.with_seeds(seeds)
+    if args.scenarios:
+        try:
+            bench = bench.with_scenarios([s for s in args.scenarios.split(",") if s])
+        except ValueError as e:
+            raise ValueError(f"--scenarios {args.scenarios!r}: {e}") from None
     styles = [s for s in args.style.split(",")] if args.style else None
     summary = evaluate(args.agent, bench, args.out, styles=styles, workers=args.workers, sim=_sim_config(args),
                        mode=args.mode, video=args.video, max_steps=args.max_steps, progress=not args.quiet,
@@ -246,9 +265,11 @@ def cmd_train_world_model(args) -> int:
     if not dist.is_main:
         return 0
     last = m.get("last") or {}
+    # the posterior path's reconstruction; the paper preset trains the heads on the priors only (no posterior term)
+    recon = "post/recon" if "post/recon" in last else "prior/recon"
     ranks = f" x {dist.world_size} ranks" if dist.enabled else ""
     print(f"world model ({args.preset}) trained to step {m['steps']} on {device}{ranks}: total "
-          f"{last.get('total', float('nan')):.3f}  recon {last.get('post/recon', float('nan')):.4f}  "
+          f"{last.get('total', float('nan')):.3f}  {recon} {last.get(recon, float('nan')):.4f}  "
           f"({m['skipped_steps']} skipped steps)")
     print(f"  run: {Path(args.run) / 'world_model'}  (checkpoints, tb/, metrics.json, vae/vae.recon.png)")
     return 0
@@ -367,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="conservative | moderate | aggressive | a number in [0, 1]; comma-separate several")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--seeds", default=None, help="replace the bench's seeds: every scenario type x each seed")
+    e.add_argument("--scenarios", default=None, help="comma-separated scenario types: only their routes (default all)")
     e.add_argument("--training-seeds", action="store_true",
                    help="allow --seeds below 1000000 (training routes: the score is not an evaluation)")
     e.add_argument("--mode", default="bench2drive", choices=["bench2drive", "corrected"],
@@ -375,7 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--max-steps", type=int, default=None, help="cut routes after this many steps (debug)")
     e.add_argument("--quiet", action="store_true")
     _add_backend_args(e, "routes")
-    _add_sim_args(e)
+    _add_sim_args(e, size_of_run=True)
     e.set_defaults(fn=cmd_evaluate)
 
     w = sub.add_parser("train-world-model", help="stage 1: VAE, latent cache and the Crisp-Drive world model")

@@ -36,6 +36,18 @@ class Bench:
         return Bench(self.name, self.version, _routes(self.name, self.version, scenarios, [int(s) for s in seeds]))
 
 
+    def with_scenarios(self, scenarios: list[str]) -> "Bench":
+        """The bench's routes of these scenario types only (a subset, in the bench's order); an unknown or absent
+        type is refused by name."""
+        unknown = [s for s in scenarios if s not in SCENARIO_NAMES]
+        if unknown:
+            raise ValueError(f"unknown scenario type(s) {', '.join(unknown)}; known: {', '.join(SCENARIO_NAMES)}")
+        routes = tuple(r for r in self.routes if r.scenario in scenarios)
+        if not routes:
+            raise ValueError(f"the bench {self.name} has no route of scenario type(s) {', '.join(scenarios)}")
+        return Bench(self.name, self.version, routes)
+
+
 def _routes(name: str, version: int, scenarios: list[str], seeds: list[int]) -> tuple[RouteSpec, ...]:
     return tuple(RouteSpec(f"{name}-v{version}/{sc}/{seed}", sc, seed) for sc in scenarios for seed in seeds)
 

@@ -40,6 +40,7 @@ from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog
 from ..utils.backends import DEFAULT_MAX_RESTARTS, Backend, BackendSpec, check_backend, make_backend
+from ..world_model.checkpoint import run_image_size
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
@@ -287,8 +288,5 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
 
 def _sim_of_run(run_dir: Path) -> SimConfig:
     """Simulator settings whose cameras render at the world model's image size (defaults otherwise)."""
-    cfg_path = run_dir / "world_model" / "config.json"
-    if cfg_path.exists():
-        image = int(json.loads(cfg_path.read_text()).get("image_size", 64))
-        return SimConfig(image_width=image, image_height=image)
-    return SimConfig()
+    image = run_image_size(run_dir)
+    return SimConfig() if image is None else SimConfig(image_width=image, image_height=image)

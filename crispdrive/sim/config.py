@@ -11,6 +11,8 @@ from ..core.reward import RewardWeights  # noqa: F401  (its home is crispdrive.c
 
 # the largest camera side the offscreen renderer draws (its framebuffer); Bench2Drive's cameras are 1600 x 900
 MAX_IMAGE_SIDE = 2048
+# the cameras' square resolution unless a command or a trained run says otherwise (the debug/demo world models read it)
+DEFAULT_IMAGE_SIZE = 64
 
 @dataclass(frozen=True)
 class RelevanceConfig:
@@ -40,8 +42,8 @@ class SimConfig:
     control_hz: float = 10.0
     traffic_decision_hz: float = 10.0  # background vehicles re-decide (IDM/MOBIL/rules) at this rate
     num_cameras: int = 6  # 6 = Bench2Drive's rig; other counts use an evenly spaced ring
-    image_width: int = 64
-    image_height: int = 64
+    image_width: int = DEFAULT_IMAGE_SIZE
+    image_height: int = DEFAULT_IMAGE_SIZE
     rig: dict | None = None  # a custom camera rig (CameraRig.to_dict() form); overrides num_cameras / image size
     render_semantic: bool = False  # also put per-camera semantic masks in obs["semantic"]
     render_cameras: bool = True  # False: no GL at all (images are zeros); for privileged-only uses

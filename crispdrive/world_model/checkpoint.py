@@ -189,6 +189,17 @@ def load_world_model_vae(wm_dir: str | Path, device: str | torch.device = "cpu")
     return vae.to(device).eval()
 
 
+def run_image_size(run_dir: str | Path) -> int | None:
+    """The camera resolution (square, pixels) the world model of RUN reads — its config's `image_size` — or None
+    where RUN holds no world-model config. The closed-loop stages render the simulator's cameras at it."""
+    import json
+
+    path = Path(run_dir) / "world_model" / "config.json"
+    if not path.is_file():
+        return None
+    return int(json.loads(path.read_text()).get("image_size", 64))
+
+
 def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progress: bool = False) -> Path:
     """The latent cache the policy stages read start states from: RUN/world_model/latents on the latent path; on
     the pixel path (the `paper` preset) the training dataset encoded once with the newest checkpoint's jointly

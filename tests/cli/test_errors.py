@@ -83,3 +83,26 @@ def test_the_debug_preset_trains_on_default_64_px_data(tmp_path):
                  "--set", "steps=2", "--set", "vae_steps=2"]) == 0
     img = iio.imread(run / "world_model" / "images" / "rollout.png")
     assert img.ndim == 3 and img.shape[0] >= 4 * 32
+
+
+def test_evaluate_refuses_an_unknown_scenario_by_name(tmp_path, capsys):
+    assert main(["evaluate", "--agent", "expert", "--out", str(tmp_path / "e"), "--scenarios", "CutIn,Nowhere",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--scenarios 'CutIn,Nowhere': unknown scenario type(s) Nowhere; known: " in err and "Traceback" not in err
+    assert not (tmp_path / "e" / "results.json").exists()
+
+
+def test_evaluate_renders_at_the_agent_runs_resolution(tmp_path):
+    import argparse
+    import json
+
+    from crispdrive.cli.main import _sim_config
+
+    run = tmp_path / "run"
+    (run / "world_model").mkdir(parents=True)
+    (run / "world_model" / "config.json").write_text(json.dumps({"image_size": 128}))
+    args = argparse.Namespace(rig=None, cameras=6, image_size=None, agent=f"{run}#ppo")
+    assert _sim_config(args).image_width == 128
+    assert _sim_config(argparse.Namespace(**{**vars(args), "agent": "expert"})).image_width == 64
+    assert _sim_config(argparse.Namespace(**{**vars(args), "image_size": 96})).image_width == 96  # the flag wins

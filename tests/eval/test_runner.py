@@ -30,6 +30,10 @@ def test_crisp_bench_is_fixed_versioned_and_on_eval_seeds():
     assert b.routes[0].route_id == f"crisp-bench-v1/{SCENARIO_NAMES[0]}/{EVAL_SEEDS.start}"
     b2 = b.with_seeds([7, 8])
     assert len(b2.routes) == 2 * len(SCENARIO_NAMES) and not b2.uses_eval_seeds_only
+    b3 = b.with_scenarios(["CutIn", SCENARIO_NAMES[0]])  # a subset, in the bench's order
+    assert [r.route_id for r in b3.routes] == [r.route_id for r in b.routes if r.scenario in ("CutIn", SCENARIO_NAMES[0])]
+    with pytest.raises(ValueError, match="unknown scenario type.*Nowhere; known: "):
+        b.with_scenarios(["Nowhere"])
 
 
 def test_camera_only_agents_never_see_the_world():
