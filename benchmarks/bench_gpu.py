@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from crispdrive.cli.main import _parse_overrides
+from crispdrive.utils.overrides import parse_overrides
 from crispdrive.policy.config import get_preset as policy_preset
 from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
     device = resolve_device(args.device)
     on_gpu = device.type == "cuda"
     preset = args.preset or ("paper" if on_gpu else "debug")
-    parsed = _parse_overrides(args.set, get_preset(preset))
+    parsed = parse_overrides(args.set, get_preset(preset))
     over = {"recon_target": "pixels", **parsed} if not on_gpu and args.preset is None else parsed
     if args.amp is not None:
         over["amp"] = args.amp

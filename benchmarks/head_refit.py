@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from crispdrive.data.dataset import WindowDataset  # noqa: E402
 from crispdrive.data.format import scan_episodes  # noqa: E402
 from crispdrive.core.style import StyleSpace  # noqa: E402
-from crispdrive.world_model.losses import batch_measurements, reward_targets, step_mask  # noqa: E402
+from crispdrive.world_model.losses import batch_measurements, reward_targets  # noqa: E402
+from crispdrive.world_model.masked import step_mask  # noqa: E402
 from crispdrive.world_model.checkpoint import frame_stride, load_world_model  # noqa: E402
 from crispdrive.world_model.train import _batch, step_keys  # noqa: E402
 

@@ -115,6 +115,78 @@ def test_no_import_cycles_between_packages():
             pytest.fail("import cycle between packages: " + " -> ".join(cycle))
 
 
+def _typing_only_lines(path: Path) -> set[int]:
+    """Lines of the imports under `if TYPE_CHECKING:` (annotations only: never run)."""
+    lines: set[int] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            lines |= {n.lineno for stmt in node.body for n in ast.walk(stmt)
+                      if isinstance(n, (ast.Import, ast.ImportFrom))}
+    return lines
+
+
+def _module_graph() -> dict[str, dict[str, int]]:
+    """module -> {imported crispdrive module: line}, module- and function-level imports alike, typing-only ones left
+    out."""
+    graph: dict[str, dict[str, int]] = {}
+    for f in _files():
+        src, skip = _module_name(f), _typing_only_lines(f)
+        edges = graph.setdefault(src, {})
+        for target, line, _ in _imports(f):
+            if (target == "crispdrive" or target.startswith("crispdrive.")) and target != src and line not in skip:
+                edges.setdefault(target, line)
+    return graph
+
+
+def test_no_import_cycles_between_modules():
+    """Not even inside a package: two modules that need each other are one concept in two files, or a third module
+    is missing below both (an import moved into a function still counts)."""
+    graph = _module_graph()
+    state: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[str] = []
+
+    def visit(n: str) -> None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph.get(n, {})):
+            if m not in graph:
+                continue
+            if state.get(m) == 1:
+                loop = stack[stack.index(m):] + [m]
+                cycles.append(" -> ".join(f"{a} (line {graph[a][b]})" for a, b in zip(loop, loop[1:])) + f" -> {m}")
+            elif m not in state:
+                visit(m)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n)
+    assert not cycles, "import cycles between modules:\n" + "\n".join(cycles)
+
+
+def test_the_module_check_sees_a_cycle(tmp_path):
+    """The cycle check could pass by seeing nothing: two modules importing each other (one inside a function)."""
+    pkg = tmp_path / "crispdrive" / "toy"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from . import b\n")
+    (pkg / "b.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import c\n"
+                              "def f():\n    from .a import x\n")
+    (pkg / "c.py").write_text("from .b import f\n")
+    global ROOT
+    saved, ROOT = ROOT, tmp_path
+    try:
+        found = {(_module_name(f), t) for f in sorted(pkg.glob("*.py")) for t, line, _ in _imports(f)
+                 if line not in _typing_only_lines(f)}
+    finally:
+        ROOT = saved
+    assert ("crispdrive.toy.a", "crispdrive.toy.b") in found and ("crispdrive.toy.b", "crispdrive.toy.a") in found
+    assert ("crispdrive.toy.b", "crispdrive.toy.c") not in found  # typing-only: not an edge
+    assert ("crispdrive.toy.c", "crispdrive.toy.b") in found
+
+
 def test_core_imports_only_the_standard_library_and_numpy():
     bad = []
     for f in sorted((PKG / "core").rglob("*.py")):

@@ -28,7 +28,7 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
     from ..world_model.config import get_preset as wm_preset_of
     from ..utils.device import resolve_device
     from ..world_model.train import train_world_model
-    from .main import ABILITY_EXAMPLES, write_snapshot
+    from .snapshot import ABILITY_EXAMPLES, write_snapshot
 
     out.mkdir(parents=True, exist_ok=True)
     data, run = out / "data", out / "run"

@@ -17,22 +17,22 @@ def cmd_experiment(args) -> int:
     from ..policy.config import get_preset as policy_preset_of
     from ..world_model.config import WorldModelConfig
     from ..world_model.config import get_preset as wm_preset_of
-    from .main import _parse_overrides
+    from ..utils.overrides import parse_overrides
 
     tables = list(TABLES.values()) if args.table == "all" else [get_table(t) for t in args.table.split(",")]
     cfg = get_preset(args.preset)
     # wm.KEY / policy.KEY entries typed by the world-model / policy config (the presets the set names)
     sections = {"wm": WorldModelConfig, "policy": PolicyConfig}
-    over = _parse_overrides(args.set, cfg, sections=sections)
+    over = parse_overrides(args.set, cfg, sections=sections)
     if args.seeds:
         over["seeds"] = tuple(parse_seeds(args.seeds, allow_training=True))  # the rows' training seeds
     if args.eval_seeds:
         over["eval_seeds"] = tuple(parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None))
     if args.workers is not None:
         over["workers"] = args.workers
-    wm_over = _parse_overrides(args.set_wm, wm_preset_of(over.get("wm_preset", cfg.wm_preset)), "--set-wm")
-    pol_over = _parse_overrides(args.set_policy, policy_preset_of(over.get("policy_preset", cfg.policy_preset)),
-                                "--set-policy")
+    wm_over = parse_overrides(args.set_wm, wm_preset_of(over.get("wm_preset", cfg.wm_preset)), flag="--set-wm")
+    pol_over = parse_overrides(args.set_policy, policy_preset_of(over.get("policy_preset", cfg.policy_preset)),
+                               flag="--set-policy")
     if wm_over:  # over --set wm.KEY=... entries, which are over the preset's own
         over["wm"] = {**over.get("wm", cfg.wm), **wm_over}
     if pol_over:

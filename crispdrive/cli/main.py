@@ -8,14 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-ABILITY_EXAMPLES = {  # one picture per ability: (scenario, seed, step)
-    "merging": ("HighwayMerge", 3, 110),
-    "overtaking": ("ConstructionZoneTwoWays", 1, 170),
-    "emergency_brake": ("PedestrianCrossing", 1, 90),
-    "give_way": ("YieldToEmergencyVehicle", 1, 85),
-    "traffic_sign": ("SignalizedJunction", 0, 150),
-}
-
+# KEY=VALUE pairs -> a config's override keywords, typed by its fields; an unknown key or a value that does not fit
+# its field's type is refused, naming it (the one --set parser)
+from ..utils.overrides import parse_overrides
 
 # torchrun's own parser reads a `--run` after the script as an abbreviation of its --run-path (an error)
 TORCHRUN_RUN = "whose parser takes --run for its own --run-path"
@@ -131,34 +126,9 @@ def cmd_collect(args) -> int:
     return 0
 
 
-def write_snapshot(scenario: str, seed: int, step: int, out: Path, image_size: int = 64, cameras: int = 6) -> Path:
-    import imageio.v3 as iio
-
-    from ..sim import make_env
-    from ..sim.expert import Expert
-    from ..sim.visualize import composite
-
-    env = make_env(scenario, render_semantic=True, image_width=image_size, image_height=image_size,
-                   num_cameras=cameras)
-    try:
-        obs, info = env.reset(seed=seed)
-        world = env.unwrapped.world
-        expert = Expert()
-        expert.reset(world, seed)
-        for _ in range(step):
-            obs, _, term, trunc, info = env.step(expert.act(world))
-            if term or trunc:
-                break
-        img = composite(env, obs, info)
-    finally:
-        env.close()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(out, img)
-    return out
-
-
 def cmd_snapshot(args) -> int:
     from ..sim.scenarios import get_scenario
+    from .snapshot import write_snapshot
 
     get_scenario(args.scenario)
     _check_counts(args, "--step", low=0)
@@ -186,8 +156,8 @@ def cmd_demo(args) -> int:
     episodes = 4 * len(SCENARIO_NAMES) if args.episodes is None else args.episodes
     eval_seeds = parse_seeds(args.eval_seeds, "--eval-seeds", override_flag=None) or [1_000_000]
     summary = run_demo(out, episodes, args.workers, eval_seeds, wm_preset=args.preset, policy_preset=args.preset,
-                       wm_overrides=_parse_overrides(args.set_wm, WorldModelConfig, "--set-wm"),
-                       policy_overrides=_parse_overrides(args.set_policy, PolicyConfig, "--set-policy"),
+                       wm_overrides=parse_overrides(args.set_wm, WorldModelConfig, flag="--set-wm"),
+                       policy_overrides=parse_overrides(args.set_policy, PolicyConfig, flag="--set-policy"),
                        progress=not args.quiet, max_steps=args.max_steps, expert_styles=args.expert_styles,
                        eval_scenarios=args.eval_scenarios.split(",") if args.eval_scenarios else None)
     print("\n" + (out / "summary.md").read_text())
@@ -229,14 +199,6 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _parse_overrides(items: list[str] | None, config, flag: str = "--set", sections: dict | None = None) -> dict:
-    """KEY=VALUE pairs -> keyword arguments for `config`'s override, typed by its fields (crispdrive.utils.overrides:
-    a pair that names no field or does not fit its type fails here, naming it)."""
-    from ..utils.overrides import parse_overrides
-
-    return parse_overrides(items, config, flag=flag, sections=sections)
-
-
 def _torchrun(device_spec: str):
     """This process's (Dist, device): the torchrun process group joined when RANK / WORLD_SIZE are set
     (crispdrive.utils.distributed; one process otherwise)."""
@@ -254,7 +216,7 @@ def cmd_train_world_model(args) -> int:
     if not data.is_dir():
         raise FileNotFoundError(f"--data {data}: no such dataset directory (make one with crispdrive collect)")
     cfg = get_preset(args.preset)
-    cfg = cfg.override(**_parse_overrides(args.set, cfg))
+    cfg = cfg.override(**parse_overrides(args.set, cfg))
     env_dist().shard(cfg.batch_size, "batch_size")  # the global batch splits evenly (checked before joining)
     dist, device = _torchrun(args.device)
     try:
@@ -281,7 +243,7 @@ def cmd_train_policy(args) -> int:
     from ..utils.distributed import env_dist, shutdown
 
     cfg = get_preset(args.preset)
-    cfg = cfg.override(**_parse_overrides(args.set, cfg))
+    cfg = cfg.override(**parse_overrides(args.set, cfg))
     env_dist().shard(cfg.batch, "batch")  # the imagined batch splits evenly (checked before joining)
     _check_run(args.run)
     dist, device = _torchrun(args.device)
@@ -306,7 +268,7 @@ def cmd_finetune(args) -> int:
 
     _check_counts(args, "--workers")
     cfg = get_preset(args.preset)
-    cfg = cfg.override(**_parse_overrides(args.set, cfg))
+    cfg = cfg.override(**parse_overrides(args.set, cfg))
     if args.workers is not None:
         cfg = cfg.override(workers=args.workers)
     _check_run(args.run)

@@ -30,6 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from crispdrive.eval.log import RouteLog
+from crispdrive.eval.route_metrics import route_comfort, route_efficiency, validate_log
 
 # Leaderboard infraction keys, in the leaderboard's order.
 INFRACTION_KEYS: tuple[str, ...] = (
@@ -270,8 +271,6 @@ def _event_time(ev: Mapping, dt: float) -> float:
 
 def score_route(log: RouteLog) -> RouteRecord:
     """Score one route: infractions from `log.events`, P, RC = final completion, status, efficiency and comfort."""
-    from crispdrive.eval.metrics import route_comfort, route_efficiency, validate_log  # metrics imports us
-
     validate_log(log)
     if log.end_reason not in END_REASONS:
         raise ValueError(f"route {log.route_id}: unknown end_reason {log.end_reason!r} "

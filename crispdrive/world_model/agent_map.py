@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..sim.scene import ROAD_USER_CLASSES
+from .masked import masked_mean
 
 __all__ = ["SEMANTIC_KEY", "road_user_lut", "agent_cells", "agent_map_bce", "cell_weights"]
 
@@ -55,8 +56,6 @@ def agent_cells(semantic: Tensor, hw: int) -> Tensor:
 def agent_map_bce(logits: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
     """Binary cross-entropy of the map logits (T, B, N, h, w) against the cells (T, B, N, h, w), summed over cameras
     and cells, averaged over the (T, B) steps `mask` marks real."""
-    from .losses import masked_mean
-
     bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     return masked_mean(bce.flatten(2).sum(-1), mask)
 

@@ -26,29 +26,15 @@ from torch import Tensor
 
 from ..core.reward import reward_from_raw
 from ..core.style import StyleSpace
-from ..data.timescale import STEP_VALID, SUBSTEP_VALID
+from ..data.timescale import SUBSTEP_VALID
 from ..sim.reward import RAW_NAMES
 from ..utils.distributed import batch_rand
 from .agent_map import SEMANTIC_KEY, agent_cells, agent_map_bce, cell_weights
+from .masked import masked_mean, step_mask
 from .measurements import measurement_vector
 from .relevance import relevance_bce
 from .road_users import road_targets
 from .state import Gaussian
-
-
-def masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
-    """Mean of x (T, B) over the steps `mask` (T, B) marks real (padded windows, data.dataset pad_short); the plain
-    mean without a mask."""
-    if mask is None:
-        return x.mean()
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp(min=1.0)
-
-
-def step_mask(batch: dict) -> Tensor | None:
-    """(T, B) float weights of a batch's real steps (the dataset's `_valid`), None when the batch is not padded."""
-    v = batch.get(STEP_VALID)
-    return None if v is None else v.float().transpose(0, 1)
 
 
 def kl_with_free_nats(post: Gaussian, prior: Gaussian, free_nats: float, mask: Tensor | None = None) -> Tensor:

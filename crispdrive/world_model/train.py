@@ -52,7 +52,8 @@ from .baselines import single_branch_loss
 from .checkpoint import (AnyWorldModel, _read, _restore, load_world_model, load_world_model_vae, make_world_model,
                          save_checkpoint)
 from .config import WorldModelConfig
-from .losses import step_mask, world_model_loss
+from .losses import world_model_loss
+from .masked import step_mask
 from .measurements import MEAS_KEYS
 from .road_users import ROAD_KEYS
 

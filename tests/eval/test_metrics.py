@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crispdrive.eval.criteria import INFRACTION_KEYS, RouteRecord, is_success, penalty_of, score_route
-from crispdrive.eval.metrics import (COMFORT_BOUNDS, aggregate, comfort_chunks, comfort_signals, is_comfortable,
-                                     route_comfort, route_efficiency, segment_efficiency)
+from crispdrive.eval.metrics import aggregate
+from crispdrive.eval.route_metrics import (COMFORT_BOUNDS, comfort_chunks, comfort_signals, is_comfortable,
+                                           route_comfort, route_efficiency, segment_efficiency)
 from tests.eval.test_criteria import DT, collision, event, make_log
 
 # ------------------------------------------------------------------------------------------------ efficiency
