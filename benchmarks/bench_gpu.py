@@ -32,7 +32,7 @@ from crispdrive.policy.imagination import StartStates, imagine_batch
 from crispdrive.policy.inputs import D_MEAS
 from crispdrive.policy.ppo import build_actor_critic
 from crispdrive.core.style import StyleSpace
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 from crispdrive.utils.device import autocast, resolve_device, to_device
 from crispdrive.world_model.config import WorldModelConfig, get_preset
 from crispdrive.world_model.model import ObservedStates

@@ -40,7 +40,7 @@ def write_cache(root: Path, cfg, episodes: int, length: int, seed: int = 0) -> P
 
     from crispdrive.data.format import Episode, write_episode
     from crispdrive.sim.env import AGENT_FEATURES
-    from crispdrive.sim.reward import RAW_NAMES
+    from crispdrive.core.reward import RAW_NAMES
 
     n, c, hw, t = cfg.num_cameras, cfg.vae_latent_ch, cfg.image_size // 8, length
     rng = np.random.default_rng(seed)

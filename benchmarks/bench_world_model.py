@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from crispdrive.core.style import StyleSpace  # noqa: E402
 from crispdrive.sim.env import AGENT_FEATURES  # noqa: E402
-from crispdrive.sim.reward import RAW_NAMES  # noqa: E402
+from crispdrive.core.reward import RAW_NAMES  # noqa: E402
 from crispdrive.world_model.baselines import SingleBranchWorldModel, single_branch_loss  # noqa: E402
 from crispdrive.world_model.config import PRESETS, WorldModelConfig, get_preset  # noqa: E402
 from crispdrive.world_model.losses import world_model_loss  # noqa: E402

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from crispdrive.data.format import read_window, scan_episodes  # noqa: E402
 from crispdrive.core.style import StyleSpace, driving_margin  # noqa: E402
-from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms  # noqa: E402
+from crispdrive.core.reward import RAW_NAMES, TERM_NAMES, reward_terms  # noqa: E402
 
 STYLES = np.linspace(0.0, 1.0, 5)
 

@@ -5,7 +5,7 @@
 For every episode of RUN/world_model's latent cache whose last step is a collision, the posterior over the window of
 `--window` steps ending there is filtered and the heads are read at the collision step and 0.5 s (model steps) before:
 the reward head at style s (its c_alpha), and sigma(continuation logit). For reference the table gives the recorded
-reward of that step (the simulator's default coefficients, `crispdrive.sim.reward`) and whether it is terminal.
+reward of that step (the simulator's default coefficients, `crispdrive.core.reward`) and whether it is terminal.
 These are the model's own training episodes: a head that says ~0 and 1.00 here has not learned what a collision is.
 """
 

@@ -51,8 +51,9 @@ from torch import nn
 
 from ..core.agent import Agent, CameraObservation
 from ..core.style import StyleSpace
-from ..sim.config import RewardWeights, SimConfig
-from ..sim.reward import RAW_NAMES, total_reward
+from ..core.reward import RewardWeights
+from ..sim.config import SimConfig
+from ..core.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES, parse_scenarios
 from ..sim.seeds import TRAIN_SEEDS, check_train_seed
 from ..utils.atomic import atomic_write, atomic_write_text

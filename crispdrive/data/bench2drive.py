@@ -59,10 +59,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.config import RelevanceConfig, RewardWeights, SimConfig
+from ..core.reward import RewardWeights
+from ..sim.config import RelevanceConfig, SimConfig
 from ..sim.env import AGENT_FEATURES, EGO_FEATURES
 from ..sim.labels import rasterize, relevance_labels, to_ego_frame
-from ..sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
+from ..core.reward import RAW_NAMES, TERM_NAMES, reward_terms
 from ..sim.scene import Semantic
 from .format import Episode, find_episode, open_dataset, update_dataset_info, write_episode
 

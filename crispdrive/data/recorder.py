@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from ..sim.env import AGENT_FEATURES, EGO_FEATURES, CrispDriveEnv
-from ..sim.reward import RAW_NAMES, TERM_NAMES
+from ..core.reward import RAW_NAMES, TERM_NAMES
 from .format import Episode
 
 FLAG_NAMES = ("outside_route_lanes", "off_road", "in_junction")

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from ..sim.config import SimConfig
-from ..sim.reward import RAW_NAMES, total_reward
+from ..core.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.stage_log import StageLog

@@ -6,7 +6,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from ..core.reward import RewardWeights  # noqa: F401  (its home is crispdrive.core.reward)
+from ..core.reward import RewardWeights
 
 
 # the largest camera side the offscreen renderer draws (its framebuffer); Bench2Drive's cameras are 1600 x 900

@@ -18,7 +18,7 @@ from gymnasium import spaces
 from .actors import ActorClass, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
 from .config import SimConfig
 from .labels import rasterize, relevance_labels, to_ego_frame
-from .reward import RAW_NAMES, reward_terms
+from ..core.reward import RAW_NAMES, reward_terms
 from .roads import build_static_scene
 from .route import NUM_COMMANDS, RouteTracker, build_route
 from .rules import RED

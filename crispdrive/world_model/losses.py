@@ -27,7 +27,7 @@ from torch import Tensor
 from ..core.reward import reward_from_raw
 from ..core.style import StyleSpace
 from ..data.timescale import SUBSTEP_VALID
-from ..sim.reward import RAW_NAMES
+from ..core.reward import RAW_NAMES
 from ..utils.distributed import batch_rand
 from .agent_map import SEMANTIC_KEY, agent_cells, agent_map_bce, cell_weights
 from .masked import masked_mean, step_mask

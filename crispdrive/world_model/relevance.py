@@ -65,9 +65,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .config import RELEVANCE_KINDS
 from .temporal import _check_shape
 
-RELEVANCE_KINDS = ("undivided", "split", "attention", "decomposed")
 BCE_CLAMP = 1e-6
 LOGNORM_ASYMPTOTE = 15.0
 # ‖v_j‖² below this (0, or a rounding-negative quadratic form) is taken as this before the square root: finite, and

@@ -52,7 +52,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-TEMPORAL_KINDS = ("none", "mean", "gru", "xattn", "gated_xattn")
+from .config import TEMPORAL_KINDS
+
 GATE_BIAS_INIT = 2.0
 
 

@@ -43,7 +43,7 @@ from ..data.dataset import WindowDataset
 from ..data.format import scan_episodes
 from ..data.timescale import DEFAULT_CONTROL_HZ, episode_control_hz, model_stride
 from ..core.style import StyleSpace, check_style_space
-from ..sim.reward import RAW_NAMES
+from ..core.reward import RAW_NAMES
 from ..utils.device import autocast, to_device
 from ..utils.distributed import Dist, batch_shard, current
 from ..utils.checkpoint import resolve_checkpoint

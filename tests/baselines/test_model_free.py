@@ -22,7 +22,7 @@ from crispdrive.eval.bench import RouteSpec  # noqa: E402
 from crispdrive.eval.runner import run_route  # noqa: E402
 from crispdrive.core.reward import reward_from_raw  # noqa: E402
 from crispdrive.core.style import StyleSpace  # noqa: E402
-from crispdrive.sim.reward import RAW_NAMES, total_reward  # noqa: E402
+from crispdrive.core.reward import RAW_NAMES, total_reward  # noqa: E402
 from crispdrive.sim.seeds import EVAL_SEEDS, TRAIN_SEEDS  # noqa: E402
 from crispdrive.world_model.measurements import measurement_vector  # noqa: E402
 

@@ -260,7 +260,7 @@ def test_readout_along_routes(wm_run, tmp_path):
 
 def test_style_calibration(wm_root, tmp_path):
     from crispdrive.data.format import scan_episodes
-    from crispdrive.sim.reward import TERM_NAMES
+    from crispdrive.core.reward import TERM_NAMES
 
     out_json = tmp_path / "style.json"
     out = load_script("style_calibration").main([str(wm_root / "ds"), "--json", str(out_json)])

@@ -12,7 +12,7 @@ import numpy as np
 
 from crispdrive.cli.main import main
 from crispdrive.data.format import Episode, write_episode
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 
 from ..world_model.synthetic import road_records
 

@@ -10,7 +10,7 @@ import torch
 from crispdrive.core.reward import reward_from_raw
 from crispdrive.core.style import StyleSpace
 from crispdrive.world_model.heads import StyleEncoder
-from crispdrive.sim.reward import RAW_NAMES, total_reward
+from crispdrive.core.reward import RAW_NAMES, total_reward
 
 
 def test_anchors_and_geometric_moderate():

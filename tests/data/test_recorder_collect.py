@@ -19,9 +19,10 @@ import pytest
 from crispdrive.data.collect import CollectConfig, collect, job_list, run_episode
 from crispdrive.data.dataset import WindowDataset
 from crispdrive.data.format import read_episode, scan_episodes
-from crispdrive.sim.config import RewardWeights, SimConfig
+from crispdrive.core.reward import RewardWeights
+from crispdrive.sim.config import SimConfig
 from crispdrive.sim.expert import ExpertConfig
-from crispdrive.sim.reward import RAW_NAMES, TERM_NAMES, reward_terms
+from crispdrive.core.reward import RAW_NAMES, TERM_NAMES, reward_terms
 from crispdrive.sim.seeds import EVAL_SEEDS
 
 SMALL = SimConfig(image_width=32, image_height=32)

@@ -25,7 +25,7 @@ from crispdrive.eval.segmentation import (
     save_segmenter,
     train_segmenter,
 )
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 from crispdrive.sim.scene import SEMANTIC_PALETTE, Semantic
 
 from ..utils.corrupt import flip_header_byte, flip_tensor_bytes, truncate

@@ -12,7 +12,7 @@ import torch
 from crispdrive.data.dataset import WindowDataset
 from crispdrive.data.format import Episode, write_episode
 from crispdrive.core.style import StyleSpace
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.config import get_preset
 from crispdrive.world_model.losses import world_model_loss

@@ -12,7 +12,7 @@ from crispdrive.data.timescale import STEP_VALID, SUBSTEP_VALID
 from crispdrive.policy.config import PRESETS as POLICY_PRESETS
 from crispdrive.core.reward import reward_from_raw
 from crispdrive.core.style import StyleSpace
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 from crispdrive.world_model.config import PRESETS, config_from_record, get_preset
 from crispdrive.world_model.losses import reward_targets, world_model_loss
 from crispdrive.world_model.checkpoint import frame_stride, load_world_model, make_world_model

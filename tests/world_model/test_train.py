@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from crispdrive.data.format import Episode, write_episode
-from crispdrive.sim.reward import RAW_NAMES
+from crispdrive.core.reward import RAW_NAMES
 from crispdrive.world_model.config import get_preset
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
 from crispdrive.world_model.checkpoint import load_checkpoint, load_world_model
