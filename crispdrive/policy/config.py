@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -37,6 +38,11 @@ class PolicyConfig:
     # (the product of the predicted continuations before it): steps after a predicted end count for nothing
     # (losses.continuation_weights; False = every step weighs 1)
     weight_by_continuation: bool = True
+    # Imagined-proximity penalty (NOT in the paper; docs/design.md "Imagined proximity penalty"): each imagined step
+    # is charged lead_penalty * max(0, 1 - d_lead / lead_margin), d_lead (m) the world model's lead readout (needs
+    # alpha_lead > 0) of that step — the heads barely see the rare collisions, the readout sees every gap. 0 = the paper
+    lead_penalty: float = 0.0
+    lead_margin: float = 10.0  # m, centre to centre: the penalty starts below it (a car is ~4.5 m long)
     gamma: float = 0.99
     lam: float = 0.95
     clip_eps: float = 0.2
@@ -113,6 +119,10 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.bc_label_clip={self.bc_label_clip} must be in (0, 1]")
         if self.beta_kl < 0 or self.clip_eps <= 0 or self.grpo_clip_eps <= 0:
             raise ValueError("PolicyConfig: beta_kl must be >= 0 and the clip ranges > 0")
+        if not (math.isfinite(self.lead_penalty) and self.lead_penalty >= 0):
+            raise ValueError(f"PolicyConfig.lead_penalty={self.lead_penalty!r} must be a finite weight >= 0 (0 = off)")
+        if not (math.isfinite(self.lead_margin) and self.lead_margin > 0):
+            raise ValueError(f"PolicyConfig.lead_margin={self.lead_margin!r} must be a finite distance > 0 (m)")
         if not self.value_clip >= 0:
             raise ValueError(f"PolicyConfig.value_clip={self.value_clip} must be >= 0 (0 = no value clipping)")
         if self.batch % self.minibatches:

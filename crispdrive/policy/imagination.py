@@ -32,6 +32,8 @@ from ..world_model.interface import PolicyWorldModel
 from ..utils.distributed import Dist, batch_sample
 from .actor_critic import ActorCritic, style_tensor
 from .distributions import BetaAction
+from .losses import lead_proximity_penalty
+from ..world_model.road_users import LEAD_MAX
 from .config import BC_STYLES, START_STATES
 from .inputs import observed_measurements, with_observed
 from ..core.style import StyleSpace
@@ -238,14 +240,21 @@ def _beta_sample(alpha: Tensor, beta: Tensor) -> Tensor:
 @torch.no_grad()
 def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
                   horizon: int, policy_input: str, generator: torch.Generator,
-                  obs_measurements: bool = False, rows: slice | None = None) -> Rollout:
+                  obs_measurements: bool = False, rows: slice | None = None, lead_penalty: float = 0.0,
+                  lead_margin: float = 10.0) -> Rollout:
     """`batch` imagined rollouts (start steps and styles drawn from `generator`, the actions' and the priors' noise
     from torch's global generator). `obs_measurements`: the policy also reads the start step's observed m_t, held
     over the horizon (crispdrive.policy.inputs).
 
     `rows`: imagine only these rows of the batch (a torchrun rank's share, inside
     `crispdrive.utils.distributed.batch_shard(batch, rows)`): every draw is made for the whole batch and this
-    rank's rows kept, so the ranks together imagine exactly the rollouts one process would."""
+    rank's rows kept, so the ranks together imagine exactly the rollouts one process would.
+
+    `lead_penalty` > 0 (not in the paper): each imagined step's reward is lowered by
+    `losses.lead_proximity_penalty` of the world model's lead readout of that step (a model with `alpha_lead > 0`)."""
+    if lead_penalty > 0 and getattr(model, "road_head", None) is None:
+        raise ValueError(f"lead_penalty={lead_penalty}: the world model has no lead readout to read the gap from "
+                         "(train it with alpha_lead > 0), or set lead_penalty=0")
     dev = starts.valid.device
     rows = slice(0, batch) if rows is None else rows
     idx = starts.valid[torch.randint(len(starts), (batch,), generator=generator)][rows]
@@ -267,6 +276,9 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     inputs.append(with_observed(select_input(model, dec.features[-1], policy_input), held))
     c_wm = model.style_embedding(alpha_norm)[None].expand(horizon, -1, -1)
     rewards = model.reward(dec.features, c_wm)
+    if lead_penalty > 0:  # the readout's [d_lead / LEAD_MAX, d_near / NEAR_MAX] of the imagined steps
+        d_lead = model.road_head(dec.features)[..., 0].clamp(min=0.0) * LEAD_MAX
+        rewards = rewards - lead_proximity_penalty(d_lead, lead_penalty, lead_margin)
     continues = torch.sigmoid(model.cont(dec.features))
     x = torch.stack(inputs)
     values = ac.value(ac.policy_feature(x, alpha_norm[None]))

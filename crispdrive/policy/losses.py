@@ -278,6 +278,17 @@ def clip_expert_labels(actions: Tensor, clip: float) -> Tensor:
     return actions.clamp(-clip, clip)
 
 
+def lead_proximity_penalty(d_lead: Tensor, weight: float, margin: float) -> Tensor:
+    """The imagined-proximity penalty (not in the paper; docs/design.md) of steps whose predicted distance to the road
+    user ahead is `d_lead` (metres, any shape): weight * max(0, 1 - d_lead / margin) >= 0 — 0 at or beyond `margin`,
+    rising linearly to `weight` at contact. Subtracted from the imagined rewards."""
+    fn = "lead_proximity_penalty"
+    _check_tensor(fn, "d_lead", d_lead)
+    _check_scalar(fn, "weight", weight, 0.0, math.inf)
+    _check_scalar(fn, "margin", margin, 0.0, math.inf, lo_open=True)
+    return weight * torch.clamp(1.0 - d_lead / margin, min=0.0)
+
+
 def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
     """The expert-action term's negative log-likelihood from per-dimension log-densities (..., 2) of the expert's
     actions: both dimensions (steer and throttle/brake), or the steering alone ("steer": the policy imitates where

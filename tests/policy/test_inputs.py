@@ -107,3 +107,41 @@ def test_finetune_inherits_the_input_of_the_ppo_policy(wm_run, tmp_path):
     assert m["updates"] == 1 and m["last"]["rollouts"] == 2
     _, cfg, meta = load_policy(run)
     assert meta["stage"] == "grpo" and cfg.obs_measurements
+
+
+def test_the_imagined_proximity_penalty_lowers_exactly_the_close_steps(wm_run):
+    from crispdrive.policy.losses import lead_proximity_penalty
+    from crispdrive.world_model.road_users import LEAD_MAX
+
+    model = load_world_model(wm_run / "world_model").eval()
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    ac = build_actor_critic(model, get_preset("debug"))
+
+    def roll(**kw):
+        torch.manual_seed(0)
+        return imagine_batch(model, ac, st, StyleSpace(), 6, 3, "features", torch.Generator().manual_seed(0), **kw)
+
+    plain, charged = roll(), roll(lead_penalty=2.0, lead_margin=LEAD_MAX)  # a margin every gap is inside
+    assert torch.equal(plain.actions, charged.actions)  # the same rollouts: only their rewards change
+    with torch.no_grad():  # the rewards of steps 1..tau come from those steps' features (the policy's inputs here)
+        d_lead = model.road_head(plain.inputs[1:])[..., 0].clamp(min=0.0) * LEAD_MAX
+    expect = lead_proximity_penalty(d_lead, 2.0, LEAD_MAX)
+    assert (expect > 0).any()
+    torch.testing.assert_close(plain.rewards - charged.rewards, expect, rtol=1e-5, atol=1e-5)
+    # the pure function: 0 beyond the margin, the weight at contact, linear between
+    d = torch.tensor([0.0, 5.0, 10.0, 20.0])
+    assert torch.allclose(lead_proximity_penalty(d, 4.0, 10.0), torch.tensor([4.0, 2.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="margin=0"):
+        lead_proximity_penalty(d, 1.0, 0.0)
+
+
+def test_the_proximity_penalty_needs_the_lead_readout(wm_run):
+    model = load_world_model(wm_run / "world_model").eval()
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    ac = build_actor_critic(model, get_preset("debug"))
+    model.road_head = None  # a world model trained with alpha_lead = 0
+    with pytest.raises(ValueError, match="lead_penalty=1.0: the world model has no lead readout"):
+        imagine_batch(model, ac, st, StyleSpace(), 6, 3, "features", torch.Generator().manual_seed(0),
+                      lead_penalty=1.0)
+    with pytest.raises(ValueError, match="lead_penalty=-1"):
+        get_preset("debug").override(lead_penalty=-1)
