@@ -19,6 +19,7 @@ from torch import Tensor, nn
 NUM_COMMANDS = 6
 D_MEAS = 3 + NUM_COMMANDS
 MEAS_KEYS = ("speed", "command", "target_point")
+SPEED_SCALE = 10.0  # m/s per unit of the vector's speed entry
 
 
 def measurement_vector(speed: Tensor, command: Tensor, target_point: Tensor) -> Tensor:
@@ -36,7 +37,7 @@ def measurement_vector(speed: Tensor, command: Tensor, target_point: Tensor) -> 
     for name, t in (("speed", speed), ("target_point", target_point)):
         if not torch.isfinite(t.float()).all():
             raise ValueError(f"measurements: {name} contains NaN or infinity")
-    return torch.cat([speed.float()[..., None] / 10.0, (target_point.float() / 20.0).clamp(-3, 3),
+    return torch.cat([speed.float()[..., None] / SPEED_SCALE, (target_point.float() / 20.0).clamp(-3, 3),
                       F.one_hot(cmd, NUM_COMMANDS).float()], -1)
 
 

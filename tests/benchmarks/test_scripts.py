@@ -383,3 +383,19 @@ def test_bench_bench2drive(tmp_path):
     for k in ("preprocess_ms", "preprocess_naive_ms", "preprocess_jpeg20_ms", "route_ms", "import_frames_per_s"):
         assert math.isfinite(out[k]) and out[k] > 0, k
     assert json.loads(out_json.read_text())["threads"] == 1
+
+
+def test_action_response(wm_run, tmp_path):
+    out_json = tmp_path / "resp.json"
+    out = load_script("action_response").main(["--wm", str(wm_run / "world_model"), "--starts", "16", "--near", "40",
+                                               "--min-speed", "0", "--json", str(out_json)])
+    (run,) = out["runs"]
+    g = run["groups"]["all"]
+    assert g["n"] == 16 and run["start_states"] > 0
+    for name in ("full brake", "coast", "full throttle"):
+        assert all(math.isfinite(v) for v in g[name].values()), name
+        assert g[name]["gap_3s_median_m"] >= 0  # a distance (the readout clamped at 0)
+    assert math.isfinite(g["throttle_minus_brake_gap_3s_m"])
+    assert json.loads(out_json.read_text())["runs"][0]["groups"]["all"]["n"] == 16
+    with pytest.raises(SystemExit):
+        load_script("action_response").main(["--wm", str(wm_run / "nothing")])

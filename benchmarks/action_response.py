@@ -1,0 +1,101 @@
+"""Does the imagined world answer the ego's action the way the real one does? The gap to the road user ahead and the
+ego's speed, imagined under full brake, coasting and full throttle from the same observed states.
+
+    python benchmarks/action_response.py --wm RUN/world_model [--wm OTHER/world_model ...] [--starts 1024]
+                                         [--near 15] [--min-speed 2] [--json F]
+
+Each world model must have the lead readout (`alpha_lead > 0`, `world_model/road_users.py`) and the measurement
+head. Start states are drawn (seeded) from the policy's start-state table of its own training episodes
+(`StartStates`, 8 observed steps of context, as PPO starts); from each the world model imagines 6 model steps (3 s at
+2 Hz) with the action held at steer 0 and throttle/brake -1 (full brake), 0 (coast) or +1 (full throttle), and reads
+its lead readout (the distance to the road user ahead in the ego's corridor) and its decoded speed at 1 s and 3 s.
+Reported for all starts and for the starts that matter for a collision: a road user within `--near` m ahead (by the
+readout at the start) and the ego moving faster than `--min-speed` m/s (recorded). In the real world, from such a
+start, throttle closes the gap faster than braking; a world model that answers throttle with a *wider* gap has
+learnt what the expert's data correlates (it accelerates when the road ahead is clear), not what the action does —
+and PPO in its imagination learns to accelerate towards the car ahead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from crispdrive.policy.imagination import StartStates  # noqa: E402
+from crispdrive.world_model.checkpoint import load_world_model, policy_latents  # noqa: E402
+from crispdrive.world_model.measurements import SPEED_SCALE  # noqa: E402
+from crispdrive.world_model.road_users import LEAD_MAX  # noqa: E402
+
+ACTIONS = {"full brake": -1.0, "coast": 0.0, "full throttle": 1.0}
+CONTEXT, HORIZON = 8, 6
+
+
+def response(wm: Path, starts: int, near: float, min_speed: float, seed: int = 1, max_steps: int = 20_000) -> dict:
+    model = load_world_model(wm).eval()
+    if getattr(model, "road_head", None) is None or getattr(model, "meas_head", None) is None:
+        raise SystemExit(f"--wm {wm}: the world model needs its lead readout (alpha_lead > 0) and measurement head")
+    st = StartStates.build(model, policy_latents(wm), CONTEXT, max_steps=max_steps)
+    out: dict = {"wm": str(wm), "start_states": len(st), "groups": {}}
+    with torch.no_grad():
+        idx = st.valid[torch.randint(len(st), (starts,), generator=torch.Generator().manual_seed(seed))]
+        traj = st.gather(idx)
+        d0 = model.road_head(model.decision_features(traj)[-1])[..., 0].clamp(min=0.0) * LEAD_MAX
+        groups = {"all": torch.ones_like(d0, dtype=torch.bool),
+                  f"lead within {near:g} m, moving > {min_speed:g} m/s": (d0 < near) & (st.speed[idx] > min_speed)}
+        for label, sel in groups.items():
+            out["groups"][label] = {"n": int(sel.sum()), "start_gap_median_m": float(d0[sel].median())
+                                    if sel.any() else None}
+        for name, thr in ACTIONS.items():
+            torch.manual_seed(seed)  # the same prior noise under every action
+            acts = torch.zeros(HORIZON, len(idx), 2)
+            acts[..., 1] = thr
+            dec = model.imagine(traj, CONTEXT - 1, HORIZON, actions=acts, context=CONTEXT)
+            gap = model.road_head(dec.features)[..., 0].clamp(min=0.0) * LEAD_MAX  # a distance: >= 0
+            speed = model.meas_head(dec.features)[..., 0] * SPEED_SCALE
+            for label, sel in groups.items():
+                if not sel.any():
+                    continue
+                out["groups"][label][name] = {
+                    "gap_1s_median_m": float(gap[1][sel].median()), "gap_3s_median_m": float(gap[-1][sel].median()),
+                    "speed_1s_mean_ms": float(speed[1][sel].mean()), "speed_3s_mean_ms": float(speed[-1][sel].mean())}
+    for g in out["groups"].values():  # the sign that matters: throttle minus brake, in gap after 3 s
+        if "full throttle" in g:
+            g["throttle_minus_brake_gap_3s_m"] = g["full throttle"]["gap_3s_median_m"] - g["full brake"]["gap_3s_median_m"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--wm", type=Path, action="append", required=True, help="a world_model directory (repeatable)")
+    ap.add_argument("--starts", type=int, default=1024, help="start states drawn (1024)")
+    ap.add_argument("--near", type=float, default=15.0, help="m: the close-lead group's gap at the start (15)")
+    ap.add_argument("--min-speed", type=float, default=2.0, help="m/s: the close-lead group's recorded speed (2)")
+    ap.add_argument("--max-steps", type=int, default=20_000, help="dataset steps the start-state table reads")
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    a = ap.parse_args(argv)
+    if a.starts < 1 or a.near <= 0 or a.min_speed < 0 or a.max_steps < CONTEXT:
+        ap.error("--starts >= 1, --near > 0, --min-speed >= 0 and --max-steps >= 8")
+    for wm in a.wm:
+        if not (wm / "ckpt").is_dir():
+            ap.error(f"--wm {wm}: no trained world model there (expected {wm / 'ckpt'})")
+    torch.set_num_threads(1)
+    res = {"runs": [response(wm, a.starts, a.near, a.min_speed, max_steps=a.max_steps) for wm in a.wm]}
+    for r in res["runs"]:
+        print(r["wm"])
+        for label, g in r["groups"].items():
+            line = "  ".join(f"{n}: gap {g[n]['gap_3s_median_m']:.1f} m, speed {g[n]['speed_3s_mean_ms']:.1f} m/s"
+                             for n in ACTIONS if n in g)
+            print(f"  {label} (n={g['n']}, start gap {g['start_gap_median_m']}): after 3 s  {line}")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
