@@ -106,14 +106,15 @@ def cmd_collect(args) -> int:
     _check_counts(args, "--episodes", "--workers", "--max-steps")
     _check_out_dir(args.out)
     for flag, v in (("--perturb", args.perturb), ("--brake-perturb", args.brake_perturb),
-                    ("--inattention", args.inattention)):
+                    ("--inattention", args.inattention), ("--surge", args.surge)):
         if not 0.0 <= v <= 1.0:  # also NaN
             raise ValueError(f"{flag} {v!r}: a chance per step, in [0, 1]")
     cfg = CollectConfig(episodes=args.episodes, scenarios=tuple(parse_scenarios(args.scenarios)),
                         seed_start=args.seed_start, workers=args.workers, record_semantic=args.semantic,
                         max_steps=args.max_steps, sim=_sim_config(args),
                         expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb,
-                                            brake_prob=args.brake_perturb, inattentive_prob=args.inattention),
+                                            brake_prob=args.brake_perturb, inattentive_prob=args.inattention,
+                                            surge_prob=args.surge),
                         expert_styles=args.expert_styles)
     t0 = time.time()
     results = collect(args.out, cfg, progress=not args.quiet, backend=_backend(args))
@@ -323,6 +324,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="chance per step, while a road user is close ahead, of an inattention burst (1.5-4 s "
                         "keeping lane and speed, blind to it: the data gets collisions and late recoveries; the "
                         "label stays the expert's decision)")
+    c.add_argument("--surge", type=float, default=0.0,
+                   help="chance per step, while a road user is close ahead, of a surge burst (0.8-2.5 s of throttle "
+                        "towards it: the data's examples of what throttle does to the gap; the label stays the "
+                        "expert's decision; default 0)")
     c.add_argument("--expert-styles", choices=("none", "uniform"), default="none",
                    help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
                         "episode; the policy's expert-action term imitates it in that style)")

@@ -137,7 +137,8 @@ JOB_FIELDS = ("episodes", "scenarios", "seed_start", "workers")  # which jobs ru
 SETTING_FLAGS = {"record_semantic": "--semantic", "max_steps": "--max-steps", "expert_styles": "--expert-styles",
                  "sim.image_width": "--image-size", "sim.image_height": "--image-size", "sim.num_cameras": "--cameras",
                  "sim.rig": "--rig", "expert.noise_std": "--noise", "expert.perturb_prob": "--perturb",
-                 "expert.brake_prob": "--brake-perturb", "expert.inattentive_prob": "--inattention"}
+                 "expert.brake_prob": "--brake-perturb", "expert.inattentive_prob": "--inattention",
+                 "expert.surge_prob": "--surge"}
 
 
 def collect_settings(cfg: CollectConfig) -> dict:

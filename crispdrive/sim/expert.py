@@ -50,6 +50,13 @@ class ExpertConfig:
     # expert's decision
     inattentive_prob: float = 0.0
     inattentive_steps: tuple[int, int] = (15, 40)
+    # chance per step, while a road user is within INATTENTIVE_RANGE m ahead, of starting a surge burst: the executed
+    # pedal held at +surge_level for surge_steps, so the car closes on the road user ahead — the data's only examples
+    # of throttle *towards* a lead (the expert accelerates when the road ahead is clear, and a world model learns that
+    # correlation as "throttle opens the gap": benchmarks/action_response.py); the label stays the expert's decision
+    surge_prob: float = 0.0
+    surge_steps: tuple[int, int] = (8, 25)
+    surge_level: float = 0.8
     lane_shift_rate: float = 0.22  # metres of planned lateral offset per control step
     margin: float = 0.35  # lateral clearance added to the corridor half-width
     style: float | None = None  # driving style s in [0, 1] (`driving_style`); None = 0.5, the expert unchanged
@@ -58,7 +65,7 @@ class ExpertConfig:
         if self.style is not None:
             check_expert_style(self.style)
         # `not (lo <= v <= hi)` also refuses NaN, which every comparison answers False (a NaN noise turned it off)
-        for name in ("perturb_prob", "brake_prob", "brake_level", "inattentive_prob"):
+        for name in ("perturb_prob", "brake_prob", "brake_level", "inattentive_prob", "surge_prob", "surge_level"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
         if not 0.0 <= self.noise_std < float("inf"):
@@ -67,7 +74,7 @@ class ExpertConfig:
             v = getattr(self, name, 0.0)
             if not -float("inf") < v < float("inf"):
                 raise ValueError(f"ExpertConfig.{name}={v!r} must be a finite number")
-        for name in ("perturb_steps", "brake_steps", "inattentive_steps"):
+        for name in ("perturb_steps", "brake_steps", "inattentive_steps", "surge_steps"):
             lo, hi = getattr(self, name)
             if not 1 <= lo < hi:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r}: need 1 <= low < high (steps)")
@@ -129,6 +136,7 @@ class Expert:
         self.burst_steer = 0.0
         self.brake_left = 0
         self.inattentive_left = 0
+        self.surge_left = 0
         self.inattentive_hold = (0.0, 0.0)  # (lateral offset, speed) held while inattentive
         self.lead_gap = None  # the gap to the road user the expert follows (None: nothing ahead), set by act()
         self.block_gap = None  # the distance to a static blocker in the un-shifted lane (overtaking scenarios)
@@ -159,6 +167,7 @@ class Expert:
             self._restore_plan(plan)
         a = self._inattentive(world, path, a)
         a = self._perturb(a)
+        a = self._surge(a)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     # ------------------------------------------------------------------------------------------ geometry
@@ -558,6 +567,21 @@ class Expert:
         shift, speed = self.inattentive_hold
         accel = float(np.clip(1.5 * (speed - ego.speed), -2.0, 2.0))
         return np.array([self._pursuit(world, path, shift), accel / (ego.max_accel if accel >= 0 else ego.max_brake)])
+
+    def _surge(self, a: np.ndarray) -> np.ndarray:
+        """A surge burst holds the executed pedal at +surge_level (steering unchanged). One may start only while a
+        road user is within INATTENTIVE_RANGE ahead and no brake burst runs; no number is drawn with surge_prob = 0
+        (older collections replay bit for bit)."""
+        c = self.cfg
+        if self.surge_left == 0 and c.surge_prob > 0 and self.brake_left == 0 and self.lead_gap is not None \
+                and self.lead_gap < INATTENTIVE_RANGE and self.rng.random() < c.surge_prob:
+            self.surge_left = int(self.rng.integers(*c.surge_steps))
+        if self.surge_left == 0:
+            return a
+        self.surge_left -= 1
+        a = a.copy()
+        a[1] = c.surge_level
+        return a
 
     def _perturb(self, a: np.ndarray) -> np.ndarray:
         c = self.cfg

@@ -149,3 +149,43 @@ def test_inattention_starts_only_with_something_ahead():
     first = next((k for k, (_, _, on) in enumerate(rows) if on), len(rows))
     for (a, _, _), (b, _, _) in zip(plain[:first], rows[:first]):
         np.testing.assert_array_equal(a, b)
+
+
+def test_surge_bursts_close_on_the_car_ahead_the_label_does_not():
+    """A surge burst holds the executed pedal at +surge_level while a road user is close ahead; the label stays the
+    expert's decision (it does not accelerate into the car), the gap closes faster than the attentive expert's, and
+    with surge_prob = 0 nothing changes (no number drawn)."""
+    def drive(cfg, steps=120):
+        env = make_env("HardBrake", render_cameras=False)
+        try:
+            env.reset(seed=0)
+            world = env.unwrapped.world
+            expert = Expert(cfg)
+            expert.reset(world, 0)
+            rows = []
+            for _ in range(steps):
+                a = expert.act(world)
+                rows.append((a.copy(), expert.clean_action.copy(), expert.surge_left > 0 or a[1] == cfg.surge_level,
+                             expert.lead_gap))
+                _, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    break
+            return rows
+        finally:
+            env.close()
+
+    cfg = ExpertConfig(surge_prob=1.0, surge_steps=(20, 21))
+    rows = drive(cfg)
+    burst = [r for r in rows if r[2]]
+    assert len(burst) >= 10
+    assert all(float(a[1]) == pytest.approx(cfg.surge_level) for a, _, _, _ in burst)
+    assert min(float(lab[1]) for _, lab, _, _ in burst) < float(cfg.surge_level) - 0.3  # the label brakes/eases
+    assert all(g is not None and g < 20.0 for *_, g in burst[:1])  # it started with a road user close ahead
+    plain = drive(ExpertConfig())
+    zero = drive(ExpertConfig(surge_prob=0.0))
+    for (a, *_), (b, *_) in zip(plain, zero):
+        np.testing.assert_array_equal(a, b)
+    gaps = lambda rs: [g for *_, g in rs if g is not None]  # noqa: E731
+    assert min(gaps(rows)) < min(gaps(plain))
+    with pytest.raises(ValueError, match="surge_prob"):
+        ExpertConfig(surge_prob=1.5)
