@@ -252,7 +252,7 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
 
     `lead_penalty` > 0 (not in the paper): each imagined step's reward is lowered by
     `losses.lead_proximity_penalty` of the world model's lead readout of that step (a model with `alpha_lead > 0`)."""
-    if lead_penalty > 0 and getattr(model, "road_head", None) is None:
+    if lead_penalty > 0 and model.road_head is None:
         raise ValueError(f"lead_penalty={lead_penalty}: the world model has no lead readout to read the gap from "
                          "(train it with alpha_lead > 0), or set lead_penalty=0")
     dev = starts.valid.device

@@ -36,6 +36,9 @@ class PolicyWorldModel(Protocol):
     encoder: nn.Module
     reward: nn.Module
     cont: nn.Module
+    # the lead / nearest readout of the features (None unless alpha_lead > 0; road_users.py): the imagined-proximity
+    # penalty reads the imagined gap from it
+    road_head: nn.Module | None
 
     def observe_batch(self, batch: dict) -> Any: ...
 
