@@ -115,9 +115,21 @@ def cmd_collect(args) -> int:
                         expert=ExpertConfig(noise_std=args.noise, perturb_prob=args.perturb,
                                             brake_prob=args.brake_perturb, inattentive_prob=args.inattention,
                                             surge_prob=args.surge),
-                        expert_styles=args.expert_styles)
+                        expert_styles=args.expert_styles, driver=args.agent or "expert")
+    make_driver = None
+    if cfg.driver != "expert":
+        import functools
+
+        from ..agents import make_agent
+
+        probe = make_agent(cfg.driver)  # a bad spec is refused here, naming the forms, before any worker starts
+        if probe.privileged:
+            raise ValueError(f"--agent {cfg.driver}: a privileged agent; the expert drives by default (leave --agent "
+                             "out), other drivers must be camera-only agents")
+        probe.close()
+        make_driver = functools.partial(make_agent, cfg.driver)
     t0 = time.time()
-    results = collect(args.out, cfg, progress=not args.quiet, backend=_backend(args))
+    results = collect(args.out, cfg, progress=not args.quiet, backend=_backend(args), make_driver=make_driver)
     steps = sum(r["steps"] for r in results)
     print(f"collected {len(results)} new episodes ({steps} steps) into {args.out} in {time.time() - t0:.1f} s")
     for r in results:
@@ -331,9 +343,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--expert-styles", choices=("none", "uniform"), default="none",
                    help="uniform: the expert drives each episode in its own style s ~ U[0, 1] (recorded in the "
                         "episode; the policy's expert-action term imitates it in that style)")
+    c.add_argument("--agent", default=None,
+                   help="a camera-only agent drives instead of the expert (a policy run RUN#ppo, sb3:PATH, onnx:FILE) "
+                        "while the expert labels every step: the recorded action is the agent's, the imitation label "
+                        "the expert's (the world model's examples of actions that are not the expert's reaction)")
     c.add_argument("--quiet", action="store_true")
     _add_backend_args(c, "episodes")
-    _add_sim_args(c)
+    _add_sim_args(c, size_of_run=True)
     c.set_defaults(fn=cmd_collect)
 
     n = sub.add_parser("snapshot", help="write a PNG of the camera views, masks and BEV of a scenario")

@@ -18,17 +18,27 @@ cancels the queued jobs, ends the workers (the episodes in flight are lost, neve
 `expert_styles="uniform"` has the expert drive each episode in its own style s ~ U[0, 1], drawn from the
 (scenario, seed) pair so a resumed or re-run collection draws the same; the episode's meta records it as
 `expert_style` (None: the unchanged expert) for the policy's style-conditioned expert-action term.
+
+`driver` (default "expert") names who drives. Any other value is an agent spec (`crispdrive.eval.agents.make_agent`:
+a policy run `RUN#ppo`, `sb3:PATH`, `onnx:FILE`, ...): that camera-only agent drives every episode in the episode's
+style (moderate, 0.5, when the expert's is None) while the expert rides along unseen, so `action` is the agent's and
+`expert_action` is the expert's decision in the state the agent reached (a DAgger-style label). These are the
+world model's examples of what actions that are not the expert's reaction to the scene do to the road ahead
+(issue 19). This package cannot build agents (evaluation is above it): `collect` takes the factory, `make_driver`,
+from its caller; `driver` is the spec recorded in the directory's settings and in each episode's meta.
 """
 
 from __future__ import annotations
 
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from ..core.agent import Agent, CameraObservation
 from ..sim.config import SimConfig
 from ..sim.expert import Expert, ExpertConfig
 from ..sim.scenarios import parse_scenarios
@@ -40,6 +50,8 @@ from .format import (cleanup_partial, episode_identity, open_dataset, scan_episo
                      write_episode)
 
 EXPERT_STYLES = ("none", "uniform")
+EXPERT_DRIVER = "expert"
+DEFAULT_AGENT_STYLE = 0.5  # an agent driver's style when the episode has no expert style (moderate)
 
 
 @dataclass(frozen=True)
@@ -54,8 +66,12 @@ class CollectConfig:
     expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(noise_std=0.05, perturb_prob=0.02,
                                                                       brake_prob=0.004, inattentive_prob=0.05))
     expert_styles: str = "none"  # "uniform": each episode's expert drives in its own style s ~ U[0, 1]
+    driver: str = EXPERT_DRIVER  # or an agent spec: that agent drives, the expert labels (module docstring)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.driver, str) or not self.driver.strip():
+            raise ValueError(f"driver={self.driver!r}: 'expert' or an agent spec (a policy run RUN#ppo, sb3:PATH, "
+                             "onnx:FILE)")
         if self.expert_styles not in EXPERT_STYLES:
             raise ValueError(f"expert_styles={self.expert_styles!r}; allowed: {', '.join(EXPERT_STYLES)}")
         if self.episodes < 1:
@@ -86,11 +102,17 @@ def episode_style(scenario: str, seed: int, cfg: CollectConfig) -> float | None:
     return round(float(rng.uniform()), 3)
 
 
-def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = None) -> dict:
-    """Drive one route with the expert; write it under `out` (if given) and return a summary."""
+def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = None,
+                driver: Agent | None = None) -> dict:
+    """Drive one route with the expert, or with `driver` (an agent, required when `cfg.driver` is not "expert") as
+    the expert labels each step; write it under `out` (if given) and return a summary."""
     from ..sim import make_env
     from .recorder import EpisodeRecorder
 
+    if driver is None and cfg.driver != EXPERT_DRIVER:
+        raise ValueError(f"driver={cfg.driver!r}: run_episode needs that agent (driver=...)")
+    if driver is not None and cfg.driver == EXPERT_DRIVER:
+        raise ValueError("run_episode(driver=...) with driver='expert': name the agent's spec in CollectConfig.driver")
     env = make_env(scenario, config=cfg.sim, render_semantic=cfg.record_semantic or cfg.sim.render_semantic)
     try:
         obs, info = env.reset(seed=seed)
@@ -98,13 +120,23 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
         expert_cfg = replace(cfg.expert, style=episode_style(scenario, seed, cfg))
         expert = Expert(expert_cfg)
         expert.reset(world, seed)
+        agent_style = None
+        if driver is not None:
+            agent_style = DEFAULT_AGENT_STYLE if expert_cfg.style is None else float(expert_cfg.style)
+            driver.setup(agent_style)
+            driver.reset(f"{scenario}/{seed}", seed)
+            extr, intr = env.unwrapped.rig.extrinsics(), env.unwrapped.rig.intrinsics()
         rec = EpisodeRecorder(env, record_semantic=cfg.record_semantic)
         rec.start(obs, info)
         terminated = truncated = False
         steps = 0
         t0 = time.perf_counter()
         while not (terminated or truncated):
-            action = expert.act(world)
+            action = expert.act(world)  # the expert decides every step: its state stays current, its label is kept
+            if driver is not None:
+                cam = CameraObservation(obs["images"], extr, intr, float(obs["speed"][0]), int(obs["command"]),
+                                        obs["target_point"], world.time)
+                action = np.clip(np.nan_to_num(np.asarray(driver.act(cam), np.float32), nan=0.0), -1.0, 1.0)
             obs, reward, terminated, truncated, info = env.step(action)
             rec.step(action, obs, reward, info, expert_action=expert.clean_action)
             steps += 1
@@ -117,6 +149,7 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
         meta = {"scenario": scenario, "seed": int(seed), "abilities": list(world.scenario.abilities),
                 "route_completion": float(info["route"]["completion"]), "end_reason": reason,
                 "expert": asdict(expert_cfg), "expert_style": expert_cfg.style,
+                "driver": cfg.driver, "driver_style": agent_style,
                 "description": world.scenario.description}
         episode = rec.finish(terminated=terminated, meta=meta)
         path = write_episode(out, episode) if out is not None else None
@@ -128,8 +161,26 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
 
 
 def _worker(args):
-    scenario, seed, cfg, out = args
-    return run_episode(scenario, seed, cfg, out)
+    scenario, seed, cfg, out, make_driver = args
+    if make_driver is None:
+        return run_episode(scenario, seed, cfg, out)
+    _one_thread()
+    driver = make_driver()
+    try:
+        return run_episode(scenario, seed, cfg, out, driver=driver)
+    finally:
+        driver.close()
+
+
+def _one_thread() -> None:
+    """An agent driver runs one torch thread per worker process (as evaluation's workers do): N workers x the default
+    thread count on N cores oversubscribes the CPU."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
 
 
 # ------------------------------------------------------------------------------------------- the directory's settings
@@ -138,7 +189,7 @@ SETTING_FLAGS = {"record_semantic": "--semantic", "max_steps": "--max-steps", "e
                  "sim.image_width": "--image-size", "sim.image_height": "--image-size", "sim.num_cameras": "--cameras",
                  "sim.rig": "--rig", "expert.noise_std": "--noise", "expert.perturb_prob": "--perturb",
                  "expert.brake_prob": "--brake-perturb", "expert.inattentive_prob": "--inattention",
-                 "expert.surge_prob": "--surge"}
+                 "expert.surge_prob": "--surge", "driver": "--agent"}
 
 
 def collect_settings(cfg: CollectConfig) -> dict:
@@ -174,11 +225,16 @@ def _on_disk(out: Path) -> set[tuple]:
 
 
 def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
-            backend: BackendSpec | str | None = None) -> list[dict]:
+            backend: BackendSpec | str | None = None, make_driver: Callable[[], Agent] | None = None) -> list[dict]:
     """Collect `cfg.episodes` episodes into `out` on `backend` (default local; `crispdrive.utils.backends`); returns
-    one summary per episode written in this call. Ctrl-C raises `Interrupted` (a KeyboardInterrupt) once the workers
-    are gone; the finished episodes stay."""
+    one summary per episode written in this call. `make_driver` (a picklable factory, e.g.
+    `functools.partial(crispdrive.agents.make_agent, cfg.driver)`) builds the agent that drives in each worker; it is
+    required exactly when `cfg.driver` is not "expert". Ctrl-C raises `Interrupted` (a KeyboardInterrupt) once the
+    workers are gone; the finished episodes stay."""
     backend = check_backend(backend)
+    if (make_driver is None) != (cfg.driver == EXPERT_DRIVER):
+        raise ValueError(f"driver={cfg.driver!r}: collect(make_driver=...) builds the agent that drives, and is "
+                         "required exactly when the driver is not 'expert'")
     out = Path(out)
     check_collect_settings(out, cfg)
     cleanup_partial(out)
@@ -192,7 +248,7 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
         bar = tqdm(total=len(jobs), desc="collect", unit="ep")
     try:
         with make_backend(backend, cfg.workers, what="collection") as pool:
-            for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out)) for sc, sd in jobs]):
+            for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out), make_driver) for sc, sd in jobs]):
                 results.append(summary)
                 if bar:
                     bar.update(1)

@@ -128,6 +128,16 @@ def test_demo_runs_the_whole_pipeline_at_debug_scale(tmp_path, capsys):
     assert pair is None or (pair["routes"] == 1 and "collided on" in (out / "summary.md").read_text())
     for stage in ("world_model", "policy", "grpo"):
         assert (out / "run" / stage / "ckpt" / "latest.json").exists()
+    # the learned agent drives a collection (the expert labels); the cameras default to its world model's resolution
+    from crispdrive.data.format import read_episode, scan_episodes
+    from crispdrive.world_model.checkpoint import run_image_size
+
+    agent = f"{out / 'run'}#ppo"
+    assert main(["collect", "--episodes", "1", "--scenarios", "CutIn", "--out", str(tmp_path / "onpolicy"),
+                 "--agent", agent, "--max-steps", "12", "--quiet"]) == 0
+    (rec,) = scan_episodes(tmp_path / "onpolicy")
+    ep = read_episode(rec.path)
+    assert rec.meta["driver"] == agent and ep.steps["images"].shape[2] == run_image_size(out / "run")
 
 
 def test_console_script_runs():

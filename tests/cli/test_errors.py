@@ -106,3 +106,12 @@ def test_evaluate_renders_at_the_agent_runs_resolution(tmp_path):
     assert _sim_config(args).image_width == 128
     assert _sim_config(argparse.Namespace(**{**vars(args), "agent": "expert"})).image_width == 64
     assert _sim_config(argparse.Namespace(**{**vars(args), "image_size": 96})).image_width == 96  # the flag wins
+
+
+@pytest.mark.parametrize("agent,words", [("no/such/run", "unknown agent 'no/such/run'"),
+                                         ("sb3:/no/such.zip", "sb3:/no/such.zip")])
+def test_collect_with_an_agent_that_does_not_exist_is_one_line(tmp_path, capsys, agent, words):
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "d"), "--agent", agent]) == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "d").exists()  # refused before the collection directory was made

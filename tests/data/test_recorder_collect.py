@@ -234,3 +234,73 @@ def test_expert_styles_per_episode_are_drawn_from_the_job_and_recorded(tmp_path)
     assert episode_style("CutIn", 0, plain) is None
     with pytest.raises(ValueError, match="expert_styles='sometimes'"):
         CollectConfig(expert_styles="sometimes")
+
+
+class _BrakingAgent:
+    """A camera-only agent that brakes gently and records what it was shown (run_episode's driver)."""
+
+    name = "braking"
+    privileged = False
+    needs_images = True
+
+    def __init__(self):
+        self.styles, self.shapes, self.resets = [], [], []
+
+    def setup(self, style=None):
+        self.styles.append(style)
+
+    def reset(self, route_id, seed):
+        self.resets.append((route_id, seed))
+
+    def act(self, obs):
+        self.shapes.append(obs.images.shape)
+        return np.array([0.0, -0.4], np.float32)
+
+    def close(self):
+        pass
+
+
+def test_an_agent_drives_and_the_expert_labels():
+    """With an agent driver the recorded action is the agent's and the label the expert's decision in the state the
+    agent reached; the agent sees the rig's cameras and drives in the episode's style (moderate without one)."""
+    agent = _BrakingAgent()
+    cfg = CollectConfig(sim=SMALL, max_steps=25, driver="braking", expert=ExpertConfig(noise_std=0.0, perturb_prob=0.0))
+    r = run_episode("CutIn", 2, cfg, driver=agent)
+    assert r["steps"] == 25 and agent.styles == [0.5] and agent.resets == [("CutIn/2", 2)]
+    assert agent.shapes[0] == (SMALL.num_cameras, 32, 32, 3) and len(agent.shapes) == 25
+    styled = replace(cfg, expert_styles="uniform")
+    from crispdrive.data.collect import episode_style
+
+    run_episode("CutIn", 2, styled, driver=agent)
+    assert agent.styles[-1] == episode_style("CutIn", 2, styled)
+    with pytest.raises(ValueError, match="needs that agent"):
+        run_episode("CutIn", 2, cfg)
+    with pytest.raises(ValueError, match="driver='expert'"):
+        run_episode("CutIn", 2, CollectConfig(sim=SMALL, max_steps=5), driver=agent)
+    with pytest.raises(ValueError, match="driver=''"):
+        CollectConfig(driver="")
+
+
+def test_collect_with_an_agent_records_its_actions_and_refuses_another_driver(tmp_path):
+    import functools
+
+    from crispdrive.agents import make_agent
+
+    cfg = CollectConfig(episodes=2, scenarios=("HardBrake", "CutIn"), sim=SMALL, max_steps=20, driver="constant",
+                        expert=ExpertConfig(noise_std=0.0, perturb_prob=0.0))
+    with pytest.raises(ValueError, match="make_driver"):
+        collect(tmp_path, cfg, progress=False)
+    collect(tmp_path, cfg, progress=False, make_driver=functools.partial(make_agent, "constant"))
+    recs = scan_episodes(tmp_path)
+    assert len(recs) == 2
+    for rec in recs:
+        ep = read_episode(rec.path)
+        assert rec.meta["driver"] == "constant" and rec.meta["driver_style"] == 0.5
+        np.testing.assert_allclose(ep.steps["action"][:-1], np.tile([0.0, 0.3], (20, 1)), atol=1e-6)
+        assert np.abs(ep.steps["expert_action"][:-1] - ep.steps["action"][:-1]).max() > 0.05  # the expert's own
+    with pytest.raises(ValueError, match="--agent"):  # a rerun with another driver into the same directory
+        collect(tmp_path, replace(cfg, driver="lane-keep"), progress=False,
+                make_driver=functools.partial(make_agent, "lane-keep"))
+    with pytest.raises(ValueError, match="make_driver"):
+        collect(tmp_path / "x", replace(cfg, driver="expert"), progress=False,
+                make_driver=functools.partial(make_agent, "constant"))
