@@ -28,12 +28,33 @@ def _stage_config(path: Path) -> dict:
     return d
 
 
+def _config_class(stage: str):
+    if stage == "world_model":
+        from ..world_model.config import WorldModelConfig
+
+        return WorldModelConfig
+    from ..policy.config import PolicyConfig
+
+    return PolicyConfig
+
+
+def _sectioned(stage: str, record: dict) -> dict:
+    """A stage's stored config in this version's sections (a run stored flat, before the sections, reads through
+    the config's FLAT_KEYS); as stored when this version cannot read it (another version's fields)."""
+    try:
+        return json.loads(json.dumps(_config_class(stage).from_record(record).to_dict()))
+    except (TypeError, ValueError):
+        return record
+
+
 def resolved_configs(run: Path) -> dict[str, dict]:
-    """{stage: resolved config} of a run directory's stages (RUN/<stage>/config.json), or {"experiment": ...} of an
-    experiment directory (OUT/experiment.json). ValueError naming the directory when it holds neither."""
+    """{stage: resolved config} of a run directory's stages (RUN/<stage>/config.json, in sections), or
+    {"experiment": ...} of an experiment directory (OUT/experiment.json). ValueError naming the directory when it
+    holds neither."""
     if (run / "experiment.json").is_file():
         return {"experiment": _stage_config(run / "experiment.json")}
-    out = {s: _stage_config(run / s / "config.json") for s in STAGES if (run / s / "config.json").is_file()}
+    out = {s: _sectioned(s, _stage_config(run / s / "config.json")) for s in STAGES
+           if (run / s / "config.json").is_file()}
     if not out:
         raise ValueError(f"{run}: no stage config found (RUN/world_model, RUN/policy or RUN/grpo config.json, or an "
                          "experiment directory's experiment.json)")
@@ -50,12 +71,24 @@ def config_lines(configs: dict[str, dict], against: str | None = None) -> list[s
             presets = _presets(stage)
             if against not in presets:
                 raise ValueError(f"--diff {against!r}: not a preset of the {stage} stage ({', '.join(presets)})")
-            base = json.loads(json.dumps(presets[against].to_dict()))  # as config.json holds it
-        for k, v in cfg.items():
+            base = _dotted(json.loads(json.dumps(presets[against].to_dict())))  # as config.json holds it
+        for k, v in _dotted(cfg).items():
             if base is not None and k in base and base[k] == v:
                 continue
             lines.append(f"{stage}.{k} = {json.dumps(v)}")
     return lines
+
+
+def _dotted(d: dict, prefix: str = "") -> dict:
+    """A nested config record as {"section.field": value} (the `--set` keys); dict-valued fields of a section kept
+    whole only where they hold no dict."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v and prefix == "" and all(not isinstance(x, dict) for x in v.values()):
+            out.update({f"{k}.{kk}": vv for kk, vv in v.items()})
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def cmd_config(args) -> int:

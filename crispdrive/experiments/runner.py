@@ -355,7 +355,8 @@ PPO_FIELDS = {"policy_input", "obs_measurements", "start_states", "hidden", "lay
 # Config fields added after experiment directories existed, with the value they behave as when absent: left out of
 # run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
 ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measurements": False, "bc_dims": "both",
-                "bc_keep_starts": False, "bc_label_clip": 1.0, "bc_style": "auto"}
+                "bc_keep_starts": False, "bc_label_clip": 1.0, "bc_style": "auto", "lead_penalty": 0.0,
+                "lead_margin": 10.0, "lead_gap": "readout"}
 
 
 def _wm_key_dict(cfg) -> dict:
@@ -363,12 +364,12 @@ def _wm_key_dict(cfg) -> dict:
     the style space its reward head learns — new anchors train new world models instead of reusing refused ones."""
     from ..core.style import StyleSpace
 
-    space = StyleSpace()
-    return cfg.to_dict() if space == StyleSpace.legacy() else {**cfg.to_dict(), "style_space": space.record()}
+    space = StyleSpace()  # the flat record (cfg.flat()): the keys of runs made before the configs had sections
+    return cfg.flat() if space == StyleSpace.legacy() else {**cfg.flat(), "style_space": space.record()}
 
 
 def _key_dict(cfg) -> dict:
-    d = cfg.to_dict()
+    d = cfg.flat()  # as _wm_key_dict
     return {k: v for k, v in d.items() if not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
 
 

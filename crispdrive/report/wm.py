@@ -245,8 +245,8 @@ def relevance_scenes(run: Path, data: Path | None, max_scenes: int = 2, seed: in
     cfg = model.cfg
     if not hasattr(model, "relevance") or getattr(cfg, "architecture", "two_branch") != "two_branch":
         raise Skip(f"the run's world model ({getattr(cfg, 'architecture', '?')}) has no relevance decomposition")
-    if cfg.relevance in ("undivided", "split"):
-        raise Skip(f"the run's relevance variant '{cfg.relevance}' has no spatial weights (uniform attention)")
+    if cfg.relevance.kind in ("undivided", "split"):
+        raise Skip(f"the run's relevance variant '{cfg.relevance.kind}' has no spatial weights (uniform attention)")
     pixels = cfg.recon_target == "pixels"
     latents = run / "world_model" / "latents"
     if not pixels and latents.is_dir():
@@ -295,7 +295,7 @@ def relevance_scenes(run: Path, data: Path | None, max_scenes: int = 2, seed: in
             maps = {k: v[step].reshape(g, g) for k, v in rel.items() if v is not None}
             scenes.append(RelevanceScene(scen, rec.seed, rec.path.name, int(grid[step]), _control_hz(rec.meta), bev,
                                          extent,
-                                         maps, yd[step], yt[step], stats, err, cfg.relevance))
+                                         maps, yd[step], yt[step], stats, err, cfg.relevance.kind))
             break
     if not scenes:
         raise Skip("no episode with labelled (distance / TTC relevant) regions to show")

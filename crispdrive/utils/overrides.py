@@ -6,7 +6,11 @@
 no field or does not fit its type fails here, naming the pair, the field's type and the known fields — not later,
 deep inside a model. Value ranges stay with the config's own ``__post_init__``.
 
-    --set steps=500 --set lr=1e-4 --set use_measurements=false --set seeds=0,1,2 --set wm.steps=50
+A config with sections (``crispdrive.utils.sections``: ``WorldModelConfig.vae``, ``PolicyConfig.ppo``, ...) takes
+``section.field=value``, cast by the section field's type, and the flat names of before the sections
+(``vae_steps=2400`` is ``vae.steps=2400``).
+
+    --set steps=500 --set vae.steps=2400 --set encoder.measurements=false --set seeds=0,1,2 --set wm.steps=50
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import math
 import types
 import typing
 from typing import Any
+
+from .sections import dotted_keys, section_types
 
 __all__ = ["parse_overrides", "cast_value"]
 
@@ -104,13 +110,32 @@ def parse_overrides(items: list[str] | None, config: Any, *, flag: str = "--set"
     hints = typing.get_type_hints(cls)
     known = [f.name for f in dataclasses.fields(cls)]
     out: dict[str, Any] = {}
+    parts = section_types(cls)  # fields that are sections of their own (crispdrive.utils.sections)
+    flat = getattr(cls, "FLAT_KEYS", {})
     for item in items or []:
         if not isinstance(item, str) or "=" not in item:
             raise ValueError(f"{flag} {item!r}: expected KEY=VALUE, e.g. {flag} {known[0]}=...")
         key, text = (s.strip() for s in item.split("=", 1))
         name, _, sub = key.partition(".")
+        if name in parts or (not sub and flat.get(name, (None,))[0] is not None):
+            if not sub and name in flat:  # a flat name of before the sections: vae_steps -> vae.steps
+                name, sub = flat[name]
+            if not sub:
+                raise ValueError(f"{flag} {item!r}: {name} is a section; set its fields as {name}.FIELD=VALUE "
+                                 f"({', '.join(f.name for f in dataclasses.fields(parts[name]))})")
+            sec_hints = typing.get_type_hints(parts[name])
+            if sub not in sec_hints or sub not in {f.name for f in dataclasses.fields(parts[name])}:
+                raise ValueError(f"{flag} {item!r}: unknown option {name}.{sub}; the {name} section has: "
+                                 f"{', '.join(f'{name}.{f.name}' for f in dataclasses.fields(parts[name]))}")
+            try:
+                out[f"{name}.{sub}"] = cast_value(text, sec_hints[sub])
+            except ValueError as e:
+                raise ValueError(f"{flag} {item!r}: {name}.{sub} takes {_a(sec_hints[sub])} ({e}), got "
+                                 f"{text!r}") from None
+            continue
         if name not in hints or name not in known:
-            raise ValueError(f"{flag} {item!r}: unknown option {name!r}; known: {', '.join(sorted(known))}")
+            names = dotted_keys(cls) if parts else sorted(known)
+            raise ValueError(f"{flag} {item!r}: unknown option {name!r}; known: {', '.join(names)}")
         t = hints[name]
         if sub:
             if t is not dict and typing.get_origin(t) is not dict:
@@ -123,8 +148,8 @@ def parse_overrides(items: list[str] | None, config: Any, *, flag: str = "--set"
             if section is None:
                 value = _untyped(text)
             else:
-                try:
-                    value = parse_overrides([f"{sub}={text}"], section, flag="")[sub]
+                try:  # the one value it sets, kept under the key as written (the config's override takes both)
+                    ((_, value),) = parse_overrides([f"{sub}={text}"], section, flag="").items()
                 except ValueError as e:  # "'sub=text': why" -> named by the whole pair
                     why = str(e).split(": ", 1)[1]
                     raise ValueError(f"{flag} {item!r}: in section {name}: {why}") from None

@@ -107,8 +107,11 @@ def _restore(ck: _Read, model: AnyWorldModel, opt: torch.optim.Optimizer | None,
     try:
         model.load_state_dict(ck.weights)
     except RuntimeError as e:  # another network width / a head more or less: name the settings that differ
-        saved = ck.meta.get("config", {})
-        now = model.cfg.to_dict()
+        try:  # both as flat records (a stored config may be nested or flat)
+            saved = config_from_record(ck.meta.get("config", {})).flat()
+        except (TypeError, ValueError):
+            saved = {}
+        now = model.cfg.flat()
         diff = [f"{k}={saved[k]!r} there, {now[k]!r} now" for k in now if k in saved and saved[k] != now[k]]
         raise ValueError(f"the world-model checkpoint (step {ck.meta.get('step')}) holds a network that does not fit "
                          f"this config ({'; '.join(diff) or str(e).splitlines()[0]}); resume with the checkpoint's "

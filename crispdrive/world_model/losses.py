@@ -239,7 +239,8 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
     c_alpha = model.style_embedding(alpha_norm)[None].expand(t, -1, -1)
     e_ext = model.encoder.ext(ext[0] if ext.dim() == 4 else ext)
-    y = relevance_targets(batch, cfg.relevance_labels, cfg.n_reg, generator) if cfg.relevance == "decomposed" else None
+    y = relevance_targets(batch, cfg.relevance.labels, cfg.n_reg, generator) if cfg.relevance.kind == "decomposed" \
+        else None
     mask = step_mask(batch)
     terms: dict[str, Tensor] = {}
     total = torch.zeros((), device=lat.device)

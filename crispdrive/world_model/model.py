@@ -117,8 +117,8 @@ class WorldModel(nn.Module):
         self.latent_hw = latent_hw
         self.encoder = MultiCameraEncoder(cfg, latent_hw)
         self.rssm = TwoBranchRSSM(cfg)
-        self.temporal = make_temporal(cfg.temporal, cfg.d_ego, cfg.d_env, d_model=cfg.d_temporal)
-        self.relevance = make_relevance(cfg.relevance, cfg.d_ego, cfg.n_reg, cfg.d_reg, d_out=cfg.d_rel,
+        self.temporal = make_temporal(cfg.temporal.kind, cfg.d_ego, cfg.d_env, d_model=cfg.temporal.d)
+        self.relevance = make_relevance(cfg.relevance.kind, cfg.d_ego, cfg.n_reg, cfg.d_reg, d_out=cfg.d_rel,
                                         kappa=cfg.kappa, tau_s=cfg.tau_s)
         self.ego_proj = nn.Linear(cfg.d_ego, cfg.d_rel)  # z~_ego to the width of Z~^{env,r} for eq. et_method
         self.d_e = cfg.d_rel + cfg.d_h_ego + cfg.d_ego + cfg.d_h_env + cfg.d_env

@@ -361,10 +361,11 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
 def pretrain_vae_for(cfg: WorldModelConfig, dataset_dir: os.PathLike | str, out_path: os.PathLike | str, *,
                      seed: int | None = None, device: torch.device | str = "cpu", progress: bool = True,
                      resume: bool = True) -> dict[str, Any]:
-    """`pretrain_vae` with the VAE settings of a world-model config (its `vae_*` fields and image_size; the seed
+    """`pretrain_vae` with the VAE settings of a world-model config (its `vae` section and image_size; the seed
     `cfg.seed` unless given): the one place that maps the config onto the pretraining."""
-    return pretrain_vae(dataset_dir, out_path, steps=cfg.vae_steps, batch_size=cfg.vae_batch, lr=cfg.vae_lr,
+    v = cfg.vae
+    return pretrain_vae(dataset_dir, out_path, steps=v.steps, batch_size=v.batch, lr=v.lr,
                         image_size=cfg.image_size, seed=cfg.seed if seed is None else seed, device=device,
-                        progress=progress, resume=resume, base_ch=cfg.vae_base_ch, latent_ch=cfg.vae_latent_ch,
-                        n_down=cfg.vae_n_down, beta=cfg.vae_beta, salient_weight=cfg.vae_salient_weight,
-                        salient_threshold=cfg.vae_salient_threshold, agent_weight=cfg.vae_agent_weight)
+                        progress=progress, resume=resume, base_ch=v.base_ch, latent_ch=v.latent_ch,
+                        n_down=v.n_down, beta=v.beta, salient_weight=v.salient_weight,
+                        salient_threshold=v.salient_threshold, agent_weight=v.agent_weight)

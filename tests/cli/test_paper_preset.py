@@ -22,18 +22,19 @@ def test_every_stage_runs_on_the_paper_preset(tmp_path, capsys):
     assert main(["collect", "--scenarios", "HardBrake", "--episodes", "1", "--out", str(data), "--image-size",
                  str(size), "--max-steps", "60", "--quiet"]) == 0
     assert main(["train-world-model", "--data", str(data), "--preset", "paper", "--run", str(run), "--device", "cpu",
-                 "--quiet", *_sets("steps=2", "vae_steps=1", "vae_batch=6", "seq_len=8", "batch_size=2")]) == 0
+                 "--quiet", *_sets("steps=2", "vae.steps=1", "vae_batch=6", "seq_len=8", "batch_size=2")]) == 0
     assert "prior/recon" in capsys.readouterr().out  # the paper's L_w has no posterior recon term to print
     wm = run / "world_model"
     stored = json.loads((wm / "config.json").read_text())
-    assert stored["recon_target"] == "pixels" and stored["d_v"] == wm_preset("paper").d_v
-    assert stored["free_nats"] == 0 and stored["posterior_head_weight"] == 0
+    assert stored["recon_target"] == "pixels" and stored["encoder"]["d_v"] == wm_preset("paper").encoder.d_v
+    assert stored["loss"]["free_nats"] == 0 and stored["loss"]["posterior_head_weight"] == 0
+    assert stored["vae"]["steps"] == 1 and stored["vae"]["batch"] == 6  # a section key and a flat name
     assert not (wm / "latents").exists()  # no latent cache: the pixel path trains on the frames
 
     assert main(["train-policy", "--run", str(run), "--preset", "paper", "--device", "cpu", "--quiet",
                  *_sets("updates=1", "batch=16")]) == 0
     pol = json.loads((run / "policy" / "config.json").read_text())
-    assert pol["policy_input"] == "e_tilde" and pol["bc_coef"] == 0 and pol["hidden"] == policy_preset("paper").hidden
+    assert pol["policy_input"] == "e_tilde" and pol["bc"]["coef"] == 0 and pol["hidden"] == policy_preset("paper").hidden
     assert json.loads((run / "policy" / "metrics.json").read_text())["updates"] == 1
     assert any(p.name.startswith("latents-step-") for p in wm.iterdir())  # start states via the fine-tuned VAE
 

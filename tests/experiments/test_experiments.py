@@ -178,7 +178,7 @@ def test_run_keys_ignore_later_switches_at_their_default():
     from crispdrive.experiments.runner import ADDED_FIELDS, _key_dict
 
     cfg = policy_preset("debug")
-    assert set(ADDED_FIELDS) <= set(cfg.to_dict())
+    assert set(ADDED_FIELDS) <= set(cfg.flat())
     assert "start_states" not in _key_dict(cfg)
     assert _key_dict(cfg.override(start_states="means"))["start_states"] == "means"
 
@@ -199,4 +199,4 @@ def test_world_model_keys_change_with_the_style_anchors(monkeypatch):
         aggressive: tuple = tuple(style.LEGACY_ANCHORS["aggressive"])
 
     monkeypatch.setattr(style, "StyleSpace", Legacy)
-    assert runner._wm_key_dict(cfg) == cfg.to_dict()  # the runs made before the record keep their keys
+    assert runner._wm_key_dict(cfg) == cfg.flat()  # the runs made before the record (and the sections) keep their keys

@@ -54,7 +54,7 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
                 torch.as_tensor(r.actions)).numpy()
     critic_before = {k: v.clone() for k, v in ac.critic.state_dict().items()}
     opt = torch.optim.Adam(list(ac.actor.parameters()) + list(ac.style.parameters()), lr=1e-2)
-    cfg = PolicyConfig(grpo_epochs=5, beta_kl=0.0)
+    cfg = PolicyConfig().override(grpo_epochs=5, beta_kl=0.0)
     stats = grpo_step(ac, ref, opt, [group], [0.3], cfg)
     assert stats["zero_var_groups"] == 0 and stats["steps"] == 40
     with torch.no_grad():
@@ -67,7 +67,7 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
     ac2 = ActorCritic(4, hidden=32, layers=2, d_style=4)
     ac2.load_state_dict(ref.state_dict())
     opt2 = torch.optim.Adam(list(ac2.actor.parameters()) + list(ac2.style.parameters()), lr=1e-2)
-    stats2 = grpo_step(ac2, ref, opt2, [group], [0.3], PolicyConfig(grpo_epochs=5, beta_kl=5.0))
+    stats2 = grpo_step(ac2, ref, opt2, [group], [0.3], PolicyConfig().override(grpo_epochs=5, beta_kl=5.0))
     x = torch.as_tensor(np.concatenate([r.inputs for r in group]))
     with torch.no_grad():
         def kl(m):

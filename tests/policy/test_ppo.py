@@ -95,7 +95,7 @@ def _rollout(tau=3, b=64, d=6, seed=0):
 def test_update_moves_the_policy_towards_rewarded_actions():
     torch.manual_seed(0)
     ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
-    cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, entropy_coef=0.0)
+    cfg = PolicyConfig().override(batch=64, minibatches=2, epochs=4, lr=3e-3, entropy_coef=0.0)
     ro = _rollout()
     with torch.no_grad():
         h = ac.policy_feature(ro.inputs[:-1], ro.alpha_norm[None])
@@ -110,7 +110,7 @@ def test_update_moves_the_policy_towards_rewarded_actions():
 
 def test_trajectory_return_variant_gives_one_advantage_per_trajectory():
     ro = _rollout()
-    adv, ret = advantages(ro, PolicyConfig(variant="trajectory_return"))
+    adv, ret = advantages(ro, PolicyConfig().override(variant="trajectory_return"))
     assert torch.allclose(adv, adv[:1].expand_as(adv))
     assert abs(float(adv[0].mean())) < 1e-5 and abs(float(adv[0].std(unbiased=False)) - 1) < 1e-3
     gae_adv, _ = advantages(ro, PolicyConfig())
@@ -121,7 +121,7 @@ def test_flatten_rollout_keeps_each_sample_with_its_own_step_and_trajectory():
     tau, b = 3, 64
     ro = _rollout(tau, b)
     ro.continues = torch.rand(tau, b, generator=torch.Generator().manual_seed(5))
-    cfg = PolicyConfig(adv_norm="batch")
+    cfg = PolicyConfig().override(adv_norm="batch")
     flat = flatten_rollout(ro, cfg)
     adv, ret = advantages(ro, cfg)
     t, i = 2, 17  # sample n = t * B + i is step t of trajectory i
@@ -135,11 +135,11 @@ def test_flatten_rollout_keeps_each_sample_with_its_own_step_and_trajectory():
 
 
 def test_ppo_longer_and_bad_options():
-    assert PolicyConfig(variant="ppo_longer", updates=10, longer_factor=2.0).ppo_updates == 20
+    assert PolicyConfig().override(variant="ppo_longer", updates=10, longer_factor=2.0).ppo_updates == 20
     with pytest.raises(ValueError, match="variant='sac'"):
-        PolicyConfig(variant="sac")
+        PolicyConfig().override(variant="sac")
     with pytest.raises(ValueError, match="group_size"):
-        PolicyConfig(group_size=1)
+        PolicyConfig().override(group_size=1)
     with pytest.raises(ValueError, match="unknown policy options"):
         get_preset("debug").override(colour=1)
     with pytest.raises(ValueError, match="unknown preset"):
@@ -179,7 +179,7 @@ def test_expert_action_term_pulls_the_actor_towards_the_expert():
     ac, ro, feats, an, expert = _expert_term_setup()
     with torch.no_grad():
         before = ac.dist(ac.policy_feature(feats, an)).log_prob(expert).mean()
-    cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3)
+    cfg = PolicyConfig().override(batch=64, minibatches=2, epochs=4, lr=3e-3)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
     for k in range(5):
         stats = ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), ExpertBatch(feats, expert, an), bc_weight=1.0)
@@ -237,7 +237,7 @@ def test_policy_reading_decoded_measurements_trains_and_drives(wm_run, tmp_path,
                     SimConfig(image_width=32, image_height=32), 0.5, max_steps=4)
     assert len(log.speed) == 4 and np.isfinite(log.speed).all()
     with pytest.raises(ValueError, match="policy_input"):
-        PolicyConfig(policy_input="measurements")
+        PolicyConfig().override(policy_input="measurements")
 
 
 def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run):
@@ -282,8 +282,8 @@ def test_turn_weighted_expert_steps(wm_run, tmp_path):
     cfg = get_preset("debug").override(updates=2, bc_coef=1.0, bc_turn_weight=4.0)
     m = train_policy(run, cfg, CPU, progress=False)
     assert m["updates"] == 2 and m["last"]["bc_nll"] == m["last"]["bc_nll"]  # finite, the term ran
-    with pytest.raises(ValueError, match="bc_turn_weight"):
-        PolicyConfig(bc_turn_weight=-1.0)
+    with pytest.raises(ValueError, match="bc.turn_weight"):
+        PolicyConfig().override(bc_turn_weight=-1.0)
 
 
 def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
@@ -313,7 +313,7 @@ def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
         ac, ro, feats, an, expert = _expert_term_setup()
         with torch.no_grad():
             before = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0)
-        cfg = PolicyConfig(batch=64, minibatches=2, epochs=4, lr=3e-3, bc_dims=dims, entropy_coef=0.0)
+        cfg = PolicyConfig().override(batch=64, minibatches=2, epochs=4, lr=3e-3, bc_dims=dims, entropy_coef=0.0)
         opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr)
         for k in range(5):
             ppo_update(ac, opt, ro, cfg, torch.Generator().manual_seed(k), ExpertBatch(feats, expert, an), bc_weight=1.0)
@@ -321,8 +321,8 @@ def test_steering_only_expert_term_pulls_the_steering_more_than_the_pedal():
             gains[dims] = ac.dist(ac.policy_feature(feats, an)).log_prob_dims(expert).mean(0) - before
     assert gains["steer"][0] > 0.5 and gains["both"][0] > 0.5 and gains["both"][1] > 0.5
     assert gains["steer"][1] < 0.5 * gains["both"][1]
-    with pytest.raises(ValueError, match="bc_dims"):
-        PolicyConfig(bc_dims="pedal")
+    with pytest.raises(ValueError, match="bc.dims"):
+        PolicyConfig().override(bc_dims="pedal")
 
 
 def test_world_model_trained_on_another_style_space_is_refused(wm_run, tmp_path):
@@ -367,8 +367,8 @@ def test_expert_steps_are_imitated_in_the_style_their_expert_drove(wm_run):
     partial = StartStates(None, torch.arange(2), context=1, expert_style=torch.tensor([0.3, float("nan")]))
     assert partial.imitation_styles(torch.arange(2), drawn).tolist() == pytest.approx([0.3, 0.1])
     assert torch.equal(StartStates(None, torch.arange(2), context=1).imitation_styles(torch.arange(2), drawn), drawn)
-    with pytest.raises(ValueError, match="bc_style='episode'"):
-        PolicyConfig(bc_style="episode")
+    with pytest.raises(ValueError, match="bc.style=.episode."):
+        PolicyConfig().override(bc_style="episode")
 
 
 def test_value_clipping_limits_how_far_the_critic_moves_in_one_update():
@@ -379,7 +379,7 @@ def test_value_clipping_limits_how_far_the_critic_moves_in_one_update():
     for clip in (0.2, 0.0):
         torch.manual_seed(0)
         ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
-        cfg = PolicyConfig(batch=64, minibatches=2, epochs=8, lr=1e-2, entropy_coef=0.0, value_clip=clip,
+        cfg = PolicyConfig().override(batch=64, minibatches=2, epochs=8, lr=1e-2, entropy_coef=0.0, value_clip=clip,
                            adv_norm="batch")
         ro = _rollout()
         ro.rewards = ro.rewards + 20.0  # lambda-returns ~ 20 per step summed, far from the critic
@@ -393,4 +393,4 @@ def test_value_clipping_limits_how_far_the_critic_moves_in_one_update():
                                  - ro.values[:-1]).mean())
     assert 0 < moved[0.2] < 3.0 and moved[0.0] > 3 * moved[0.2], moved
     with pytest.raises(ValueError, match="value_clip=-1"):
-        PolicyConfig(value_clip=-1)
+        PolicyConfig().override(value_clip=-1)

@@ -60,7 +60,22 @@ def test_a_bad_pair_is_named_with_what_is_allowed(item, match):
 def test_every_stage_config_is_typed_by_it():
     wm = parse_overrides(["steps=50", "use_measurements=false", "temporal=gru", "alpha_agent_map=10"],
                          WorldModelConfig)
-    assert WorldModelConfig().override(**wm).steps == 50
+    assert wm == {"steps": 50, "encoder.measurements": False, "temporal.kind": "gru", "loss.alpha_agent_map": 10.0}
+    got = WorldModelConfig().override(**wm)
+    assert got.steps == 50 and got.encoder.measurements is False and got.temporal.kind == "gru"
+    # the sections' own keys, cast by the section field's type; a section alone or an unknown field is refused
+    assert parse_overrides(["vae.steps=2e3", "rssm.min_std=0.2"], WorldModelConfig) == {"vae.steps": 2000,
+                                                                                        "rssm.min_std": 0.2}
+    with pytest.raises(ValueError, match=r"vae is a section; set its fields as vae.FIELD=VALUE \(base_ch, "):
+        parse_overrides(["vae=1"], WorldModelConfig)
+    with pytest.raises(ValueError, match=r"unknown option vae.stepz; the vae section has: vae.base_ch, "):
+        parse_overrides(["vae.stepz=1"], WorldModelConfig)
+    with pytest.raises(ValueError, match=r"vae.steps takes an int"):
+        parse_overrides(["vae_steps=many"], WorldModelConfig)
+    with pytest.raises(ValueError, match=r"unknown option 'warp'; known: architecture, .*vae.steps, "):
+        parse_overrides(["warp=1"], WorldModelConfig)
+    assert parse_overrides(["ppo.lr=1e-4", "bc_coef=2", "grpo.group_size=3"], PolicyConfig) == {
+        "ppo.lr": 1e-4, "bc.coef": 2.0, "grpo.group_size": 3}
     assert parse_overrides(["seed=3"], PolicyConfig) == {"seed": 3}
     exp = parse_overrides(["seeds=0,1,2", "eval_scenarios=HardBrake,CutIn", "wm.steps=5"], ExperimentConfig())
     assert exp == {"seeds": (0, 1, 2), "eval_scenarios": ("HardBrake", "CutIn"), "wm": {"steps": 5}}
@@ -72,7 +87,7 @@ def test_every_stage_config_is_typed_by_it():
     assert type(typed["policy"]["updates"]) is int
     with pytest.raises(ValueError, match=r"'wm.stepz=1': in section wm: unknown option 'stepz'"):
         parse_overrides(["wm.stepz=1"], ExperimentConfig(), sections=sections)
-    with pytest.raises(ValueError, match=r"'policy.updates=1.5': in section policy: updates takes an int"):
+    with pytest.raises(ValueError, match=r"'policy.updates=1.5': in section policy: ppo.updates takes an int"):
         parse_overrides(["policy.updates=1.5"], ExperimentConfig(), sections=sections)
     with pytest.raises(ValueError, match="wm is a section; set its entries as wm.KEY=VALUE"):
         parse_overrides(["wm=abc"], ExperimentConfig())

@@ -214,8 +214,12 @@ def test_architecture_field_is_validated_and_defaults_to_two_branch():
     assert get_preset("debug").override(architecture="single_branch").architecture == "single_branch"
     with pytest.raises(ValueError, match="architecture='dreamer'; allowed: two_branch, single_branch"):
         get_preset("debug").override(architecture="dreamer")
-    old = {k: v for k, v in get_preset("debug").to_dict().items() if k != "architecture"}  # an older checkpoint
-    assert WorldModelConfig(**old).architecture == "two_branch"
+    from crispdrive.world_model.config import config_from_record
+
+    old = {k: v for k, v in get_preset("debug").flat().items() if k != "architecture"}  # an older, flat checkpoint
+    assert config_from_record(old).architecture == "two_branch"
+    nested = {k: v for k, v in get_preset("debug").to_dict().items() if k != "architecture"}
+    assert WorldModelConfig(**nested).architecture == "two_branch"
 
 
 def _cfg(**kw):

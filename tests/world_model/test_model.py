@@ -107,7 +107,7 @@ def test_flatten_pooling_tells_where_an_object_is_and_trains():
     ext = torch.zeros(m.cfg.num_cameras, 3, 4)
     with torch.no_grad():
         assert not torch.allclose(m.encoder(left, ext, meas), m.encoder(right, ext, meas))
-    with pytest.raises(ValueError, match="encoder_pool"):
+    with pytest.raises(ValueError, match="encoder.pool"):
         get_preset("debug").override(encoder_pool="max")
 
 
@@ -177,7 +177,7 @@ def test_bad_inputs_are_named():
         m.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])
     cams_only = model(use_measurements=False)
     cams_only.observe(bt["lat_mean"], bt["extrinsics"], bt["prev_action"], bt["is_first"])  # the paper's encoder
-    with pytest.raises(ValueError, match="temporal='lstm'"):
+    with pytest.raises(ValueError, match="temporal.kind=.lstm."):
         get_preset("debug").override(temporal="lstm")
     with pytest.raises(ValueError, match="unknown world-model options"):
         get_preset("debug").override(colour=1)

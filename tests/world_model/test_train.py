@@ -152,9 +152,9 @@ def test_bad_settings(tmp_path):
         train_dynamics(cache2, tmp_path / "y", get_preset("debug").override(vae_latent_ch=8, seq_len=8, steps=1),
                        torch.device("cpu"), progress=False)
     for bad in (-0.5, float("nan")):
-        with pytest.raises(ValueError, match="vae_salient_weight"):
+        with pytest.raises(ValueError, match="vae.salient_weight"):
             get_preset("debug").override(vae_salient_weight=bad)
-    with pytest.raises(ValueError, match="vae_salient_threshold"):
+    with pytest.raises(ValueError, match="vae.salient_threshold"):
         get_preset("debug").override(vae_salient_threshold=0.0)
     with pytest.raises(ValueError, match="--device 'tpu'"):
         resolve_device("tpu")

@@ -448,5 +448,5 @@ def test_pretrain_vae_for_takes_every_vae_setting_from_the_world_model_config(da
     train = json.loads(checkpoint_paths(out).sidecar.read_text())["train"]
     assert train["lr"] == 3e-4 and train["beta"] == 2e-3 and train["salient_weight"] == cfg.vae_salient_weight
     for bad in (dict(vae_n_down=0), dict(vae_n_down=6), dict(vae_lr=0.0), dict(vae_beta=float("nan"))):
-        with pytest.raises(ValueError, match=next(iter(bad))):
+        with pytest.raises(ValueError, match=next(iter(bad)).replace("vae_", "vae.", 1)):
             cfg.override(**bad)
