@@ -32,9 +32,10 @@ from ..world_model.interface import PolicyWorldModel
 from ..utils.distributed import Dist, batch_sample
 from .actor_critic import ActorCritic, style_tensor
 from .distributions import BetaAction
-from .losses import lead_proximity_penalty
+from .losses import kinematic_lead_gap, lead_proximity_penalty
+from ..world_model.measurements import SPEED_SCALE
 from ..world_model.road_users import LEAD_MAX
-from .config import BC_STYLES, START_STATES
+from .config import BC_STYLES, LEAD_GAPS, START_STATES
 from .inputs import observed_measurements, with_observed
 from ..core.style import StyleSpace
 
@@ -201,6 +202,9 @@ class StartStates:
         return self.states.map(lambda x: x[steps]).trajectory()
 
 
+KINEMATIC_STEPS = 3  # observed steps (1.5 s at 2 Hz) whose readout gives the lead's speed (lead_gap="kinematic")
+
+
 @dataclass
 class Rollout:
     """One batch of imagined rollouts, time-major: inputs (tau+1, B, d), actions/logp/rewards/continues (tau, B)."""
@@ -241,7 +245,7 @@ def _beta_sample(alpha: Tensor, beta: Tensor) -> Tensor:
 def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
                   horizon: int, policy_input: str, generator: torch.Generator,
                   obs_measurements: bool = False, rows: slice | None = None, lead_penalty: float = 0.0,
-                  lead_margin: float = 10.0) -> Rollout:
+                  lead_margin: float = 10.0, lead_gap: str = "readout") -> Rollout:
     """`batch` imagined rollouts (start steps and styles drawn from `generator`, the actions' and the priors' noise
     from torch's global generator). `obs_measurements`: the policy also reads the start step's observed m_t, held
     over the horizon (crispdrive.policy.inputs).
@@ -251,10 +255,19 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     rank's rows kept, so the ranks together imagine exactly the rollouts one process would.
 
     `lead_penalty` > 0 (not in the paper): each imagined step's reward is lowered by
-    `losses.lead_proximity_penalty` of the world model's lead readout of that step (a model with `alpha_lead > 0`)."""
+    `losses.lead_proximity_penalty` of the imagined gap to the road user ahead — `lead_gap="readout"`: the world
+    model's lead readout of that step (a model with `alpha_lead > 0`); "kinematic": `losses.kinematic_lead_gap`, the
+    readout of the observed steps carried forward with the lead at its observed speed and the ego at its imagined
+    speed (the measurement head's; a model with `use_measurements`)."""
+    if lead_gap not in LEAD_GAPS:
+        raise ValueError(f"lead_gap={lead_gap!r}; allowed: {', '.join(LEAD_GAPS)}")
     if lead_penalty > 0 and model.road_head is None:
         raise ValueError(f"lead_penalty={lead_penalty}: the world model has no lead readout to read the gap from "
                          "(train it with alpha_lead > 0), or set lead_penalty=0")
+    if lead_penalty > 0 and lead_gap == "kinematic" and (model.meas_head is None or starts.speed is None):
+        raise ValueError(f"lead_penalty={lead_penalty} with lead_gap='kinematic': the world model has no measurement "
+                         "head (use_measurements) or the start states no observed speed to move the ego with; use "
+                         "lead_gap='readout'")
     dev = starts.valid.device
     rows = slice(0, batch) if rows is None else rows
     idx = starts.valid[torch.randint(len(starts), (batch,), generator=generator)][rows]
@@ -276,8 +289,15 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     inputs.append(with_observed(select_input(model, dec.features[-1], policy_input), held))
     c_wm = model.style_embedding(alpha_norm)[None].expand(horizon, -1, -1)
     rewards = model.reward(dec.features, c_wm)
-    if lead_penalty > 0:  # the readout's [d_lead / LEAD_MAX, d_near / NEAR_MAX] of the imagined steps
+    if lead_penalty > 0 and lead_gap == "readout":  # the readout's [d_lead / LEAD_MAX, d_near / NEAR_MAX]
         d_lead = model.road_head(dec.features)[..., 0].clamp(min=0.0) * LEAD_MAX
+        rewards = rewards - lead_proximity_penalty(d_lead, lead_penalty, lead_margin)
+    elif lead_penalty > 0:  # kinematic: the observed steps' readout and speeds, the imagined speeds
+        k = min(KINEMATIC_STEPS, starts.context)
+        gap_obs = model.road_head(model.decision_features(traj)[-k:])[..., 0].clamp(min=0.0) * LEAD_MAX
+        steps = idx.to(dev)[None] - torch.arange(k - 1, -1, -1, device=dev)[:, None]  # (k, B) dataset steps
+        speed_img = (model.meas_head(dec.features)[..., 0] * SPEED_SCALE).clamp(min=0.0)
+        d_lead = kinematic_lead_gap(gap_obs, starts.speed[steps].to(gap_obs), speed_img, model.cfg.model_dt)
         rewards = rewards - lead_proximity_penalty(d_lead, lead_penalty, lead_margin)
     continues = torch.sigmoid(model.cont(dec.features))
     x = torch.stack(inputs)

@@ -289,6 +289,35 @@ def lead_proximity_penalty(d_lead: Tensor, weight: float, margin: float) -> Tens
     return weight * torch.clamp(1.0 - d_lead / margin, min=0.0)
 
 
+def kinematic_lead_gap(gap_obs: Tensor, speed_obs: Tensor, speed_imagined: Tensor, dt: float) -> Tensor:
+    """The imagined gap to the road user ahead if it keeps its speed (not in the paper; docs/design.md "Imagined
+    proximity penalty"): the gap's physics instead of the world model's readout of the imagined frames, which answers
+    the pedal backwards (BENCHMARKS.md, the action response).
+
+    `gap_obs` (K, B): the lead distance (m) at the last K >= 2 observed steps (the world model's readout of its
+    posterior states); `speed_obs` (K, B): the ego's observed speeds there (m/s); `speed_imagined` (H, B): the ego's
+    imagined speeds at steps 1..H; `dt`: seconds per model step. The lead's speed is the mean over the observed steps
+    of the gap's rate plus the ego's speed (trapezoid), clamped at 0; then, with v_0 the last observed speed,
+
+        gap_h = gap_obs[-1] + sum_{j=1..h} (v_lead - (v_{j-1} + v_j) / 2) dt,     clamped at 0    -> (H, B)
+    """
+    fn = "kinematic_lead_gap"
+    for name, x in (("gap_obs", gap_obs), ("speed_obs", speed_obs), ("speed_imagined", speed_imagined)):
+        _check_tensor(fn, name, x)
+    if gap_obs.dim() != 2 or gap_obs.shape != speed_obs.shape or gap_obs.shape[0] < 2:
+        raise ValueError(f"{fn}: gap_obs {tuple(gap_obs.shape)} and speed_obs {tuple(speed_obs.shape)} must both be "
+                         "(K, B) with K >= 2 observed steps")
+    if speed_imagined.dim() != 2 or speed_imagined.shape[1] != gap_obs.shape[1]:
+        raise ValueError(f"{fn}: speed_imagined {tuple(speed_imagined.shape)} must be (H, B) with B = "
+                         f"{gap_obs.shape[1]}")
+    _check_scalar(fn, "dt", dt, 0.0, math.inf, lo_open=True)
+    mid_obs = 0.5 * (speed_obs[1:] + speed_obs[:-1])
+    v_lead = ((gap_obs[1:] - gap_obs[:-1]) / dt + mid_obs).mean(0).clamp(min=0.0)  # (B,)
+    v = torch.cat([speed_obs[-1:], speed_imagined], 0)
+    closing = (v_lead - 0.5 * (v[1:] + v[:-1])) * dt  # (H, B) metres gained per step
+    return (gap_obs[-1] + closing.cumsum(0)).clamp(min=0.0)
+
+
 def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:
     """The expert-action term's negative log-likelihood from per-dimension log-densities (..., 2) of the expert's
     actions: both dimensions (steer and throttle/brake), or the steering alone ("steer": the policy imitates where

@@ -281,8 +281,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             torch.manual_seed(cfg.seed * 7_919 + step)
             with batch_shard(cfg.batch, rows):
                 ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen,
-                                   cfg.obs_measurements, rows=rows, lead_penalty=cfg.lead_penalty,
-                                   lead_margin=cfg.lead_margin).gather(dist)
+                                   cfg.obs_measurements, rows=rows, lead_penalty=cfg.ppo.lead_penalty,
+                                   lead_margin=cfg.ppo.lead_margin, lead_gap=cfg.ppo.lead_gap).gather(dist)
             bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid

@@ -39,6 +39,9 @@ class PolicyWorldModel(Protocol):
     # the lead / nearest readout of the features (None unless alpha_lead > 0; road_users.py): the imagined-proximity
     # penalty reads the imagined gap from it
     road_head: nn.Module | None
+    # the measurement readout of the features (None without use_measurements; measurements.py): speed first — the
+    # kinematic imagined gap moves the ego at the imagined speed it decodes
+    meas_head: nn.Module | None
 
     def observe_batch(self, batch: dict) -> Any: ...
 

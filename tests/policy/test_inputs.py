@@ -145,3 +145,66 @@ def test_the_proximity_penalty_needs_the_lead_readout(wm_run):
                       lead_penalty=1.0)
     with pytest.raises(ValueError, match="lead_penalty=-1"):
         get_preset("debug").override(lead_penalty=-1)
+
+
+def test_the_kinematic_gap_closes_under_throttle_and_holds_behind_a_lead_at_the_same_speed():
+    """losses.kinematic_lead_gap: the lead keeps the speed its observed gap and the ego's speed give; the gap then
+    shrinks by what the ego gains on it — faster imagined speeds close it, slower ones open it."""
+    from crispdrive.policy.losses import kinematic_lead_gap
+
+    # observed: the gap falls 1 m per 0.5-s step while the ego drives 6 m/s -> the lead drives 4 m/s
+    gap_obs = torch.tensor([[12.0], [11.0], [10.0]])
+    speed_obs = torch.full((3, 1), 6.0)
+    hold = kinematic_lead_gap(gap_obs, speed_obs, torch.full((4, 1), 6.0), 0.5)
+    torch.testing.assert_close(hold[:, 0], torch.tensor([9.0, 8.0, 7.0, 6.0]))
+    brake = kinematic_lead_gap(gap_obs, speed_obs, torch.tensor([[4.0], [2.0], [0.0], [0.0]]), 0.5)
+    throttle = kinematic_lead_gap(gap_obs, speed_obs, torch.tensor([[7.0], [8.0], [9.0], [10.0]]), 0.5)
+    assert (throttle < hold).all() and (brake > hold).all()  # the pedal answers the right way
+    torch.testing.assert_close(brake[:, 0], torch.tensor([9.5, 10.0, 11.5, 13.5]))  # (4 - (6 + 4) / 2) * 0.5 = -0.5, ...
+    assert kinematic_lead_gap(gap_obs, speed_obs, torch.full((8, 1), 30.0), 0.5).min() == 0.0  # clamped at contact
+    # a lead that the observed gap says is reversing drives at 0 m/s, not backwards
+    rev = kinematic_lead_gap(torch.tensor([[20.0], [10.0]]), torch.zeros(2, 1), torch.zeros(2, 1), 0.5)
+    torch.testing.assert_close(rev[:, 0], torch.tensor([10.0, 10.0]))
+    with pytest.raises(ValueError, match="K >= 2"):
+        kinematic_lead_gap(gap_obs[:1], speed_obs[:1], torch.zeros(2, 1), 0.5)
+    with pytest.raises(ValueError, match="speed_imagined"):
+        kinematic_lead_gap(gap_obs, speed_obs, torch.zeros(2, 3), 0.5)
+    with pytest.raises(ValueError, match="dt=0"):
+        kinematic_lead_gap(gap_obs, speed_obs, torch.zeros(2, 1), 0.0)
+
+
+def test_the_kinematic_penalty_charges_the_imagined_gap_from_the_observed_steps(wm_run):
+    from crispdrive.policy.imagination import KINEMATIC_STEPS
+    from crispdrive.policy.losses import kinematic_lead_gap, lead_proximity_penalty
+    from crispdrive.world_model.measurements import SPEED_SCALE
+    from crispdrive.world_model.road_users import LEAD_MAX
+
+    model = load_world_model(wm_run / "world_model").eval()
+    st = StartStates.build(model, wm_run / "world_model" / "latents", context=4)
+    ac = build_actor_critic(model, get_preset("debug"))
+    idx_gen = torch.Generator().manual_seed(0)
+    idx = st.valid[torch.randint(len(st), (6,), generator=idx_gen)]
+
+    def roll(**kw):
+        torch.manual_seed(0)
+        return imagine_batch(model, ac, st, StyleSpace(), 6, 3, "features", torch.Generator().manual_seed(0), **kw)
+
+    plain = roll()
+    charged = roll(lead_penalty=2.0, lead_margin=LEAD_MAX, lead_gap="kinematic")
+    assert torch.equal(plain.actions, charged.actions)
+    with torch.no_grad():
+        k = min(KINEMATIC_STEPS, st.context)
+        gap_obs = model.road_head(model.decision_features(st.gather(idx))[-k:])[..., 0].clamp(min=0.0) * LEAD_MAX
+        steps = idx[None] - torch.arange(k - 1, -1, -1)[:, None]
+        speed = (model.meas_head(plain.inputs[1:])[..., 0] * SPEED_SCALE).clamp(min=0.0)
+        expect = lead_proximity_penalty(kinematic_lead_gap(gap_obs, st.speed[steps], speed, model.cfg.model_dt),
+                                        2.0, LEAD_MAX)
+    assert (expect > 0).any()
+    torch.testing.assert_close(plain.rewards - charged.rewards, expect, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="lead_gap='ahead'"):
+        roll(lead_penalty=1.0, lead_gap="ahead")
+    with pytest.raises(ValueError, match="ppo.lead_gap='ahead'"):
+        get_preset("debug").override(lead_gap="ahead")
+    model.meas_head = None  # a world model without the measurement head cannot move the ego
+    with pytest.raises(ValueError, match="no measurement head"):
+        roll(lead_penalty=1.0, lead_gap="kinematic")
