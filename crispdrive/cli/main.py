@@ -460,10 +460,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from ..utils.backends import MissingExtraError
+    from ..utils.errors import StageFailed
 
     try:
         return int(args.fn(args) or 0)
-    except (ValueError, OSError, MissingExtraError, MemoryError) as e:  # anticipated: bad input, paths, disk, memory
+    except (ValueError, OSError, MissingExtraError, MemoryError, StageFailed) as e:  # anticipated: bad input,
+        # paths, disk, memory, a stage that gave up (diverged, workers crashing; crispdrive.utils.errors)
         if args.debug:
             raise
         print(f"crispdrive {args.command}: error: {describe_error(e)}", file=sys.stderr)

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from ..utils.errors import StageFailed
 from .timescale import STEP_VALID, interval_starts, model_grid, to_model_steps
 from .format import (
     CorruptEpisodeWarning,
@@ -450,7 +451,7 @@ class WindowDataset(Dataset):
                     item["_episode"] = torch.tensor(e, dtype=torch.int64)
                     item["_start"] = torch.tensor(first, dtype=torch.int64)
                 return item
-        raise RuntimeError(f"no readable window left in {self.root}: every episode file is corrupt")
+        raise StageFailed(f"no readable window left in {self.root}: every episode file is corrupt")
 
 
 def _native(a: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
+from .errors import StageFailed
 from .workers import stop_pool, worker_pool
 
 BACKENDS = ("local", "ray")
@@ -135,7 +136,7 @@ class Backend(ABC):
     def _crashed(self, crashes: int) -> None:
         self.restarts += 1
         if crashes > self.max_restarts:
-            raise RuntimeError(f"{self.what} workers ({self.name} backend) crashed {crashes} times within one batch "
+            raise StageFailed(f"{self.what} workers ({self.name} backend) crashed {crashes} times within one batch "
                                f"of jobs ({self.restarts} over the run); giving up — the fault recurs (memory? the "
                                "simulator?)")
 

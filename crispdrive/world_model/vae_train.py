@@ -25,6 +25,7 @@ import torch
 
 from ..data.dataset import DEFAULT_CACHE_BYTES, WindowDataset
 from ..utils.atomic import atomic_write_bytes as _atomic_write
+from ..utils.errors import StageFailed
 from .config import SALIENT_THRESHOLD, WorldModelConfig
 from .vae import ImageVAE, VAEConfig, prepare_images, road_user_pixels, tensor_to_images, vae_loss
 from .vae_checkpoint import (CheckpointPaths, VAECheckpointError, _load_train_state, _save_checkpoint,
@@ -320,7 +321,7 @@ def _pretrain(sampler: FrameSampler, paths: CheckpointPaths, cfg: VAEConfig, set
                 warnings.warn(f"VAE step {step}: non-finite loss or gradient; step skipped", RuntimeWarning,
                               stacklevel=2)
                 if consecutive > max_consecutive_skips:
-                    raise RuntimeError(f"VAE pretraining diverged: {consecutive} consecutive non-finite steps up to "
+                    raise StageFailed(f"VAE pretraining diverged: {consecutive} consecutive non-finite steps up to "
                                        f"step {step} (lr={settings.lr}); the last checkpoint is intact")
             done = step + 1
             if done % checkpoint_every == 0 or done == steps:

@@ -115,3 +115,27 @@ def test_collect_with_an_agent_that_does_not_exist_is_one_line(tmp_path, capsys,
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "d").exists()  # refused before the collection directory was made
+
+
+def test_a_stage_that_gives_up_is_one_line(capsys, monkeypatch):
+    """A training that diverged or workers that keep crashing (crispdrive.utils.errors.StageFailed, raised by the VAE
+    pretraining, the worker backends and the dataset) are one line and exit 2, not a traceback; --debug re-raises."""
+    import crispdrive.cli.main as cli
+    from crispdrive.utils.backends import LocalPool
+    from crispdrive.utils.errors import StageFailed
+
+    backend = LocalPool.__new__(LocalPool)  # the backends' own give-up, without starting workers
+    backend.restarts, backend.max_restarts, backend.what, backend.name = 0, 0, "collection", "local"
+    with pytest.raises(StageFailed, match="collection workers \\(local backend\\) crashed 1 times"):
+        backend._crashed(1)
+
+    def gives_up(args):
+        raise StageFailed("VAE pretraining diverged: 21 consecutive non-finite steps up to step 40 (lr=1.0); the last "
+                          "checkpoint is intact")
+
+    monkeypatch.setattr(cli, "cmd_scenarios", gives_up)
+    assert main(["scenarios"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "VAE pretraining diverged" in err and "Traceback" not in err
+    with pytest.raises(StageFailed):
+        main(["--debug", "scenarios"])

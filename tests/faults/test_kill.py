@@ -42,19 +42,26 @@ def _run(args: list[str], timeout: float = 600) -> float:
     return time.perf_counter() - t0
 
 
-def _killed_then_rerun(args: list[str], t_full: float, k: int) -> bool:
-    """Start `args`, SIGKILL it after a seeded fraction of `t_full`, then rerun it to the end; whether the kill landed
-    (False: the run had finished first)."""
+def _killed_then_rerun(args: list[str], t_full: float, k: int, reset) -> bool:
+    """Start `args`, SIGKILL it after a seeded fraction of `t_full`, then rerun it to the end. A run that finished
+    before its kill (a faster start than the uninterrupted run's) is no trial: `reset()` restores its output as it was
+    before the command and the kill is tried again at half the delay, up to 4 times. Returns True (the kill landed);
+    AssertionError when it never did."""
     delay = float(np.random.default_rng([SEED, k]).uniform(0.3, 0.6)) * t_full
-    proc = subprocess.Popen(args, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
     killed = False
-    try:
-        proc.wait(timeout=delay)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)  # the command and any worker it started
-        proc.wait(timeout=30)
-        killed = True
+    for _ in range(4):
+        proc = subprocess.Popen(args, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # the command and any worker it started
+            proc.wait(timeout=30)
+            killed = True
+            break
+        reset()
+        delay /= 2
+    assert killed, f"{args[3]}: the run finished before every kill (last delay {delay:.2f} s): no trial"
     _run(args)
     if os.environ.get("CRISPDRIVE_KILL_LOG"):  # the campaign's record (docs/reliability.md "Fault trials")
         with open(os.environ["CRISPDRIVE_KILL_LOG"], "a") as f:
@@ -104,7 +111,7 @@ def test_train_world_model_killed_and_rerun_ends_where_an_uninterrupted_run_does
     a = wm_run[0] / "world_model"
     for k in range(TRIALS):
         run = tmp_path / f"b{k}"
-        _killed_then_rerun(_wm_args(data, run), wm_run[1], 100 + k)
+        _killed_then_rerun(_wm_args(data, run), wm_run[1], 100 + k, lambda: shutil.rmtree(run, ignore_errors=True))
         b = run / "world_model"
         assert _equal(_state(a / "vae" / "vae.safetensors"), _state(b / "vae" / "vae.safetensors"))
         wa, wb = _newest_weights(a / "ckpt"), _newest_weights(b / "ckpt")
@@ -116,6 +123,7 @@ def test_train_world_model_killed_and_rerun_ends_where_an_uninterrupted_run_does
 def test_train_policy_and_finetune_killed_and_rerun_end_where_uninterrupted_runs_do(wm_run, tmp_path):
     def run_dir(name: str, stages=("world_model",), src: Path | None = None) -> Path:
         run = tmp_path / name
+        shutil.rmtree(run, ignore_errors=True)  # a reset: the copied stages only
         run.mkdir()
         for stage in stages:
             shutil.copytree((src or wm_run[0]) / stage, run / stage)
@@ -127,7 +135,7 @@ def test_train_policy_and_finetune_killed_and_rerun_end_where_uninterrupted_runs
     t_full = _run(args(a))
     for k in range(TRIALS):
         b = run_dir(f"b{k}")
-        _killed_then_rerun(args(b), t_full, 200 + k)
+        _killed_then_rerun(args(b), t_full, 200 + k, lambda: run_dir(f"b{k}"))
         wa, wb = (_newest_weights(r / "policy" / "ckpt") for r in (a, b))
         assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"trial {k}"
         assert not list(b.rglob(".tmp-*"))
@@ -138,7 +146,7 @@ def test_train_policy_and_finetune_killed_and_rerun_end_where_uninterrupted_runs
     t_full = _run(grpo(g))
     for k in range(TRIALS):
         h = run_dir(f"gb{k}", ("world_model", "policy"), a)
-        _killed_then_rerun(grpo(h), t_full, 400 + k)
+        _killed_then_rerun(grpo(h), t_full, 400 + k, lambda: run_dir(f"gb{k}", ("world_model", "policy"), a))
         wa, wb = (_newest_weights(r / "grpo" / "ckpt") for r in (g, h))
         assert wa.name == wb.name and _equal(_state(wa), _state(wb)), f"GRPO trial {k}"
         assert not list(h.rglob(".tmp-*"))
@@ -158,7 +166,8 @@ def test_evaluate_killed_and_rerun_scores_every_route_once_as_an_uninterrupted_r
     a = _routes(tmp_path / "a")
     sa = json.loads((tmp_path / "a" / "summary.json").read_text())
     for k in range(TRIALS):
-        _killed_then_rerun(args(tmp_path / f"b{k}"), t_full, 300 + k)
+        _killed_then_rerun(args(tmp_path / f"b{k}"), t_full, 300 + k,
+                           lambda: shutil.rmtree(tmp_path / f"b{k}", ignore_errors=True))
         b = _routes(tmp_path / f"b{k}")
         assert len(b) == len(a) == 15 and len({r["route_id"] for r in b}) == 15  # every route once
         assert a == b, f"trial {k}"

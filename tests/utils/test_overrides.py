@@ -103,6 +103,11 @@ def test_commands_refuse_a_bad_pair_before_any_work(tmp_path, capsys):
                  "--set", "steps=many"]) == 2
     assert "--set 'steps=many': steps takes an int" in capsys.readouterr().err
     assert not run.exists()  # nothing written
+    # the case: lr=abc once failed with a traceback after the VAE had trained; now before any work
+    assert main(["train-world-model", "--data", str(data), "--run", str(run), "--preset", "debug",
+                 "--set", "lr=abc"]) == 2
+    assert "--set 'lr=abc': lr takes a float" in capsys.readouterr().err
+    assert not run.exists()
     assert main(["demo", "--out", str(tmp_path / "demo"), "--preset", "debug", "--set-wm", "stepz=1"]) == 2
     assert "--set-wm 'stepz=1': unknown option 'stepz'" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
