@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
 import torch
 
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
+from ..utils.errors import StageFailed
 from ..utils.distributed import Dist, batch_shard, current
 from ..utils.stage_log import StageLog
 from ..world_model.config import WorldModelConfig
@@ -165,6 +167,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
     mb = n // cfg.minibatches
     part = dist.shard(mb, "the PPO minibatch horizon * batch / minibatches")  # this rank's rows of each minibatch
     use_bc = bc is not None and bc_weight > 0
+    skipped = 0
     # the statistics stay on the device (0-d tensors) and reach the host once per update, not per minibatch
     stats: dict[str, list[torch.Tensor]] = {}
     for _ in range(cfg.epochs):
@@ -179,9 +182,20 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
+            # NaN/Inf guard: a minibatch whose gradient is not finite (a NaN loss makes it so; DDP has averaged it, so
+            # every rank decides alike) is skipped — never applied — and counted; its statistics are left out
+            if not bool(torch.isfinite(gn)):
+                skipped += 1
+                continue
             opt.step()
             for k, v in (*st.items(), ("grad_norm", gn)):
                 stats.setdefault(k, []).append(v.detach().float())
+    if not stats:
+        raise StageFailed(f"PPO update: every one of its {cfg.epochs * cfg.minibatches} minibatches had a non-finite "
+                          "gradient (lr, the world model's rewards?); no step taken, the last checkpoint is intact")
+    if skipped:
+        warnings.warn(f"PPO update: {skipped} minibatch(es) with a non-finite gradient skipped", RuntimeWarning,
+                      stacklevel=2)
     means = {k: torch.stack(v).mean() for k, v in stats.items()}
     if dist.enabled:  # each rank's statistics are of its share of the rows: their mean over the ranks is the batch's
         names = list(means)
@@ -196,6 +210,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
         means[f"throttle_{name}"] = (ro.actions[..., 1] * sel).sum() / (count * ro.actions.shape[0])
         means[f"_n_{name}"] = sel.sum().float()
     means["continue"] = ro.continues.mean()
+    means["skipped_minibatches"] = torch.tensor(float(skipped), device=dev)
     means["steer_abs"] = ro.actions[..., 0].abs().mean()
     names = list(means)
     values = dict(zip(names, torch.stack([means[k].float() for k in names]).tolist()))  # one host transfer

@@ -394,3 +394,37 @@ def test_value_clipping_limits_how_far_the_critic_moves_in_one_update():
     assert 0 < moved[0.2] < 3.0 and moved[0.0] > 3 * moved[0.2], moved
     with pytest.raises(ValueError, match="value_clip=-1"):
         PolicyConfig().override(value_clip=-1)
+
+
+def test_a_minibatch_with_a_non_finite_gradient_is_skipped_counted_and_never_applied(monkeypatch):
+    """A NaN injected into one minibatch's loss: that step is not taken (the parameters stay finite and equal to a
+    run without that minibatch's step), it is counted in the update's `skipped_minibatches` and warned about; an update
+    whose every minibatch is non-finite gives up by name (StageFailed) with the parameters untouched."""
+    import math
+
+    import crispdrive.policy.ppo as ppo_mod
+    from crispdrive.utils.errors import StageFailed
+
+    cfg = PolicyConfig().override(batch=64, minibatches=2, epochs=2, lr=3e-3)
+    real = ppo_mod.MinibatchObjective.forward
+    calls = {"n": 0}
+
+    def poisoned(self, *a, poison=(2,), **k):
+        loss, st = real(self, *a, **k)
+        calls["n"] += 1
+        return (loss * float("nan") if calls["n"] in poison else loss), st
+
+    torch.manual_seed(0)
+    ac = ActorCritic(6, hidden=32, layers=2, d_style=4)
+    ro = _rollout()
+    monkeypatch.setattr(ppo_mod.MinibatchObjective, "forward", poisoned)
+    with pytest.warns(RuntimeWarning, match="1 minibatch"):
+        stats = ppo_update(ac, torch.optim.Adam(ac.parameters(), lr=cfg.lr), ro, cfg, torch.Generator().manual_seed(0))
+    assert stats["skipped_minibatches"] == 1.0 and math.isfinite(stats["policy_loss"])
+    assert all(torch.isfinite(p).all() for p in ac.parameters())
+    before = [p.detach().clone() for p in ac.parameters()]
+    monkeypatch.setattr(ppo_mod.MinibatchObjective, "forward",
+                        lambda self, *a, **k: poisoned(self, *a, poison=range(10**6), **k))
+    with pytest.raises(StageFailed, match="every one of its 4 minibatches"):
+        ppo_update(ac, torch.optim.Adam(ac.parameters(), lr=cfg.lr), ro, cfg, torch.Generator().manual_seed(1))
+    assert all(torch.equal(a, b) for a, b in zip(before, ac.parameters()))
