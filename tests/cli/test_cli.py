@@ -182,3 +182,38 @@ def test_train_world_model_debug_end_to_end(tmp_path, capsys):
     assert "no such dataset directory" in capsys.readouterr().err
     assert main(["train-world-model", "--data", str(data), "--run", str(run), "--preset", "huge"]) == 2
     assert "unknown preset 'huge'" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not hasattr(os, "killpg"), reason="sends SIGINT to a process group")
+def test_ctrl_c_on_a_two_worker_evaluate_stops_promptly_keeps_the_scored_routes_and_a_rerun_scores_the_rest(tmp_path):
+    out = tmp_path / "ev"
+    args = ["evaluate", "--agent", "lane-keep", "--seeds", "1000000", "--max-steps", "30", "--out", str(out),
+            "--workers", "2", "--quiet"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", CTRL_C_ABLE, *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+    def scored() -> int:
+        try:
+            return len(json.loads((out / "results.json").read_text())["_checkpoint"]["records"])
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    try:
+        deadline = time.monotonic() + 120
+        while scored() < 1 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    n = scored()
+    assert 1 <= n < 15 and took < 10, (n, took)  # the queue was cancelled, the scored routes kept on disk
+    assert "crispdrive evaluate: interrupted; " in err and "of 15 kept" in err and len(err.strip().splitlines()) == 1
+    assert main(args) == 0  # the rerun scores the rest, each route once
+    records = json.loads((out / "results.json").read_text())["_checkpoint"]["records"]
+    assert len(records) == 15 and len({r["route_id"] for r in records}) == 15
