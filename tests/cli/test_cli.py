@@ -40,26 +40,32 @@ CTRL_C_ABLE = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_
                "from crispdrive.cli.main import main; sys.exit(main(sys.argv[1:]))")
 
 
-@pytest.mark.skipif(not hasattr(os, "killpg"), reason="sends SIGINT to a process group")
-def test_ctrl_c_on_a_two_worker_collect_stops_promptly_and_keeps_the_finished(tmp_path):
-    out = tmp_path / "ds"
-    args = ["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "8", "--workers", "2", "--out", str(out),
-            "--image-size", "32", "--max-steps", "20", "--quiet"]
+def _ctrl_c(args: list[str], ready) -> tuple[int, str, float]:
+    """Run the CLI with `args` in its own process group, send SIGINT to the group (as a terminal's Ctrl-C reaches the
+    workers too) once `ready()` holds; (exit code, stderr, seconds from the signal to the exit)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-c", CTRL_C_ABLE, *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
-        while not any(out.glob("ep-*.zip")) and time.monotonic() < deadline and proc.poll() is None:
+        while not ready() and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         t0 = time.monotonic()
-        os.killpg(proc.pid, signal.SIGINT)  # the terminal sends it to the whole process group: workers too
+        os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=60)
-        took = time.monotonic() - t0
+        return proc.returncode, err, time.monotonic() - t0
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, err
+
+
+@pytest.mark.skipif(not hasattr(os, "killpg"), reason="sends SIGINT to a process group")
+def test_ctrl_c_on_a_two_worker_collect_stops_promptly_and_keeps_the_finished(tmp_path):
+    out = tmp_path / "ds"
+    args = ["collect", "--scenarios", "HardBrake,CutIn", "--episodes", "8", "--workers", "2", "--out", str(out),
+            "--image-size", "32", "--max-steps", "20", "--quiet"]
+    returncode, err, took = _ctrl_c(args, lambda: any(out.glob("ep-*.zip")))
+    assert returncode == 130, err
     n = len(scan_episodes(out))
     assert 1 <= n < 8 and took < 10, (n, took)  # the queue was cancelled, not run to its end
     assert f"crispdrive collect: interrupted; {n} new episode{'s' if n > 1 else ''} written into {out}, " \
@@ -189,9 +195,6 @@ def test_ctrl_c_on_a_two_worker_evaluate_stops_promptly_keeps_the_scored_routes_
     out = tmp_path / "ev"
     args = ["evaluate", "--agent", "lane-keep", "--seeds", "1000000", "--max-steps", "30", "--out", str(out),
             "--workers", "2", "--quiet"]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-c", CTRL_C_ABLE, *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
 
     def scored() -> int:
         try:
@@ -199,18 +202,8 @@ def test_ctrl_c_on_a_two_worker_evaluate_stops_promptly_keeps_the_scored_routes_
         except (OSError, ValueError, KeyError):
             return 0
 
-    try:
-        deadline = time.monotonic() + 120
-        while scored() < 1 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        t0 = time.monotonic()
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-        took = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, err
+    returncode, err, took = _ctrl_c(args, lambda: scored() >= 1)
+    assert returncode == 130, err
     n = scored()
     assert 1 <= n < 15 and took < 10, (n, took)  # the queue was cancelled, the scored routes kept on disk
     assert "crispdrive evaluate: interrupted; " in err and "of 15 kept" in err and len(err.strip().splitlines()) == 1
