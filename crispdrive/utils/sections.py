@@ -84,35 +84,23 @@ def nested_kwargs(cls: type, record: dict[str, Any], base: Any = None, what: str
     (an instance; default the class defaults). ValueError naming each unknown key and listing the valid ones
     ("unknown `what` options [...]")."""
     what = what or cls.__name__
+    bad = unknown_keys(cls, record)
+    if bad:
+        raise ValueError(f"unknown {what} options {bad}; known: {', '.join(dotted_keys(cls))}")
     sections = section_types(cls)
     top: dict[str, Any] = {}
     parts: dict[str, dict[str, Any]] = {s: {} for s in sections}
-    bad = []
     for key, value in record.items():
-        if key in sections and (isinstance(value, dict) or dataclasses.is_dataclass(value)):
-            if dataclasses.is_dataclass(value):  # a whole section
-                if not isinstance(value, sections[key]):
-                    raise ValueError(f"{what} option {key} must be a {sections[key].__name__}, got "
-                                     f"{type(value).__name__}")
-                parts[key] = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
-                continue
-            known = {f.name for f in dataclasses.fields(sections[key])}
-            unknown = sorted(set(value) - known)
-            if unknown:
-                bad += [f"{key}.{u}" for u in unknown]
-            parts[key].update({k: v for k, v in value.items() if k in known})
-            continue
-        try:
-            sec, name = _path(cls, key)
-        except KeyError:
-            bad.append(key)
-            continue
-        if sec is None:
-            top[name] = value
+        if key in sections and dataclasses.is_dataclass(value):  # a whole section
+            if not isinstance(value, sections[key]):
+                raise ValueError(f"{what} option {key} must be a {sections[key].__name__}, got "
+                                 f"{type(value).__name__}")
+            parts[key] = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+        elif key in sections and isinstance(value, dict):  # some of a section's fields
+            parts[key].update(value)
         else:
-            parts[sec][name] = value
-    if bad:
-        raise ValueError(f"unknown {what} options {bad}; known: {', '.join(dotted_keys(cls))}")
+            sec, name = _path(cls, key)
+            (top if sec is None else parts[sec])[name] = value
     out = dict(top)
     for sec, fields in parts.items():
         if fields or base is not None:
