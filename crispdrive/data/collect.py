@@ -45,7 +45,7 @@ from ..sim.scenarios import parse_scenarios
 from ..sim.seeds import check_train_seed
 from ..utils.settings import check_same_settings, normalise, with_defaults
 from ..utils.backends import BackendSpec, check_backend, make_backend
-from ..utils.workers import Interrupted
+from ..utils.workers import Interrupted, one_torch_thread
 from .format import (cleanup_partial, episode_identity, open_dataset, scan_episodes, update_dataset_info,
                      write_episode)
 
@@ -164,23 +164,11 @@ def _worker(args):
     scenario, seed, cfg, out, make_driver = args
     if make_driver is None:
         return run_episode(scenario, seed, cfg, out)
-    _one_thread()
     driver = make_driver()
     try:
         return run_episode(scenario, seed, cfg, out, driver=driver)
     finally:
         driver.close()
-
-
-def _one_thread() -> None:
-    """An agent driver runs one torch thread per worker process (as evaluation's workers do): N workers x the default
-    thread count on N cores oversubscribes the CPU."""
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
 
 
 # ------------------------------------------------------------------------------------------- the directory's settings
@@ -247,7 +235,9 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
 
         bar = tqdm(total=len(jobs), desc="collect", unit="ep")
     try:
-        with make_backend(backend, cfg.workers, what="collection") as pool:
+        # an agent driver: one torch thread per worker, as evaluation's workers (utils.workers.one_torch_thread)
+        init = None if make_driver is None else one_torch_thread
+        with make_backend(backend, cfg.workers, initializer=init, what="collection") as pool:
             for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out), make_driver) for sc, sd in jobs]):
                 results.append(summary)
                 if bar:

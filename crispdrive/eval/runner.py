@@ -31,7 +31,7 @@ from .diversity import paired_style_difference
 from ..utils.atomic import atomic_write_text as _atomic_write
 from ..utils.settings import check_same_settings
 from ..utils.backends import BackendSpec, check_backend, make_backend
-from ..utils.workers import Interrupted
+from ..utils.workers import Interrupted, one_torch_thread
 from .log import RouteLog
 
 RESULTS_FORMAT = "crispdrive-leaderboard-checkpoint"
@@ -210,18 +210,6 @@ class EvalJob:
     max_steps: int | None
 
 
-def _one_thread() -> None:
-    """Worker processes use one torch thread each: N workers x the default thread count on N cores oversubscribes
-    the CPU, and OpenMP's spinning then makes a learned agent several times slower (measured: 100 s vs ~20 s per
-    route with 2 workers on 2 cores)."""
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
-
-
 def _run_job(job: EvalJob) -> dict:
     from .criteria import score_route
 
@@ -354,7 +342,7 @@ def evaluate(agent: str, bench: Bench, out: str | Path, styles: list[str] | None
     t0 = time.time()
     n_before = len(records)
     try:
-        with make_backend(backend, workers, initializer=_one_thread, what="evaluation") as pool:
+        with make_backend(backend, workers, initializer=one_torch_thread, what="evaluation") as pool:
             for _, rec in pool.map_unordered(_run_job, jobs):
                 add(rec)
     except KeyboardInterrupt:

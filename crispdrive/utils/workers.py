@@ -85,6 +85,18 @@ def _init_worker(parent_pid: int, initializer: Callable | None, initargs: tuple)
         initializer(*initargs)
 
 
+def one_torch_thread() -> None:
+    """A worker initializer: one torch thread per worker process. N workers x the default thread count on N cores
+    oversubscribes the CPU, and OpenMP's spinning then makes a learned agent several times slower (measured: 100 s vs
+    ~20 s per route with 2 workers on 2 cores). A no-op without torch."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
 def worker_pool(workers: int, initializer: Callable | None = None, initargs: tuple = ()) -> ProcessPoolExecutor:
     """`workers` spawned processes (GL contexts must not be inherited through fork) tied to this process."""
     return ProcessPoolExecutor(max_workers=workers, mp_context=_SpawnContext(), initializer=_init_worker,
