@@ -473,7 +473,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:
         from ..utils.workers import Interrupted
 
-        detail = str(e) if isinstance(e, Interrupted) and str(e) else "finished episodes are kept"
+        detail = (str(e) if isinstance(e, Interrupted) and str(e)
+                  else "what was finished is kept; a rerun with the same settings resumes")
         print(f"crispdrive {args.command}: interrupted; {detail}", file=sys.stderr)
         return 130
 

@@ -38,6 +38,7 @@ from ..sim.config import SimConfig
 from ..core.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
+from ..utils.workers import interrupted_training
 from ..utils.stage_log import StageLog
 from ..utils.backends import DEFAULT_MAX_RESTARTS, Backend, BackendSpec, check_backend, make_backend
 from ..world_model.checkpoint import run_image_size
@@ -271,6 +272,9 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
+    except KeyboardInterrupt as e:  # Ctrl-C: the rollouts in flight are dropped, the checkpoints on disk kept
+        pool.stop()
+        raise interrupted_training("GRPO", step, cfg.grpo_updates, ckpt) from e
     except BaseException:
         pool.stop()
         raise

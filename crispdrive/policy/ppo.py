@@ -30,6 +30,7 @@ from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
 from ..utils.errors import StageFailed
 from ..utils.distributed import Dist, batch_shard, current
 from ..utils.stage_log import StageLog
+from ..utils.workers import interrupted_training
 from ..world_model.config import WorldModelConfig
 from ..world_model.interface import PolicyWorldModel
 from ..world_model.checkpoint import (check_world_model_styles, load_world_model,
@@ -321,6 +322,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
+    except KeyboardInterrupt as e:  # Ctrl-C: the update in flight is dropped, the checkpoints on disk kept
+        raise interrupted_training("PPO", step, total, ckpt) from e
     finally:
         if slog is not None:
             slog.close()

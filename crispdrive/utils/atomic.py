@@ -35,11 +35,13 @@ def atomic_write(final: Path, write: Callable[[BinaryIO], None], tmp_prefix: str
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, final)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(e, OSError) and e.errno is not None and not e.filename:  # a failed write() names no file:
+            raise OSError(e.errno, e.strerror or str(e), str(final)) from e  # name the one being written
         raise
     fsync_dir(final.parent)
     return final

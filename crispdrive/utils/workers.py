@@ -35,6 +35,20 @@ class Interrupted(KeyboardInterrupt):
     """Ctrl-C stopped a stage; the message says what was kept (`crispdrive` prints it and exits with 130)."""
 
 
+def interrupted_training(what: str, step: int, total: int, ckpt) -> Interrupted:
+    """The Interrupted of a training loop stopped after `step` of `total` updates, naming the newest checkpoint on
+    disk in `ckpt` (read now: the signal may have landed while one was being written)."""
+    from .checkpoint import checkpoint_identity
+
+    try:
+        newest = checkpoint_identity(ckpt)
+    except (OSError, ValueError):
+        newest = None
+    kept = (f"its newest checkpoint (update {int(newest['step'])}) is kept in {ckpt}; a rerun with the same settings "
+            "resumes there" if newest else "no checkpoint was written yet; a rerun starts it over")
+    return Interrupted(f"{what} stopped after update {step} of {total}; {kept}")
+
+
 def set_parent_death_signal(sig: int = signal.SIGKILL) -> bool:
     """Ask the kernel to send `sig` to this process when its parent dies (Linux only); True when it is set."""
     if not sys.platform.startswith("linux"):

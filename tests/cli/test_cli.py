@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -74,6 +75,43 @@ def test_ctrl_c_on_a_two_worker_collect_stops_promptly_and_keeps_the_finished(tm
     assert not list(out.glob(".tmp-*"))
     assert main(args) == 0  # the rerun collects the rest
     assert len(scan_episodes(out)) == 8
+
+
+def _newest_step(ckpt: Path) -> int:
+    try:
+        return int(json.loads((ckpt / "latest.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def _ctrl_c_on_training(run: Path, capsys) -> None:
+    """Ctrl-C on train-policy (a copy of `run`) and on a 2-worker finetune of `run` (trained to PPO update 3 and GRPO
+    update 1): exit
+    130 within 10 s with one line naming the update reached and the newest checkpoint kept; no worker left; the rerun
+    resumes from that checkpoint and ends where it should."""
+    if not hasattr(os, "killpg"):
+        return
+    for cmd, stage, what, extra, done in (
+            ("train-policy", "policy", "PPO", ["--device", "cpu", "--set", "updates=60"], "PPO in imagination to update 60"),
+            ("finetune", "grpo", "GRPO", ["--workers", "2", "--set", "grpo_max_steps=8", "--set", "grpo_updates=10"],
+             "GRPO to update 10")):
+        if cmd == "train-policy":  # on a copy: a longer PPO would no longer be the policy run's GRPO started from
+            shutil.copytree(run, run.parent / "ctrl_c_ppo", symlinks=True)
+        target = run.parent / "ctrl_c_ppo" if cmd == "train-policy" else run
+        ckpt = target / stage / "ckpt"
+        before = _newest_step(ckpt)
+        args = [cmd, "--run", str(target), "--preset", "debug", "--quiet", *extra]
+        returncode, err, took = _ctrl_c(args, lambda: _newest_step(ckpt) >= before + 2)
+        assert returncode == 130 and took < 10, (cmd, returncode, took, err)
+        kept = _newest_step(ckpt)
+        assert kept >= before + 2, (cmd, kept)
+        assert len(err.strip().splitlines()) == 1, err
+        assert f"crispdrive {cmd}: interrupted; {what} stopped after update " in err, err
+        assert f"its newest checkpoint (update {kept}) is kept in {ckpt}; a rerun with the same settings resumes" in err
+        assert not list((target / stage).rglob(".tmp-*"))
+        assert main(args) == 0  # the rerun resumes at `kept` and trains to the end
+        assert f"trained by {done}" in capsys.readouterr().out if cmd == "train-policy" else \
+            f"fine-tuned by {done}" in capsys.readouterr().out
 
 
 def test_snapshot_writes_png(tmp_path):
@@ -175,6 +213,7 @@ def test_train_world_model_debug_end_to_end(tmp_path, capsys):
     assert "trained by PPO in imagination to update 3" in capsys.readouterr().out
     assert main(["finetune", "--run", str(run), "--preset", "debug", "--quiet", "--set", "grpo_max_steps=8"]) == 0
     assert "fine-tuned by GRPO to update 1" in capsys.readouterr().out
+    _ctrl_c_on_training(run, capsys)
     ev = tmp_path / "ev"
     assert main(["evaluate", "--agent", str(run), "--out", str(ev), "--seeds", "1000000", "--style", "conservative,0.8",
                  "--max-steps", "5", "--image-size", "32", "--quiet"]) == 0

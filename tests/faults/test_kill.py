@@ -1,8 +1,8 @@
-"""Fault injection: `kill -9` at a seeded random point of train-world-model, train-policy, finetune and evaluate,
+"""Fault injection: `kill -9` at a seeded random point of collect, train-world-model, train-policy, finetune and evaluate,
 then a rerun. Nothing finished is lost, nothing is duplicated, no file is left corrupt, and the final result is the one an
-uninterrupted run gives — bit for bit for training (exact resume), route for route for evaluation. The kill lands
-at a fraction, drawn from a seeded generator, of the time the uninterrupted run took on this machine.
-(`collect` under kill -9: tests/data/test_recorder_collect.py; Ctrl-C: tests/cli/test_cli.py.)"""
+uninterrupted run gives — bit for bit for training (exact resume) and for the collected episodes, route for route for
+evaluation. The kill lands at a fraction, drawn from a seeded generator, of the time the uninterrupted run took on this
+machine. (The workers dying with a killed collect: tests/data/test_recorder_collect.py; Ctrl-C: tests/cli/test_cli.py.)"""
 
 from __future__ import annotations
 
@@ -91,6 +91,35 @@ def data(tmp_path_factory) -> Path:
     _run(_cli("collect", "--scenarios", "HardBrake,CutIn", "--episodes", "2", "--out", str(out), "--image-size", "32",
               "--max-steps", "40", "--expert-styles", "uniform", "--quiet"))
     return out
+
+
+def _episodes(root: Path) -> dict[tuple, dict[str, np.ndarray]]:
+    """Every episode of a collection by identity (scenario, seed, style): its step arrays."""
+    from crispdrive.data.format import episode_identity, read_episode, scan_episodes
+
+    out = {}
+    for rec in scan_episodes(root):
+        ep = read_episode(rec.path)
+        out[episode_identity(rec.meta)] = {k: np.asarray(v) for k, v in ep.steps.items()}
+    return out
+
+
+def test_collect_killed_and_rerun_holds_the_episodes_an_uninterrupted_collect_does(tmp_path):
+    args = lambda out: _cli("collect", "--scenarios", "HardBrake,CutIn,StopSign", "--episodes", "6",  # noqa: E731
+                            "--workers", "2", "--out", str(out), "--image-size", "32", "--max-steps", "30",
+                            "--expert-styles", "uniform", "--quiet")
+    t_full = _run(args(tmp_path / "a"))
+    a = _episodes(tmp_path / "a")
+    assert len(a) == 6
+    for k in range(TRIALS):
+        b_dir = tmp_path / f"b{k}"
+        _killed_then_rerun(args(b_dir), t_full, 500 + k, lambda: shutil.rmtree(b_dir, ignore_errors=True))
+        b = _episodes(b_dir)
+        assert b.keys() == a.keys() and len(list(b_dir.glob("ep-*.zip"))) == 6, f"trial {k}"  # each once
+        for ident in a:
+            assert a[ident].keys() == b[ident].keys()
+            assert all(np.array_equal(a[ident][key], b[ident][key]) for key in a[ident]), f"trial {k}: {ident}"
+        assert not list(b_dir.glob(".tmp-*"))
 
 
 def _wm_args(data: Path, run: Path) -> list[str]:
