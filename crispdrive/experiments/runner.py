@@ -348,15 +348,15 @@ class Workspace:
 # Fields that change the PPO stage; a GRPO row shares the PPO run of every row that agrees on these.
 PPO_FIELDS = {"policy_input", "obs_measurements", "start_states", "hidden", "layers", "d_style", "horizon", "context",
               "batch", "gamma", "lam", "clip_eps", "epochs", "minibatches", "lr", "entropy_coef", "value_coef",
-              "grad_clip", "updates", "adv_norm", "bc_coef", "bc_final", "bc_turn_weight", "bc_dims", "bc_keep_starts",
-              "bc_min_speed", "bc_label_clip", "bc_style", "variant", "longer_factor", "checkpoint_every"}
+              "grad_clip", "updates", "adv_norm", "bc_coef", "bc_final", "bc_turn_weight", "bc_keyframe_weight", "bc_dims",
+              "bc_keep_starts", "bc_min_speed", "bc_label_clip", "bc_style", "variant", "longer_factor", "checkpoint_every"}
 
 
 # Config fields added after experiment directories existed, with the value they behave as when absent: left out of
 # run keys at that value, so adding a switch does not orphan (and retrain) every run made before it.
 ADDED_FIELDS = {"start_states": "samples", "bc_turn_weight": 0.0, "obs_measurements": False, "bc_dims": "both",
                 "bc_keep_starts": False, "bc_label_clip": 1.0, "bc_style": "auto", "lead_penalty": 0.0,
-                "lead_margin": 10.0, "lead_gap": "readout"}
+                "lead_margin": 10.0, "lead_gap": "readout", "bc_keyframe_weight": 0.0}
 
 
 def _wm_key_dict(cfg) -> dict:

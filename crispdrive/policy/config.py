@@ -70,6 +70,11 @@ class BCSection:
     # expert steps of the term are drawn with probability ~ 1 + turn_weight * |expert steer|, so the rare turning
     # steps (junctions, exits) weigh more; 0 = uniform (docs/design.md)
     turn_weight: float = 0.0
+    # ... and ~ + keyframe_weight * |a_t - a_{t-1}|_1 (the expert's label against its previous model step's): the steps
+    # where the expert changes what it does — starts of a lane change, of braking — which a policy that reads the
+    # executed-action history can otherwise fit by copying the last action (keyframe-focused imitation, Wen et al.
+    # 2021; docs/design.md). 0 = off
+    keyframe_weight: float = 0.0
     dims: str = "both"  # BC_DIMS; "steer": the term imitates the steering only (speed from the rewards)
     min_speed: float = 0.5  # m/s: expert steps at standstill (waiting, ~96 % braking) are left out (docs/design.md)
     # keep the slow steps where the expert pulls away (throttle > 0): the only examples of starting from rest
@@ -137,7 +142,8 @@ class PolicyConfig(SectionedConfig):
         "minibatches": ("ppo", "minibatches"), "lr": ("ppo", "lr"), "entropy_coef": ("ppo", "entropy_coef"),
         "value_coef": ("ppo", "value_coef"), "value_clip": ("ppo", "value_clip"), "grad_clip": ("ppo", "grad_clip"),
         "updates": ("ppo", "updates"), "adv_norm": ("ppo", "adv_norm"), "bc_coef": ("bc", "coef"),
-        "bc_final": ("bc", "final"), "bc_turn_weight": ("bc", "turn_weight"), "bc_dims": ("bc", "dims"),
+        "bc_final": ("bc", "final"), "bc_turn_weight": ("bc", "turn_weight"),
+        "bc_keyframe_weight": ("bc", "keyframe_weight"), "bc_dims": ("bc", "dims"),
         "bc_min_speed": ("bc", "min_speed"), "bc_keep_starts": ("bc", "keep_starts"),
         "bc_label_clip": ("bc", "label_clip"), "bc_style": ("bc", "style"), "variant": ("ppo", "variant"),
         "longer_factor": ("ppo", "longer_factor"), "grpo_updates": ("grpo", "updates"),
@@ -173,9 +179,9 @@ class PolicyConfig(SectionedConfig):
         for name, value in (("ppo.gamma", p.gamma), ("ppo.lam", p.lam)):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"PolicyConfig.{name}={value} must be in [0, 1]")
-        if b.coef < 0 or b.final < 0 or b.turn_weight < 0:
-            raise ValueError(f"PolicyConfig.bc.coef={b.coef}, bc.final={b.final} and bc.turn_weight={b.turn_weight} "
-                             "must be >= 0")
+        if b.coef < 0 or b.final < 0 or b.turn_weight < 0 or b.keyframe_weight < 0:
+            raise ValueError(f"PolicyConfig.bc.coef={b.coef}, bc.final={b.final}, bc.turn_weight={b.turn_weight} and "
+                             f"bc.keyframe_weight={b.keyframe_weight} must be >= 0")
         if not 0.0 < b.label_clip <= 1.0:
             raise ValueError(f"PolicyConfig.bc.label_clip={b.label_clip} must be in (0, 1]")
         if g.beta_kl < 0 or p.clip_eps <= 0 or g.clip_eps <= 0:

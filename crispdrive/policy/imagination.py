@@ -183,6 +183,26 @@ class StartStates:
             keep = keep | (self.actions[self.valid, 1] > 0)
         return self.valid[keep]
 
+    def imitation_weights(self, pool: Tensor, turn_weight: float = 0.0, keyframe_weight: float = 0.0) -> Tensor | None:
+        """(len(pool),) unnormalised probabilities with which the expert-action term draws the steps `pool`:
+        1 + turn_weight * |steer_t| + keyframe_weight * |a_t - a_{t-1}|_1, with a_{t-1} the expert's label of the
+        previous model step of the same sequence (every valid start has `context` >= 1 earlier steps there; a step
+        without one counts no change). None when both weights are 0 (uniform draws)."""
+        if turn_weight <= 0 and keyframe_weight <= 0:
+            return None
+        if self.actions is None:
+            raise ValueError("these start states hold no expert actions; the weighted expert-action draws need them")
+        a = self.actions.cpu()
+        pool = pool.cpu()
+        w = torch.ones(len(pool))
+        if turn_weight > 0:
+            w = w + turn_weight * a[pool, 0].abs().clamp(0, 1)
+        if keyframe_weight > 0:
+            has_prev = self.context >= 2
+            change = (a[pool] - a[(pool - 1).clamp(min=0)]).abs().sum(-1) if has_prev else torch.zeros(len(pool))
+            w = w + keyframe_weight * change
+        return w
+
     def imitation_styles(self, idx: Tensor, drawn: Tensor, mode: str = "auto") -> Tensor:
         """The style s in which the expert-action term imitates the steps `idx`: with mode "auto" the style their
         episode's expert drove in, where the data records one; elsewhere (and with mode "random") `drawn`."""

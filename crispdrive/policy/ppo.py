@@ -285,10 +285,9 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
     bc_pool = starts.expert_steps(cfg.bc_min_speed, cfg.bc_keep_starts).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
-    bc_probs = None
-    if bc_pool is not None and cfg.bc_turn_weight > 0:  # turning steps drawn more often (docs/design.md)
-        steer = starts.actions[bc_pool.to(starts.actions.device), 0].abs().clamp(0, 1).cpu()
-        bc_probs = 1.0 + cfg.bc_turn_weight * steer
+    # turning steps and the steps where the expert changes its action drawn more often (docs/design.md)
+    bc_probs = None if bc_pool is None else starts.imitation_weights(bc_pool, cfg.bc.turn_weight,
+                                                                     cfg.bc.keyframe_weight)
     if bc_pool is not None and len(bc_pool) == 0:
         raise ValueError(f"bc_min_speed={cfg.bc_min_speed}: no dataset step is that fast; lower it")
     try:

@@ -399,3 +399,16 @@ def test_action_response(wm_run, tmp_path):
     assert json.loads(out_json.read_text())["runs"][0]["groups"]["all"]["n"] == 16
     with pytest.raises(SystemExit):
         load_script("action_response").main(["--wm", str(wm_run / "nothing")])
+
+
+def test_imitation_by_scenario(policy_run, tmp_path):
+    out_json = tmp_path / "imitation.json"
+    out = load_script("imitation_by_scenario").main(["--run", str(policy_run), "--stage", "ppo",
+                                                     "--json", str(out_json)])
+    rows = out["rows"]
+    assert rows and sum(r["steps"] for r in rows) == out["start_states"] > 0
+    assert {r["scenario"] for r in rows} == set(SCENARIOS.split(","))
+    for r in rows:
+        assert -1 <= r["expert_pedal"] <= 1 and -1 <= r["policy_pedal"] <= 1
+        assert r["steering_steps"] <= r["steps"] and r["positive_steps"] <= r["steering_steps"]
+    assert json.loads(out_json.read_text())["start_states"] == out["start_states"]

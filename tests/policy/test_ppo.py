@@ -279,11 +279,27 @@ def test_start_states_with_the_agents_filter_match_step_by_step_filtering(wm_run
 def test_turn_weighted_expert_steps(wm_run, tmp_path):
     run = tmp_path / "tw"
     shutil.copytree(wm_run / "world_model", run / "world_model")
-    cfg = get_preset("debug").override(updates=2, bc_coef=1.0, bc_turn_weight=4.0)
+    cfg = get_preset("debug").override(updates=2, bc_coef=1.0, bc_turn_weight=4.0, bc_keyframe_weight=5.0)
     m = train_policy(run, cfg, CPU, progress=False)
     assert m["updates"] == 2 and m["last"]["bc_nll"] == m["last"]["bc_nll"]  # finite, the term ran
     with pytest.raises(ValueError, match="bc.turn_weight"):
         PolicyConfig().override(bc_turn_weight=-1.0)
+
+
+def test_keyframe_weights_favour_the_steps_where_the_expert_changes_its_action():
+    """imitation_weights: 1 + turn_weight |steer_t| + keyframe_weight |a_t - a_{t-1}|_1 over the pool, None when
+    both are off; a constant action gets weight 1, its onset the most."""
+    actions = torch.tensor([[0.0, 0.5], [0.0, 0.5], [0.0, 0.5], [-0.4, 0.5], [-0.4, -1.0], [-0.4, -1.0]])
+    st = StartStates(states=None, valid=torch.arange(2, 6), context=3, actions=actions)
+    pool = st.valid
+    assert st.imitation_weights(pool) is None
+    w = st.imitation_weights(pool, keyframe_weight=2.0)
+    assert torch.allclose(w, torch.tensor([1.0, 1.0 + 2 * 0.4, 1.0 + 2 * 1.5, 1.0]))
+    w = st.imitation_weights(pool, turn_weight=1.0, keyframe_weight=2.0)
+    assert torch.allclose(w, torch.tensor([1.0, 1.4 + 0.8, 1.4 + 3.0, 1.4]))
+    with pytest.raises(ValueError, match="bc.keyframe_weight"):
+        PolicyConfig().override(bc_keyframe_weight=-1.0)
+    assert PolicyConfig().override(**{"bc.keyframe_weight": 3.0}).bc.keyframe_weight == 3.0
 
 
 def test_expert_action_term_imitates_the_clean_expert_decision(wm_run):
