@@ -28,6 +28,7 @@ import copy
 import io
 import json
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -38,6 +39,7 @@ from ..sim.config import SimConfig
 from ..core.reward import RAW_NAMES, total_reward
 from ..sim.scenarios import SCENARIO_NAMES
 from ..utils.checkpoint import find_checkpoint, restore, save_checkpoint
+from ..utils.errors import StageFailed
 from ..utils.workers import interrupted_training
 from ..utils.stage_log import StageLog
 from ..utils.backends import DEFAULT_MAX_RESTARTS, Backend, BackendSpec, check_backend, make_backend
@@ -45,7 +47,8 @@ from ..world_model.checkpoint import run_image_size
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
-from .lineage import check_ppo_lineage, check_same_network, ppo_identity, world_model_identity
+from .lineage import (check_ppo_lineage, check_same_network, ppo_identity, warn_other_settings,
+                      world_model_identity)
 from .ppo import CODE_VERSION, check_world_model, load_policy, policy_wm_architecture
 from ..core.style import StyleSpace
 
@@ -159,7 +162,7 @@ def group_advantages(groups: list[list[ClosedLoopRollout]], gamma: float) -> tup
 
 def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, groups: list[list[ClosedLoopRollout]],
               styles: list[float], cfg: PolicyConfig) -> dict:
-    advs, zero = group_advantages(groups, cfg.gamma)
+    advs, zero = group_advantages(groups, cfg.ppo.gamma)
     space = StyleSpace()
     x, a, lp, ad, al = [], [], [], [], []
     for g, adv, s in zip(groups, advs, styles):
@@ -173,20 +176,31 @@ def grpo_step(ac: ActorCritic, ref: ActorCritic, opt: torch.optim.Optimizer, gro
     with torch.no_grad():
         ref_dist = ref.dist(ref.policy_feature(x, al))
     stats: dict[str, list[float]] = {}
-    for _ in range(cfg.grpo_epochs):
+    skipped = 0
+    for _ in range(cfg.grpo.epochs):
         d = ac.dist(ac.policy_feature(x, al))
         logp = d.log_prob(a)
-        kl = d.kl(ref_dist) if cfg.kl_estimator == "analytic" else kl_estimator_k3(logp, ref_dist.log_prob(a))
-        loss, st = grpo_loss(logp, lp, ad, kl, cfg.grpo_clip_eps, cfg.beta_kl)
+        kl = d.kl(ref_dist) if cfg.grpo.kl_estimator == "analytic" else kl_estimator_k3(logp, ref_dist.log_prob(a))
+        loss, st = grpo_loss(logp, lp, ad, kl, cfg.grpo.clip_eps, cfg.grpo.beta_kl)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for grp in opt.param_groups for p in grp["params"]], cfg.grad_clip)
+        gn = torch.nn.utils.clip_grad_norm_([p for grp in opt.param_groups for p in grp["params"]], cfg.ppo.grad_clip)
+        if not torch.isfinite(gn):  # a non-finite loss or gradient is never applied (as in PPO's update)
+            opt.zero_grad(set_to_none=True)
+            skipped += 1
+            continue
         opt.step()
         for k, v in (("loss", loss.item()), *st.items()):
             stats.setdefault(k, []).append(float(v))
+    if not stats:
+        raise StageFailed(f"GRPO update: every one of its {cfg.grpo.epochs} epochs had a non-finite loss or gradient "
+                          "(the rollouts' rewards, grpo.lr?); no step taken, the last checkpoint is intact")
+    if skipped:
+        warnings.warn(f"GRPO update: {skipped} epoch(s) with a non-finite gradient skipped", RuntimeWarning,
+                      stacklevel=2)
     flat = [r for g in groups for r in g]
     out = {k: float(np.mean(v)) for k, v in stats.items()}
-    out.update(zero_var_groups=zero, groups=len(groups), rollouts=len(flat), steps=int(x.shape[0]),
+    out.update(skipped_epochs=skipped, zero_var_groups=zero, groups=len(groups), rollouts=len(flat), steps=int(x.shape[0]),
                mean_return=float(np.mean([r.rewards.sum() for r in flat])),
                driving_score=float(np.mean([r.driving_score for r in flat])),
                completion=float(np.mean([r.completion for r in flat])),
@@ -198,13 +212,13 @@ def sample_groups(cfg: PolicyConfig, update: int, run_dir: Path, snapshot: bytes
                   sim: SimConfig) -> tuple[list[list[RolloutTask]], list[float]]:
     rng = np.random.default_rng([cfg.seed, update, 11])
     groups, styles = [], []
-    for g in range(cfg.groups_per_update):
+    for g in range(cfg.grpo.groups_per_update):
         scenario = SCENARIO_NAMES[int(rng.integers(len(SCENARIO_NAMES)))]
         seed = int(rng.integers(0, 1_000_000))  # training seeds only (crispdrive.sim.seeds)
         s = float(rng.uniform(0.0, 1.0))
-        groups.append([RolloutTask(str(run_dir), scenario, seed, s, int(rng.integers(2**31 - 1)), cfg.grpo_max_steps,
+        groups.append([RolloutTask(str(run_dir), scenario, seed, s, int(rng.integers(2**31 - 1)), cfg.grpo.max_steps,
                                    snapshot, cfg.to_dict(), d_feature, sim)
-                       for _ in range(cfg.group_size)])
+                       for _ in range(cfg.grpo.group_size)])
         styles.append(s)
     return groups, styles
 
@@ -233,7 +247,7 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
     for p in ac.critic.parameters():  # the PPO critic stays fixed
         p.requires_grad_(False)
     params = list(ac.actor.parameters()) + list(ac.style.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.grpo_lr, eps=1e-5)
+    opt = torch.optim.Adam(params, lr=cfg.grpo.lr, eps=1e-5)
     out_dir = run_dir / "grpo"
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "ckpt"
@@ -245,6 +259,8 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
         check_world_model(found.meta, wm_cfg, what)
         check_ppo_lineage(found.meta, run_dir, what)
         check_same_network(found.meta.get("config", {}), cfg, what)
+        if found.meta.get("config"):
+            warn_other_settings(found.meta["config"], cfg, what)
         start = restore(found, ac, {"opt": opt})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     sim = sim or _sim_of_run(run_dir)
@@ -253,10 +269,10 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
             "ppo": ppo_identity(run_dir), "world_model": world_model_identity(run_dir),
             "wm_architecture": policy_wm_architecture(ppo_meta)}
     pool = RolloutPool(cfg.workers, backend=backend)
-    slog = StageLog(out_dir / "tb", "grpo", cfg.grpo_updates, start, "GRPO (closed loop)", "update", progress)
+    slog = StageLog(out_dir / "tb", "grpo", cfg.grpo.updates, start, "GRPO (closed loop)", "update", progress)
     history, t0, step, n_rollouts = [], time.time(), start, 0
     try:
-        while step < cfg.grpo_updates:
+        while step < cfg.grpo.updates:
             torch.manual_seed(cfg.seed * 7_919 + step)
             buf = io.BytesIO()
             torch.save(ac.state_dict(), buf)
@@ -268,13 +284,13 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
             step += 1
             history.append(stats)
             slog.log(stats, step, DS=f"{stats['driving_score']:.1f}", ret=f"{stats['mean_return']:.1f}")
-            if step % max(1, cfg.checkpoint_every // 10) == 0 or step == cfg.grpo_updates:
+            if step % max(1, cfg.checkpoint_every // 10) == 0 or step == cfg.grpo.updates:
                 save_checkpoint(ckpt, ac, {"opt": opt}, step, meta, CODE_VERSION)
             if stop_after is not None and step - start >= stop_after:
                 break
     except KeyboardInterrupt as e:  # Ctrl-C: the rollouts in flight are dropped, the checkpoints on disk kept
         pool.stop()
-        raise interrupted_training("GRPO", step, cfg.grpo_updates, ckpt) from e
+        raise interrupted_training("GRPO", step, cfg.grpo.updates, ckpt) from e
     except BaseException:
         pool.stop()
         raise

@@ -69,5 +69,31 @@ def check_same_network(stored: dict, cfg: PolicyConfig, what: str) -> None:
                          "or pass --no-resume to start this stage over")
 
 
+# what a resumed PPO / GRPO run may change without a word: how long it trains, how often it saves, how many workers
+RUN_LENGTH_FIELDS = frozenset({"ppo.updates", "grpo.updates", "checkpoint_every", "workers"})
+
+
+class ResumedWithOtherSettings(UserWarning):
+    """A policy stage resumed its checkpoint under settings other than those it was trained with."""
+
+
+def warn_other_settings(stored: dict, cfg: PolicyConfig, what: str) -> list[str]:
+    """Warn (ResumedWithOtherSettings) naming every setting other than the run length in which the checkpoint's
+    stored config differs from `cfg`; returns the differing names. A resume under a changed objective is allowed —
+    continuing a trained policy without the expert term is an experiment of its own (BENCHMARKS.md) — but never
+    silent. The network's fields are refused before this (check_same_network)."""
+    import warnings
+
+    from ..utils.settings import differences
+
+    diffs = [(k, a, b) for k, a, b in differences(PolicyConfig.from_dict(stored).to_dict(), cfg.to_dict())
+             if k not in RUN_LENGTH_FIELDS]
+    if diffs:
+        told = "; ".join(f"{k} {a!r} there, {b!r} now" for k, a, b in diffs)
+        warnings.warn(f"{what} was trained with other settings ({told}); it continues under the new ones "
+                      "(--no-resume starts the stage over)", ResumedWithOtherSettings, stacklevel=3)
+    return [k for k, _, _ in diffs]
+
+
 __all__ = ["world_model_identity", "ppo_identity", "check_world_model_lineage", "check_ppo_lineage",
-           "check_same_network"]
+           "check_same_network", "warn_other_settings", "ResumedWithOtherSettings", "RUN_LENGTH_FIELDS"]

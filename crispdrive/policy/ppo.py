@@ -39,7 +39,8 @@ from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
 from .imagination import Rollout, StartStates, imagine_batch, select_input
 from .inputs import D_MEAS
-from .lineage import check_ppo_lineage, check_same_network, check_world_model_lineage, world_model_identity
+from .lineage import (check_ppo_lineage, check_same_network, check_world_model_lineage, warn_other_settings,
+                      world_model_identity)
 from .losses import (clip_expert_labels, continuation_weights, expert_action_nll, gae, normalise_advantages,
                      ppo_policy_loss, value_loss)
 from ..core.style import StyleSpace
@@ -69,9 +70,9 @@ def check_world_model(meta: dict, wm_cfg: WorldModelConfig, what: str) -> None:
 
 def advantages(ro: Rollout, cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(advantages (tau, B), value targets (tau, B)) for the chosen variant."""
-    adv, ret = gae(ro.rewards, ro.values[:-1], ro.values[-1], ro.continues, cfg.gamma, cfg.lam)
-    if cfg.variant == "trajectory_return":
-        disc = torch.cumprod(torch.cat([torch.ones_like(ro.continues[:1]), cfg.gamma * ro.continues[:-1]]), 0)
+    adv, ret = gae(ro.rewards, ro.values[:-1], ro.values[-1], ro.continues, cfg.ppo.gamma, cfg.ppo.lam)
+    if cfg.ppo.variant == "trajectory_return":
+        disc = torch.cumprod(torch.cat([torch.ones_like(ro.continues[:1]), cfg.ppo.gamma * ro.continues[:-1]]), 0)
         g = (disc * ro.rewards).sum(0)  # (B,) discounted imagined return of each trajectory
         adv = normalise_advantages(g)[None].expand_as(ro.rewards)
     return adv, ret
@@ -106,17 +107,18 @@ class FlatRollout(NamedTuple):
 
 
 def flatten_rollout(ro: Rollout, cfg: PolicyConfig) -> FlatRollout:
-    """The advantages and value targets of `ro` (`advantages`), normalised per cfg.adv_norm, and the batch flattened."""
+    """The advantages and value targets of `ro` (`advantages`), normalised per cfg.ppo.adv_norm, and the batch
+    flattened."""
     adv, ret = advantages(ro, cfg)
     tau, b = ro.actions.shape[:2]
     flat = FlatRollout(
         x=ro.inputs[:-1].reshape(tau * b, -1), a=ro.actions.reshape(tau * b, -1), logp=ro.logp.reshape(-1),
         adv=adv.reshape(-1), ret=ret.reshape(-1), v_old=ro.values[:-1].reshape(-1),
         alpha=ro.alpha_norm[None].expand(tau, -1, -1).reshape(tau * b, -1),
-        w=(continuation_weights(ro.continues) if cfg.weight_by_continuation
+        w=(continuation_weights(ro.continues) if cfg.ppo.weight_by_continuation
            else torch.ones_like(ro.continues)).reshape(-1))
-    if cfg.variant != "trajectory_return":
-        flat = flat._replace(adv=normalise_advantages(flat.adv) if cfg.adv_norm == "batch"
+    if cfg.ppo.variant != "trajectory_return":
+        flat = flat._replace(adv=normalise_advantages(flat.adv) if cfg.ppo.adv_norm == "batch"
                              else flat.adv / return_scale(flat.ret))
     return flat
 
@@ -137,16 +139,16 @@ class MinibatchObjective(torch.nn.Module):
         ac, cfg = self.ac, self.cfg
         h = ac.policy_feature(flat.x, flat.alpha)
         d = ac.dist(h)
-        w = flat.w if cfg.weight_by_continuation else None
-        pl, st = ppo_policy_loss(d.log_prob(flat.a), flat.logp, flat.adv, cfg.clip_eps, w, as_tensors=True)
-        vl = (value_loss(ac.value(h), flat.ret, flat.v_old, cfg.value_clip, w) if cfg.value_clip > 0
+        w = flat.w if cfg.ppo.weight_by_continuation else None
+        pl, st = ppo_policy_loss(d.log_prob(flat.a), flat.logp, flat.adv, cfg.ppo.clip_eps, w, as_tensors=True)
+        vl = (value_loss(ac.value(h), flat.ret, flat.v_old, cfg.ppo.value_clip, w) if cfg.ppo.value_clip > 0
               else value_loss(ac.value(h), flat.ret, weights=w))
         ent = d.entropy().mean() if w is None else (d.entropy() * w).mean()
-        loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
+        loss = pl + cfg.ppo.value_coef * vl - cfg.ppo.entropy_coef * ent
         stats = {"policy_loss": pl, "value_loss": vl, "entropy": ent, **st}
         if bc is not None:
             nll = expert_action_nll(ac.dist(ac.policy_feature(bc.features, bc.alpha)).log_prob_dims(bc.actions),
-                                    cfg.bc_dims)
+                                    cfg.bc.dims)
             loss = loss + bc_weight * nll
             stats["bc_nll"] = nll
         return loss, stats
@@ -165,15 +167,15 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
     flat = flatten_rollout(ro, cfg)
     tau, b = ro.actions.shape[:2]
     n = tau * b
-    mb = n // cfg.minibatches
+    mb = n // cfg.ppo.minibatches
     part = dist.shard(mb, "the PPO minibatch horizon * batch / minibatches")  # this rank's rows of each minibatch
     use_bc = bc is not None and bc_weight > 0
     skipped = 0
     # the statistics stay on the device (0-d tensors) and reach the host once per update, not per minibatch
     stats: dict[str, list[torch.Tensor]] = {}
-    for _ in range(cfg.epochs):
+    for _ in range(cfg.ppo.epochs):
         perm = torch.randperm(n, generator=generator)
-        for i in range(cfg.minibatches):
+        for i in range(cfg.ppo.minibatches):
             j = perm[i * mb:(i + 1) * mb][part]
             expert = None
             if use_bc:
@@ -182,7 +184,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             loss, st = net(FlatRollout(*(t[j] for t in flat)), expert, bc_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.grad_clip)
+            gn = torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.ppo.grad_clip)
             # NaN/Inf guard: a minibatch whose gradient is not finite (a NaN loss makes it so; DDP has averaged it, so
             # every rank decides alike) is skipped — never applied — and counted; its statistics are left out
             if not bool(torch.isfinite(gn)):
@@ -192,7 +194,8 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
             for k, v in (*st.items(), ("grad_norm", gn)):
                 stats.setdefault(k, []).append(v.detach().float())
     if not stats:
-        raise StageFailed(f"PPO update: every one of its {cfg.epochs * cfg.minibatches} minibatches had a non-finite "
+        n_mb = cfg.ppo.epochs * cfg.ppo.minibatches
+        raise StageFailed(f"PPO update: every one of its {n_mb} minibatches had a non-finite "
                           "gradient (lr, the world model's rewards?); no step taken, the last checkpoint is intact")
     if skipped:
         warnings.warn(f"PPO update: {skipped} minibatch(es) with a non-finite gradient skipped", RuntimeWarning,
@@ -229,14 +232,15 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     """PPO in imagination on the world model of RUN; writes RUN/policy.
 
     Under torchrun (crispdrive.utils.distributed, the process group joined by the caller) every rank runs this with
-    the same arguments: each imagines its share of the global batch `cfg.batch` (every random draw made for the
+    the same arguments: each imagines its share of the global batch `cfg.ppo.batch` (every random draw made for the
     whole batch, this rank's rows kept), the ranks' rollouts are joined, and the update runs under
     DistributedDataParallel with each rank computing its share of every minibatch (`ppo_update`) — the same update
     as one process. Rank 0 alone writes config.json, checkpoints, TensorBoard and metrics.json."""
     run_dir = Path(run_dir)
     dist = current()
-    rows = dist.shard(cfg.batch, "batch")  # this rank's imagined rollouts of every update
-    dist.shard(cfg.horizon * cfg.batch // cfg.minibatches, "the PPO minibatch horizon * batch / minibatches")
+    rows = dist.shard(cfg.ppo.batch, "batch")  # this rank's imagined rollouts of every update
+    dist.shard(cfg.ppo.horizon * cfg.ppo.batch // cfg.ppo.minibatches,
+               "the PPO minibatch horizon * batch / minibatches")
     wm_dir = run_dir / "world_model"
     check_world_model_styles(wm_dir)
     model = load_world_model(wm_dir, device="cpu").eval()
@@ -253,7 +257,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     ac = build_actor_critic(model, cfg).to(device)
-    opt = torch.optim.Adam(ac.parameters(), lr=cfg.lr, eps=1e-5)
+    opt = torch.optim.Adam(ac.parameters(), lr=cfg.ppo.lr, eps=1e-5)
     ckpt = out_dir / "ckpt"
     start = 0
     # A corrupt newest checkpoint is skipped for the newest intact older one (crispdrive.utils.checkpoint); every
@@ -264,12 +268,14 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         check_world_model(found.meta, model.cfg, what)
         check_world_model_lineage(found.meta, run_dir, what)
         check_same_network(found.meta.get("config", {}), cfg, what)
+        if found.meta.get("config"):
+            warn_other_settings(found.meta["config"], cfg, what)
         start = restore(found, ac, {"opt": opt})
     dist.barrier()  # every rank has read the checkpoint before rank 0 may write the next one
     if dist.is_main:
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, latents, cfg.context, progress=progress,
-                               recurrence=cfg.start_states).to(device)
+                               recurrence=cfg.ppo.start_states).to(device)
     model.to(device)
     ac.to(device)
     net = MinibatchObjective(ac, cfg)
@@ -281,36 +287,38 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     total = cfg.ppo_updates
     slog = StageLog(out_dir / "tb", "ppo", total, start, "PPO (imagination)", "update", progress) if dist.is_main \
         else None
-    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": world_model_identity(run_dir), "d_feature": ac.d_feature,
+    meta = {"config": cfg.to_dict(), "stage": "ppo", "world_model": world_model_identity(run_dir),
+            "d_feature": ac.d_feature,
             "wm_architecture": model.cfg.architecture}
     history, t0, step = [], time.time(), start
-    bc_pool = starts.expert_steps(cfg.bc_min_speed, cfg.bc_keep_starts).cpu() if cfg.bc_coef > 0 or cfg.bc_final > 0 else None
+    bc_pool = (starts.expert_steps(cfg.bc.min_speed, cfg.bc.keep_starts).cpu()
+               if cfg.bc.coef > 0 or cfg.bc.final > 0 else None)
     # turning steps and the steps where the expert changes its action drawn more often (docs/design.md)
     bc_probs = None if bc_pool is None else starts.imitation_weights(bc_pool, cfg.bc.turn_weight,
                                                                      cfg.bc.keyframe_weight)
     if bc_pool is not None and len(bc_pool) == 0:
-        raise ValueError(f"bc_min_speed={cfg.bc_min_speed}: no dataset step is that fast; lower it")
+        raise ValueError(f"bc.min_speed={cfg.bc.min_speed}: no dataset step is that fast; lower it")
     try:
         while step < total:
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             torch.manual_seed(cfg.seed * 7_919 + step)
-            with batch_shard(cfg.batch, rows):
-                ro = imagine_batch(model, ac, starts, space, cfg.batch, cfg.horizon, cfg.policy_input, gen,
+            with batch_shard(cfg.ppo.batch, rows):
+                ro = imagine_batch(model, ac, starts, space, cfg.ppo.batch, cfg.ppo.horizon, cfg.policy_input, gen,
                                    cfg.obs_measurements, rows=rows, lead_penalty=cfg.ppo.lead_penalty,
                                    lead_margin=cfg.ppo.lead_margin, lead_gap=cfg.ppo.lead_gap).gather(dist)
-            bc, w = None, cfg.bc_coef + (cfg.bc_final - cfg.bc_coef) * step / total
+            bc, w = None, cfg.bc.coef + (cfg.bc.final - cfg.bc.coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid
                 if bc_probs is not None:
-                    idx = pool[torch.multinomial(bc_probs, cfg.batch, replacement=True, generator=gen)]
+                    idx = pool[torch.multinomial(bc_probs, cfg.ppo.batch, replacement=True, generator=gen)]
                 else:
-                    idx = pool[torch.randint(len(pool), (cfg.batch,), generator=gen)]
+                    idx = pool[torch.randint(len(pool), (cfg.ppo.batch,), generator=gen)]
                 # each rank encodes its rows of the expert steps; every rank holds them all
                 feats = dist.all_gather_cat(starts.decision_features(model, idx[rows].to(device), cfg.policy_input,
                                                                      cfg.obs_measurements))
-                s_bc = starts.imitation_styles(idx, torch.rand(cfg.batch, generator=gen), cfg.bc_style)
+                s_bc = starts.imitation_styles(idx, torch.rand(cfg.ppo.batch, generator=gen), cfg.bc.style)
                 _, an = style_tensor(space, s_bc.cpu())
-                bc = ExpertBatch(feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc_label_clip),
+                bc = ExpertBatch(feats, clip_expert_labels(starts.actions[idx.to(device)], cfg.bc.label_clip),
                                  an.to(device))
             stats = ppo_update(ac, opt, ro, cfg, gen, bc, w, dist=dist, net=net)
             step += 1
@@ -330,7 +338,7 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     elapsed = time.time() - t0
     n = len(history)
     metrics = {"updates": step, "new_updates": n, "seconds": elapsed, "world_size": dist.world_size,
-               "imagined_steps_per_s": n * cfg.batch * cfg.horizon / elapsed if n and elapsed > 0 else None,
+               "imagined_steps_per_s": n * cfg.ppo.batch * cfg.ppo.horizon / elapsed if n and elapsed > 0 else None,
                "start_states": len(starts), "first": history[0] if history else None,
                "last": history[-1] if history else None}
     if dist.is_main:

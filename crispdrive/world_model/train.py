@@ -355,15 +355,57 @@ class _DeferredLog:
             self.tb.close()
 
 
+# The config fields a resumed world-model run may change: how far it trains (more dynamics steps continue it).
+RESUMABLE_FIELDS = frozenset({"steps"})
+SETTINGS_FILE = "settings.json"
+
+
+def run_settings(data_dir: str | Path, cfg: WorldModelConfig) -> dict:
+    """What defines a world-model run's content: the dataset's episodes (their count and a digest of their
+    identities — not the path, so a moved dataset still resumes) and the config."""
+    import hashlib
+
+    from ..data.format import episode_identity
+
+    ids = sorted(repr(episode_identity(r.meta) or r.path.name) for r in scan_episodes(data_dir))
+    digest = hashlib.sha256("\n".join(ids).encode()).hexdigest()[:16]
+    return {"data": {"episodes": len(ids), "episodes_digest": digest}, "config": cfg.to_dict()}
+
+
+def check_run_settings(wm: Path, data_dir: str | Path, cfg: WorldModelConfig, resume: bool) -> None:
+    """Refuse, before any work, a resumed run whose dataset or config differs from the one recorded in
+    WM/settings.json (the dynamics steps may grow); then record the current settings. A run made before the record
+    (no settings.json) is recorded as it is resumed; resume=False starts over and records anew."""
+    from ..utils.atomic import atomic_write_text
+    from ..utils.settings import check_same_settings
+
+    now = run_settings(data_dir, cfg)
+    path = wm / SETTINGS_FILE
+    if resume and path.exists():
+        try:
+            recorded = json.loads(path.read_text())
+        except ValueError as e:
+            raise ValueError(f"{path} is not valid JSON ({e}); delete it to record the current settings") from e
+        check_same_settings(recorded, now, f"the world model in {wm}",
+                            flags={"data.episodes": "--data", "data.episodes_digest": "--data"},
+                            hint="rerun with the recorded data and settings to resume it, --no-resume to train it "
+                                 "over, or choose another --run",
+                            ignore=frozenset(f"config.{k}" for k in RESUMABLE_FIELDS))
+    if current().is_main:
+        atomic_write_text(path, json.dumps(now, indent=1))
+
+
 def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModelConfig, device: torch.device,
                       resume: bool = True, progress: bool = True) -> dict:
     """The whole stage: VAE pretraining -> latent cache -> dynamics (latent path), or VAE pretraining -> dynamics on
-    raw images through the jointly fine-tuned VAE (pixel path). Each part resumes where it stopped."""
+    raw images through the jointly fine-tuned VAE (pixel path). Each part resumes where it stopped; a resume on other
+    data or another config is refused before any work (`check_run_settings`)."""
     from .latent_cache import build_latent_cache, check_cache
     from .vae_train import pretrain_vae_for
 
     wm = Path(run_dir) / "world_model"
     wm.mkdir(parents=True, exist_ok=True)
+    check_run_settings(wm, data_dir, cfg, resume)
     vae_path = wm / "vae" / "vae.safetensors"
     vae_path.parent.mkdir(parents=True, exist_ok=True)
     dist = current()

@@ -76,6 +76,39 @@ def test_grpo_step_raises_the_likelihood_of_the_better_trajectory_and_keeps_the_
     assert stats2["kl"] >= 0
 
 
+def test_a_grpo_epoch_with_a_non_finite_gradient_is_skipped_counted_and_never_applied(monkeypatch):
+    """A NaN injected into one epoch's GRPO loss: that step is not taken (the parameters stay finite), it is counted
+    in `skipped_epochs` and warned about; an update whose every epoch is non-finite gives up by name with the
+    parameters untouched."""
+    import crispdrive.policy.grpo as grpo_mod
+    from crispdrive.utils.errors import StageFailed
+
+    torch.manual_seed(0)
+    ac = ActorCritic(4, hidden=32, layers=2, d_style=4)
+    ref = ActorCritic(4, hidden=32, layers=2, d_style=4)
+    ref.load_state_dict(ac.state_dict())
+    group = [_traj(20, 4, 0.0, 1), _traj(20, 4, 10.0, 2)]
+    real, calls = grpo_mod.grpo_loss, {"n": 0}
+
+    def poisoned(*a, poison=(2,), **k):
+        loss, st = real(*a, **k)
+        calls["n"] += 1
+        return (loss * float("nan") if calls["n"] in poison else loss), st
+
+    monkeypatch.setattr(grpo_mod, "grpo_loss", poisoned)
+    opt = torch.optim.Adam(list(ac.actor.parameters()) + list(ac.style.parameters()), lr=1e-2)
+    cfg = PolicyConfig().override(grpo_epochs=3)
+    with pytest.warns(RuntimeWarning, match="1 epoch"):
+        stats = grpo_step(ac, ref, opt, [group], [0.3], cfg)
+    assert stats["skipped_epochs"] == 1 and np.isfinite(stats["loss"])
+    assert all(torch.isfinite(p).all() for p in ac.parameters())
+    before = [p.detach().clone() for p in ac.parameters()]
+    monkeypatch.setattr(grpo_mod, "grpo_loss", lambda *a, **k: poisoned(*a, poison=range(10**6), **k))
+    with pytest.raises(StageFailed, match="every one of its 3 epochs"):
+        grpo_step(ac, ref, opt, [group], [0.3], cfg)
+    assert all(torch.equal(a, b) for a, b in zip(before, ac.parameters()))
+
+
 @pytest.fixture(scope="module")
 def ppo_run(wm_run, tmp_path_factory):
     run = tmp_path_factory.mktemp("grpo") / "run"

@@ -54,6 +54,25 @@ def test_train_policy_runs_and_resumes_exactly(wm_run, tmp_path):
         assert torch.allclose(wa[k], wb[k], atol=1e-6), k
 
 
+def test_a_resume_under_other_settings_is_named_in_a_warning(wm_run, tmp_path):
+    """Resuming a PPO checkpoint with more updates says nothing; with another objective (the expert term off, as
+    BENCHMARKS.md's continuation runs do) it continues but warns naming each changed setting, recorded and now."""
+    import warnings
+
+    from crispdrive.policy.lineage import ResumedWithOtherSettings
+
+    run = tmp_path / "r"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    cfg = get_preset("debug").override(updates=2, checkpoint_every=2, bc_coef=1.0)
+    train_policy(run, cfg, CPU, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ResumedWithOtherSettings)
+        assert train_policy(run, cfg.override(updates=4), CPU, progress=False)["new_updates"] == 2
+    with pytest.warns(ResumedWithOtherSettings, match=r"bc\.coef 1\.0 there, 0\.0 now; bc\.final 0\.0 there, 0\.5 now"):
+        m = train_policy(run, cfg.override(updates=6, bc_coef=0.0, bc_final=0.5), CPU, progress=False)
+    assert m["new_updates"] == 2
+
+
 def test_a_corrupt_world_model_is_refused_by_train_policy(wm_run, tmp_path, capsys):
     """The finding of issue 22: 64 flipped bytes in a world-model tensor were trained on (exit 0)."""
     from crispdrive.cli.main import main

@@ -179,3 +179,35 @@ def test_a_resume_with_another_network_names_the_settings(trained, tmp_path):
     with pytest.raises(ValueError, match=r"does not fit this config \(d_h_env=64 there, 32 now; steps=4 there, 6 now"):
         train_dynamics(trained.parent / "lat", tmp_path / "w", cfg(d_h_env=32, steps=6), torch.device("cpu"),
                        progress=False)
+
+
+def test_a_resume_on_other_data_or_another_config_is_refused_before_any_work(tmp_path):
+    """train_world_model's run-setting fingerprint (check_run_settings, called before the VAE): the same data and
+    config resume, more dynamics steps too; other episodes (even as many) or another config value are refused naming
+    the setting, recorded and requested; --no-resume (resume=False) starts over and records anew."""
+    from crispdrive.world_model.train import SETTINGS_FILE, check_run_settings
+
+    d1, d2, d3 = (make_cache(tmp_path / name, episodes=2, first=first) for name, first in
+                  (("d1", 0), ("d2", 10), ("d3", 20)))
+    make_cache(d3, episodes=1, first=30)  # d3: 3 episodes
+    wm = tmp_path / "run" / "world_model"
+    wm.mkdir(parents=True)
+    check_run_settings(wm, d1, cfg(), resume=True)
+    recorded = json.loads((wm / SETTINGS_FILE).read_text())
+    assert recorded["data"]["episodes"] == 2 and recorded["config"]["steps"] == 4
+    check_run_settings(wm, d1, cfg(), resume=True)  # the same: resumes
+    check_run_settings(wm, d1, cfg(steps=40), resume=True)  # longer: resumes, and records the new length
+    recorded = json.loads((wm / SETTINGS_FILE).read_text())
+    assert recorded["config"]["steps"] == 40
+    with pytest.raises(ValueError, match=r"--data \(data\.episodes_digest\) [0-9a-f]{16} there, [0-9a-f]{16} now"):
+        check_run_settings(wm, d2, cfg(), resume=True)
+    with pytest.raises(ValueError, match=r"--data \(data\.episodes\) 2 there, 3 now.*--no-resume"):
+        check_run_settings(wm, d3, cfg(), resume=True)
+    with pytest.raises(ValueError, match=r"config\.lr 0\.0003 there, 0\.001 now"):
+        check_run_settings(wm, d1, cfg(lr=1e-3), resume=True)
+    with pytest.raises(ValueError, match=r"config\.loss\.alpha_lead"):
+        check_run_settings(wm, d1, cfg(alpha_lead=5.0), resume=True)
+    assert json.loads((wm / SETTINGS_FILE).read_text()) == recorded  # a refused resume recorded nothing
+    check_run_settings(wm, d2, cfg(), resume=False)  # started over on d2
+    assert json.loads((wm / SETTINGS_FILE).read_text())["data"] != recorded["data"]
+    check_run_settings(wm, d2, cfg(), resume=True)
