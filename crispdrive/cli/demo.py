@@ -30,10 +30,10 @@ def run_demo(out: Path, episodes: int, workers: int, eval_seeds: list[int], wm_p
     from ..world_model.train import train_world_model
     from .snapshot import ABILITY_EXAMPLES, write_snapshot
 
-    out.mkdir(parents=True, exist_ok=True)
     data, run = out / "data", out / "run"
     wm_cfg = wm_preset_of(wm_preset).override(**(wm_overrides or {}))
     pol_cfg = policy_preset_of(policy_preset).override(workers=workers, **(policy_overrides or {}))
+    out.mkdir(parents=True, exist_ok=True)  # after the configs: a bad preset or --set writes nothing
     sim = SimConfig(image_width=wm_cfg.image_size, image_height=wm_cfg.image_size)
     device = resolve_device("auto")
     times: dict[str, float] = {}

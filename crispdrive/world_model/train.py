@@ -404,8 +404,8 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     from .vae_train import pretrain_vae_for
 
     wm = Path(run_dir) / "world_model"
+    check_run_settings(wm, data_dir, cfg, resume)  # first: a bad --data or a refused resume writes nothing
     wm.mkdir(parents=True, exist_ok=True)
-    check_run_settings(wm, data_dir, cfg, resume)
     vae_path = wm / "vae" / "vae.safetensors"
     vae_path.parent.mkdir(parents=True, exist_ok=True)
     dist = current()

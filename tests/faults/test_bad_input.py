@@ -1,7 +1,7 @@
 """The bad-input matrix (issue 22): every command and the Python API, given what a careless or hostile user would
 give them. Each case must end in one clear line — exit code 2 (argparse's or the CLI's error boundary), no
-traceback, the message naming the bad argument — or, for the Python API, a ValueError / TypeError naming it;
-never a silent acceptance. Cases that would be refused only after work (training, driving) are kept cheap by
+traceback, the message naming the bad argument, nothing written — or, for the Python API, a ValueError / TypeError
+naming it; never a silent acceptance. Cases that would be refused only after work (training, driving) are kept cheap by
 making the refusal come first: an input is checked before anything is written."""
 
 from __future__ import annotations
@@ -141,14 +141,21 @@ CLI_CASES = [
 @pytest.mark.parametrize("argv,named", CLI_CASES, ids=[" ".join(c[0][:3]) + f" [{i}]" for i, c in enumerate(CLI_CASES)])
 def test_bad_cli_input_gives_one_clear_line(argv, named, world, tmp_path, capsys):
     argv = _fill(argv, world, tmp_path)
+    by_argparse = False
     try:
         rc = main(argv)
     except SystemExit as e:  # argparse's own refusals (a type or a choice), before any work
-        rc = e.code
+        rc, by_argparse = e.code, True
     err = capsys.readouterr().err
     assert rc == 2, f"{argv}: exit {rc}, stderr {err[-400:]!r}"
     assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    if by_argparse:  # its usage lines, then one error line
+        assert lines and ": error: " in lines[-1], err[-400:]
+    else:
+        assert len(lines) == 1 and lines[0].startswith(f"crispdrive {argv[0]}: error: "), err[-400:]
     assert named.lower() in err.lower(), f"{argv}: the error does not name {named!r}: {err[-400:]!r}"
+    assert not any(tmp_path.iterdir()), f"{argv}: wrote {sorted(p.name for p in tmp_path.iterdir())} before refusing"
 
 
 def _env():
