@@ -32,6 +32,8 @@ from .reward import RewardWeights, total_reward
 STYLE_KEYS = ("alpha_col", "alpha_dev", "alpha_dest", "alpha_wpt")
 NAMED_STYLES = {"conservative": 0.0, "moderate": 0.5, "aggressive": 1.0}
 DEFAULT_STYLE = NAMED_STYLES["moderate"]
+# the style ranges the training logs summarise as the two ends (the imagined reward and throttle per end, PPO)
+END_STYLE_BINS = {"conservative": (0.0, 1 / 3), "aggressive": (2 / 3, 1.0)}
 # The anchors of world models trained before their checkpoints recorded the style space (crispdrive-wm-2 and older):
 # under their conservative end, standing still out-earned driving the expert's routes (BENCHMARKS.md).
 LEGACY_ANCHORS = {"conservative": [5.0, 2.0, 5.0, 0.3], "aggressive": [0.2, 0.2, 20.0, 1.0]}
@@ -130,5 +132,5 @@ def driving_margin(raw: dict, speed: np.ndarray, styles: np.ndarray, space: Styl
     return np.array(out)
 
 
-__all__ = ["STYLE_KEYS", "NAMED_STYLES", "DEFAULT_STYLE", "LEGACY_ANCHORS", "check_style", "StyleSpace",
+__all__ = ["STYLE_KEYS", "NAMED_STYLES", "DEFAULT_STYLE", "END_STYLE_BINS", "LEGACY_ANCHORS", "check_style", "StyleSpace",
            "check_style_space", "driving_margin"]

@@ -43,7 +43,7 @@ from .lineage import (check_ppo_lineage, check_same_network, check_world_model_l
                       world_model_identity)
 from .losses import (clip_expert_labels, continuation_weights, expert_action_nll, gae, normalise_advantages,
                      ppo_policy_loss, value_loss)
-from ..core.style import StyleSpace
+from ..core.style import END_STYLE_BINS, StyleSpace
 
 CODE_VERSION = "crispdrive-policy-1"
 
@@ -207,7 +207,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
         means = dict(zip(names, joined))
     dev = ro.rewards.device
     means["imagined_reward"] = ro.rewards.mean()
-    for name, lo, hi in (("conservative", 0.0, 1 / 3), ("aggressive", 2 / 3, 1.0)):
+    for name, (lo, hi) in END_STYLE_BINS.items():
         sel = ((ro.style >= lo) & (ro.style <= hi)).to(dev)
         count = sel.sum().clamp(min=1)  # an empty group is dropped below (its count read back with the rest)
         means[f"imagined_reward_{name}"] = (ro.rewards * sel).sum() / (count * ro.rewards.shape[0])
@@ -220,7 +220,7 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
     values = dict(zip(names, torch.stack([means[k].float() for k in names]).tolist()))  # one host transfer
     out = {}
     for k, v in values.items():
-        group = next((g for g in ("conservative", "aggressive") if k.endswith(g) and not k.startswith("_")), None)
+        group = next((g for g in END_STYLE_BINS if k.endswith(g) and not k.startswith("_")), None)
         if k.startswith("_n_") or (group is not None and values[f"_n_{group}"] == 0):
             continue
         out[k] = v

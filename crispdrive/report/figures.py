@@ -13,7 +13,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
-STYLE_COLORS = {"conservative": "#1f77b4", "moderate": "#2ca02c", "aggressive": "#d62728"}
+from ..core.style import NAMED_STYLES
+
+STYLE_COLORS = dict(zip(NAMED_STYLES, ("#1f77b4", "#2ca02c", "#d62728")))  # conservative, moderate, aggressive
 DIST_COLOR = "#ffdc00"  # the simulator's distance-label colour (sim/visualize.py)
 TTC_COLOR = "#ff28c8"  # its TTC-label colour
 DPI = 100
@@ -103,7 +105,7 @@ def abilities_figure(columns: list[str], ours: list[tuple[str, str, list[tuple[f
     ax = fig.add_subplot(1, 1, 1)
     cmap = colormaps["tab10"]
     agents = list(dict.fromkeys(key for _, key, _, p in series if not p))
-    shade = {"conservative": 1.0, "moderate": 0.72, "aggressive": 0.45}
+    shade = dict(zip(NAMED_STYLES, (1.0, 0.72, 0.45)))
     x = np.arange(len(columns))
     for k, (lbl, key, vals, is_paper) in enumerate(series):
         means = np.array([np.nan if m is None else m for m, _ in vals], float)
