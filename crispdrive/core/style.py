@@ -132,5 +132,5 @@ def driving_margin(raw: dict, speed: np.ndarray, styles: np.ndarray, space: Styl
     return np.array(out)
 
 
-__all__ = ["STYLE_KEYS", "NAMED_STYLES", "DEFAULT_STYLE", "END_STYLE_BINS", "LEGACY_ANCHORS", "check_style", "StyleSpace",
-           "check_style_space", "driving_margin"]
+__all__ = ["STYLE_KEYS", "NAMED_STYLES", "DEFAULT_STYLE", "END_STYLE_BINS", "LEGACY_ANCHORS", "check_style",
+           "StyleSpace", "check_style_space", "driving_margin"]
