@@ -412,3 +412,14 @@ def test_imitation_by_scenario(policy_run, tmp_path):
         assert -1 <= r["expert_pedal"] <= 1 and -1 <= r["policy_pedal"] <= 1
         assert r["steering_steps"] <= r["steps"] and r["positive_steps"] <= r["steering_steps"]
     assert json.loads(out_json.read_text())["start_states"] == out["start_states"]
+
+
+def test_bench_contention(tmp_path):
+    out_json = tmp_path / "contention.json"
+    res = load_script("bench_contention").main(["--iters", "2", "--copies", "2", "--threads", "1",
+                                                "--json", str(out_json)])
+    assert set(res["variants"]) == {"default", "passive", "one_thread"}
+    for v in res["variants"].values():
+        assert finite_positive(v["alone_it_per_s"], v["slowdown"], v["throughput_ratio"], *v["together_it_per_s"])
+        assert len(v["together_it_per_s"]) == 2
+    assert json.loads(out_json.read_text())["copies"] == 2
