@@ -57,7 +57,8 @@ def test_train_world_model_single_branch(base_run, wm_run):
     cfg = wm_preset("debug").override(steps=4, architecture="single_branch")
     again = train_world_model(wm_run.parent / "ds", base_run, cfg, CPU, progress=False)
     assert again["new_steps"] == 0
-    with pytest.raises(ValueError, match="architecture='single_branch', this run has architecture='two_branch'"):
+    # (the run's settings record refuses it before any work, naming the setting)
+    with pytest.raises(ValueError, match="config.architecture single_branch there, two_branch now"):
         train_world_model(wm_run.parent / "ds", base_run, cfg.override(architecture="two_branch"), CPU,
                           progress=False)
 
