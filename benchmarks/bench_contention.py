@@ -21,7 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = {"default": {}, "passive": {"OMP_WAIT_POLICY": "PASSIVE"}, "one_thread": {"threads": "1"}}
+# name -> (environment added, torch threads per process; None: --threads)
+VARIANTS = {"default": ({}, None), "passive": ({"OMP_WAIT_POLICY": "PASSIVE"}, None), "one_thread": ({}, 1)}
 
 
 def workload(iters: int, threads: int) -> float:
@@ -60,11 +61,9 @@ def workload(iters: int, threads: int) -> float:
 
 
 def _launch(iters: int, threads: int, env_extra: dict) -> subprocess.Popen:
-    env = dict(os.environ)
-    env.update({k: v for k, v in env_extra.items() if k != "threads"})
-    t = int(env_extra.get("threads", threads))
     return subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker", "--iters", str(iters),
-                             "--threads", str(t)], env=env, stdout=subprocess.PIPE, text=True)
+                             "--threads", str(threads)], env={**os.environ, **env_extra}, stdout=subprocess.PIPE,
+                            text=True)
 
 
 def _rates(procs: list[subprocess.Popen]) -> list[float]:
@@ -79,9 +78,10 @@ def _rates(procs: list[subprocess.Popen]) -> list[float]:
 
 def measure(iters: int, copies: int, threads: int) -> dict:
     res = {"iters": iters, "copies": copies, "threads": threads, "cpus": os.cpu_count(), "variants": {}}
-    for name, extra in VARIANTS.items():
-        alone = _rates([_launch(iters, threads, extra)])[0]
-        together = _rates([_launch(iters, threads, extra) for _ in range(copies)])
+    for name, (extra, own_threads) in VARIANTS.items():
+        t = own_threads or threads
+        alone = _rates([_launch(iters, t, extra)])[0]
+        together = _rates([_launch(iters, t, extra) for _ in range(copies)])
         res["variants"][name] = {"alone_it_per_s": alone, "together_it_per_s": together,
                                  "slowdown": alone / (sum(together) / len(together)),
                                  "throughput_ratio": sum(together) / alone}
