@@ -37,9 +37,9 @@ from .config import POLICY_INPUT_KINDS, WorldModelConfig
 from .encoder import MultiCameraEncoder
 from .heads import ContinuationHead, LatentMapDecoder, MeasurementHead, RewardHead, StyleEncoder
 from .losses import (LatentRecon, LossOutput, batch_agent_cells, batch_measurements, head_terms, kl_with_free_nats,
-                     reward_targets, step_mask, weighted_heads)
+                     lead_targets, reward_targets, step_mask, weighted_heads)
 from .measurements import D_MEAS
-from .road_users import D_ROAD, road_targets
+from .road_users import D_ROAD
 from .model import TensorFields, readout_width, with_readout
 from .rssm import GaussianHead, Recurrent
 from .state import Gaussian
@@ -255,7 +255,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
-    road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
+    road, road_w = lead_targets(cfg, batch, lat.device)
     cells = batch_agent_cells(batch, model.latent_hw, lat.device) if cfg.uses_agent_map else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
@@ -269,7 +269,7 @@ def single_branch_loss(model: SingleBranchWorldModel, batch: dict, style: StyleS
             continue
         feats = model.features(traj.h, traj.z if path == "post" else traj.z_prior)
         heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
-                           road, mask, cells)
+                           road, mask, cells, road_w)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
     kl = kl_with_free_nats(traj.post, traj.prior, cfg.free_nats, mask)

@@ -116,6 +116,9 @@ class LossSection:
     alpha_m: float = 1.0  # weight of the measurement reconstruction term (encoder.measurements)
     # privileged auxiliary readout of the lead and nearest road-user distances (road_users.py); 0 = the paper's L_w
     alpha_lead: float = 0.0
+    # extra weight of the lead readout's steps whose lead is a static road user (road_users.lead_step_weights):
+    # 1 + lead_static_weight there, 1 elsewhere. 0 = every step alike (the readout itself is not in the paper)
+    lead_static_weight: float = 0.0
     # weight of the terminal steps (collisions, route ends) in the reward and continuation terms; 1 = the paper's
     # L_w. The expert's data holds a few (docs/design.md "Terminal steps")
     terminal_weight: float = 1.0
@@ -224,7 +227,8 @@ class WorldModelConfig(SectionedConfig):
         for name, value in (("vae.lr", v.lr), ("vae.beta", v.beta)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"WorldModelConfig.{name}={value!r} must be a finite number > 0")
-        for name, value in (("loss.alpha_lead", w.alpha_lead), ("vae.salient_weight", v.salient_weight),
+        for name, value in (("loss.alpha_lead", w.alpha_lead), ("loss.lead_static_weight", w.lead_static_weight),
+                            ("vae.salient_weight", v.salient_weight),
                             ("loss.alpha_agent_map", w.alpha_agent_map),
                             ("loss.agent_recon_weight", w.agent_recon_weight), ("vae.agent_weight", v.agent_weight)):
             if not (math.isfinite(value) and value >= 0):

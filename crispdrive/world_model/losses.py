@@ -33,7 +33,7 @@ from .agent_map import SEMANTIC_KEY, agent_cells, agent_map_bce, cell_weights
 from .masked import masked_mean, step_mask
 from .measurements import measurement_vector
 from .relevance import relevance_bce
-from .road_users import road_targets
+from .road_users import lead_step_weights, road_targets
 from .state import Gaussian
 
 
@@ -171,12 +171,23 @@ def reward_targets(batch: dict, style: StyleSpace, b: int, device: torch.device,
     return alpha_norm, r_target, cont_target
 
 
+def lead_targets(cfg, batch: dict, device) -> tuple[Tensor | None, Tensor | None]:
+    """The lead readout's targets (T, B, 2) and step weights (T, B) or None (road_users.py), both None when
+    alpha_lead = 0."""
+    if cfg.loss.alpha_lead <= 0:
+        return None, None
+    weight = lead_step_weights(batch, cfg.loss.lead_static_weight)
+    return road_targets(batch).to(device), None if weight is None else weight.to(device)
+
+
 def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor, c_alpha: Tensor, r_target: Tensor,
                cont_target: Tensor, meas: Tensor | None, road: Tensor | None = None,
-               mask: Tensor | None = None, cells: Tensor | None = None) -> dict[str, Tensor]:
+               mask: Tensor | None = None, cells: Tensor | None = None,
+               road_weight: Tensor | None = None) -> dict[str, Tensor]:
     """The heads' terms of L_w on one path's features (T, B, d_e): reconstruction (through `render`), reward,
     continuation, with measurements their reconstruction and, with `road` targets (T, B, 2; alpha_lead > 0), the
-    auxiliary lead / nearest road-user readout; with `cells` (T, B, N, h, w; agent_map.agent_cells) the road-user
+    auxiliary lead / nearest road-user readout (its steps weighted by `road_weight` (T, B) when given:
+    road_users.lead_step_weights); with `cells` (T, B, N, h, w; agent_map.agent_cells) the road-user
     map's terms (the map's BCE when the decoder draws it, road-user cells weighted in the reconstruction). Shared by
     every world model with these heads."""
     t, b = feats.shape[:2]
@@ -190,7 +201,9 @@ def head_terms(model, feats: Tensor, e_ext: Tensor, render, recon_target: Tensor
     if meas is not None:
         out["meas"] = mse(model.meas_head(feats), meas.transpose(0, 1), mask)
     if road is not None:
-        out["lead"] = mse(model.road_head(feats), road, mask)
+        pred = model.road_head(feats)
+        out["lead"] = mse(pred, road, mask) if road_weight is None \
+            else masked_mean(((pred - road) ** 2).sum(-1) * road_weight, mask)
     if cells is not None and map_logits is not None:
         out["agents"] = agent_map_bce(map_logits.view(t, b, *map_logits.shape[1:]), cells, mask)
     return out
@@ -233,7 +246,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
     b, t = lat.shape[:2]
     ext = batch["extrinsics"].float()
     meas = batch_measurements(batch) if cfg.use_measurements else None
-    road = road_targets(batch).to(lat.device) if cfg.alpha_lead > 0 else None
+    road, road_w = lead_targets(cfg, batch, lat.device)
     cells = batch_agent_cells(batch, model.latent_hw, lat.device) if cfg.uses_agent_map else None
     traj = model.observe(lat, ext, batch["prev_action"].float(), batch["is_first"].bool(), meas)
     alpha_norm, r_target, cont_target = reward_targets(batch, style, b, lat.device, generator)
@@ -251,7 +264,7 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
         dec = model.decide(z_ego, z_env, traj.h_ego, traj.h_env)
         feats = dec.features
         heads = head_terms(model, feats, e_ext, recon.render, recon_target, c_alpha, r_target, cont_target, meas,
-                           road, mask, cells)
+                           road, mask, cells, road_w)
         terms.update({f"{path}/{k}": v for k, v in heads.items()})
         total = total + weight * weighted_heads(cfg, heads)
         if y is not None and dec.rho is not None:

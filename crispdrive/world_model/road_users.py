@@ -8,7 +8,10 @@ a small head reads these two numbers from the heads' features and its squared er
     L_lead = || Road(e_t) - [d_lead / 40; d_near / 30] ||²,   weighted by alpha_lead on both head paths
 
 d_lead is the nearest road user ahead in the ego's corridor (0 < x < 40 m, |y| < 2.5 m in the ego frame; 40 m when
-there is none), d_near the nearest road user's centre distance, clipped at 30 m. Like the relevance labels these
+there is none), d_near the nearest road user's centre distance, clipped at 30 m. With `loss.lead_static_weight` = w > 0
+each step's term is weighted 1 + w when that lead is a static road user (a parked or crashed car, a barrier, a cone:
+`ActorClass.STATIC`), so the few steps on which the expert's data holds a blocker in the lane are not drowned by the
+many with a car ahead (BENCHMARKS.md "Where the collisions are"; w = 0 weighs every step alike). Like the relevance labels these
 come from the episode's ground truth and are used at training time only; the agent still drives from the cameras
 (docs/design.md, "auxiliary lead readout"). alpha_lead = 0 is the paper's L_w.
 
@@ -21,29 +24,61 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..sim.actors import ActorClass
+
 LEAD_MAX, NEAR_MAX, HALF_WIDTH = 40.0, 30.0, 2.5
 ROAD_KEYS = ("ego", "agents", "agents_mask")
 D_ROAD = 2
 
 
-def lead_and_nearest(ego: Tensor, agents: Tensor, mask: Tensor) -> Tensor:
-    """(..., 2): [d_lead / 40, d_near / 30] per step. `ego` (..., ≥3) world x, y, yaw; `agents` (..., A, ≥4) with world
-    x, y in columns 2, 3 (`sim.env.AGENT_FEATURES`); `mask` (..., A) the valid rows."""
+def _check_shapes(ego: Tensor, agents: Tensor, mask: Tensor, what: str) -> None:
     if ego.shape[-1] < 3 or agents.dim() != ego.dim() + 1 or agents.shape[-1] < 4 \
             or agents.shape[:-2] != ego.shape[:-1] or mask.shape != agents.shape[:-1]:
-        raise ValueError(f"lead_and_nearest: ego {tuple(ego.shape)}, agents {tuple(agents.shape)} and mask "
+        raise ValueError(f"{what}: ego {tuple(ego.shape)}, agents {tuple(agents.shape)} and mask "
                          f"{tuple(mask.shape)} do not describe the same steps (ego (..., >=3), agents (..., A, >=4), "
                          "mask (..., A))")
+
+
+def _ego_frame(ego: Tensor, agents: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Each agent row's ego-frame x (forward), y and whether it is in the lead corridor ahead."""
     ego, agents, mask = ego.float(), agents.float(), mask.bool()
     dx, dy = agents[..., 2] - ego[..., None, 0], agents[..., 3] - ego[..., None, 1]
     c, s = torch.cos(ego[..., 2])[..., None], torch.sin(ego[..., 2])[..., None]
     fx, fy = c * dx + s * dy, -s * dx + c * dy  # ego frame, x forward (sim.labels.to_ego_frame, vectorised)
-    ahead = mask & (fx > 0) & (fx < LEAD_MAX) & (fy.abs() < HALF_WIDTH)
+    return fx, fy, mask & (fx > 0) & (fx < LEAD_MAX) & (fy.abs() < HALF_WIDTH)
+
+
+def lead_and_nearest(ego: Tensor, agents: Tensor, mask: Tensor) -> Tensor:
+    """(..., 2): [d_lead / 40, d_near / 30] per step. `ego` (..., ≥3) world x, y, yaw; `agents` (..., A, ≥4) with world
+    x, y in columns 2, 3 (`sim.env.AGENT_FEATURES`); `mask` (..., A) the valid rows."""
+    _check_shapes(ego, agents, mask, "lead_and_nearest")
+    fx, fy, ahead = _ego_frame(ego, agents, mask)
     # a padding column at the far value keeps amin defined when there are no agent rows at all
     pad = fx.new_ones(*fx.shape[:-1], 1)
     lead = torch.cat([torch.where(ahead, fx, LEAD_MAX), LEAD_MAX * pad], -1).amin(-1)
-    near = torch.cat([torch.where(mask, torch.hypot(fx, fy), NEAR_MAX), NEAR_MAX * pad], -1).amin(-1)
+    near = torch.cat([torch.where(mask.bool(), torch.hypot(fx, fy), NEAR_MAX), NEAR_MAX * pad], -1).amin(-1)
     return torch.stack([lead / LEAD_MAX, near.clamp(max=NEAR_MAX) / NEAR_MAX], -1)
+
+
+def static_lead(ego: Tensor, agents: Tensor, mask: Tensor) -> Tensor:
+    """(...) bool: the step's lead (the nearest road user in the corridor, as in `lead_and_nearest`) is a static road
+    user (`agents` column 1, the class, == `ActorClass.STATIC`). False where nothing is ahead."""
+    _check_shapes(ego, agents, mask, "static_lead")
+    if agents.shape[-1] < 2 or agents.shape[-2] == 0:
+        return torch.zeros(ego.shape[:-1], dtype=torch.bool, device=ego.device)
+    fx, _, ahead = _ego_frame(ego, agents, mask)
+    nearest = torch.where(ahead, fx, float("inf")).argmin(-1, keepdim=True)
+    is_static = agents[..., 1].round().long() == int(ActorClass.STATIC)
+    return ahead.any(-1) & is_static.gather(-1, nearest).squeeze(-1)
+
+
+def lead_step_weights(batch: dict, static_weight: float) -> Tensor | None:
+    """(T, B) weights of the lead term: 1 + static_weight where the lead is static (`static_lead`), 1 elsewhere;
+    None when static_weight is 0 (every step alike)."""
+    if static_weight <= 0:
+        return None
+    blocked = static_lead(batch["ego"], batch["agents"], batch["agents_mask"]).transpose(0, 1)
+    return 1.0 + float(static_weight) * blocked.float()
 
 
 def road_targets(batch: dict) -> Tensor:

@@ -13,7 +13,9 @@ from crispdrive.world_model.baselines import SingleBranchWorldModel, single_bran
 from crispdrive.world_model.config import get_preset
 from crispdrive.world_model.losses import world_model_loss
 from crispdrive.world_model.model import WorldModel
-from crispdrive.world_model.road_users import LEAD_MAX, NEAR_MAX, ROAD_KEYS, lead_and_nearest
+from crispdrive.sim.actors import ActorClass
+from crispdrive.world_model.road_users import (LEAD_MAX, NEAR_MAX, ROAD_KEYS, lead_and_nearest, lead_step_weights,
+                                              static_lead)
 from crispdrive.world_model.train import step_keys
 
 from .synthetic import fit_steps
@@ -22,9 +24,9 @@ from .test_model import HW, batch
 BUILD = {"two_branch": (WorldModel, world_model_loss), "single_branch": (SingleBranchWorldModel, single_branch_loss)}
 
 
-def _agent(x, y):
+def _agent(x, y, cls=ActorClass.VEHICLE):
     row = torch.zeros(10)
-    row[2], row[3] = x, y
+    row[1], row[2], row[3] = float(cls), x, y
     return row
 
 
@@ -56,6 +58,46 @@ def test_targets_in_the_ego_frame_with_leading_dims_and_no_agents():
     assert far[0, 0, 1].item() == pytest.approx(1.0)  # clipped at 30 m
     with pytest.raises(ValueError, match="same steps"):
         lead_and_nearest(torch.zeros(2, 3), torch.zeros(3, 4, 10), torch.ones(3, 4, dtype=torch.bool))
+
+
+def test_a_static_lead_is_the_nearest_in_the_corridor_and_weighs_its_steps():
+    ego = torch.zeros(1, 4, 3)  # four steps at the origin, heading +x
+    mask = torch.ones(1, 4, 2, dtype=torch.bool)
+    rows = [[_agent(20, 0.5, ActorClass.STATIC), _agent(30, 0, ActorClass.VEHICLE)],  # the parked car leads
+            [_agent(20, 0.5, ActorClass.VEHICLE), _agent(30, 0, ActorClass.STATIC)],  # a car before the blocker
+            [_agent(20, 3.5, ActorClass.STATIC), _agent(-5, 0, ActorClass.STATIC)],  # beside, behind: no lead
+            [_agent(39, -2.0, ActorClass.STATIC), _agent(45, 0, ActorClass.VEHICLE)]]  # at the corridor's edge
+    agents = torch.stack([torch.stack(r) for r in rows])[None]  # (1, 4, 2, 10)
+    assert static_lead(ego, agents, mask).tolist() == [[True, False, False, True]]
+    masked = mask.clone()
+    masked[0, 0, 0] = False  # the blocker's row is padding: the car behind it leads
+    assert static_lead(ego, agents, masked)[0, 0].item() is False
+    assert static_lead(ego, torch.zeros(1, 4, 0, 10), torch.zeros(1, 4, 0, dtype=torch.bool)).tolist() == [[False] * 4]
+    bt = {"ego": ego, "agents": agents, "agents_mask": mask}
+    assert lead_step_weights(bt, 0.0) is None  # every step alike
+    w = lead_step_weights(bt, 10.0)
+    assert w.shape == (4, 1) and w[:, 0].tolist() == [11.0, 1.0, 1.0, 11.0]  # time-major, like the targets
+
+
+def test_the_static_weight_multiplies_only_the_lead_steps_of_static_road_users():
+    cfg = get_preset("debug").override(alpha_lead=1.0)
+    models = {}
+    for w in (0.0, 10.0):
+        torch.manual_seed(0)  # the weight changes no parameter: the same network twice
+        models[w] = WorldModel(cfg.override(**{"loss.lead_static_weight": w}), HW)
+    bt = with_road_users(batch(cfg, b=2, t=6))
+
+    def terms(w):
+        torch.manual_seed(1)  # the posterior samples draw from the global generator
+        return world_model_loss(models[w], bt, StyleSpace(), torch.Generator().manual_seed(0)).terms
+
+    assert terms(10.0) == terms(0.0)  # no static road user in the batch: nothing changes
+    bt["agents"][..., 1] = float(ActorClass.STATIC)
+    plain, weighted = terms(0.0), terms(10.0)
+    assert weighted["post/recon"] == plain["post/recon"]  # only the lead term is weighted
+    assert weighted["post/lead"] > 2.0 * plain["post/lead"]
+    with pytest.raises(ValueError, match="lead_static_weight"):
+        cfg.override(**{"loss.lead_static_weight": -1.0})
 
 
 @pytest.mark.parametrize("arch", sorted(BUILD))
