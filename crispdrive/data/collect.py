@@ -46,8 +46,8 @@ from ..sim.seeds import check_train_seed
 from ..utils.settings import check_same_settings, normalise, with_defaults
 from ..utils.backends import BackendSpec, check_backend, make_backend
 from ..utils.workers import Interrupted, one_torch_thread
-from .format import (cleanup_partial, episode_identity, open_dataset, scan_episodes, update_dataset_info,
-                     write_episode)
+from .format import (cleanup_partial, episode_identity, find_episode, open_dataset, read_header, scan_episodes,
+                     update_dataset_info, write_episode)
 
 EXPERT_STYLES = ("none", "uniform")
 EXPERT_DRIVER = "expert"
@@ -160,8 +160,26 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
         env.close()
 
 
+def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Path) -> dict | None:
+    """The summary of the episode of this job already in `out` (as `run_episode` returns it, with `"found": True`),
+    or None. A job is run again when its worker died; the episode may have been written before the worker died,
+    and writing it twice is refused (`DuplicateEpisodeError`), so the job is done."""
+    path = find_episode(out, {"scenario": scenario, "seed": int(seed),
+                              "expert_style": episode_style(scenario, seed, cfg)})
+    if path is None:
+        return None
+    h = read_header(path)
+    events = h.meta.get("events") or []
+    return {"scenario": scenario, "seed": int(seed), "steps": h.length - 1, "path": str(path),  # + the first obs
+            "completion": h.meta.get("route_completion"), "end_reason": h.meta.get("end_reason"), "steps_per_s": None,
+            "collisions": sum(e.get("type") == "collision" for e in events), "found": True}
+
+
 def _worker(args):
     scenario, seed, cfg, out, make_driver = args
+    found = written_summary(scenario, seed, cfg, out)
+    if found is not None:
+        return found
     if make_driver is None:
         return run_episode(scenario, seed, cfg, out)
     driver = make_driver()
@@ -243,6 +261,7 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
                 if bar:
                     bar.update(1)
                     bar.set_postfix_str(f"{summary['scenario']} seed={summary['seed']}")
+        cleanup_partial(out)  # the workers are gone: a temporary file left by one that died mid-write goes too
     except KeyboardInterrupt:
         cleanup_partial(out)  # the temporary files of the episodes that were in flight
         raise Interrupted(_interrupted_message(out, before, len(jobs))) from None

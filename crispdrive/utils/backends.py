@@ -45,6 +45,10 @@ LOCAL_RAY_START_TRIES = 3
 PROBE_INTERVAL_S = 0.2  # how often a restarting Ray actor is asked whether it is back
 
 
+class WorkerReplaced(RuntimeWarning):
+    """A worker process died mid-job; a new one runs that job again (`Backend._crashed`)."""
+
+
 class MissingExtraError(ImportError):
     """An optional dependency is not installed; the message names the extra that installs it."""
 
@@ -133,12 +137,17 @@ class Backend(ABC):
     def close(self) -> None:
         """Release the workers once the work is done."""
 
-    def _crashed(self, crashes: int) -> None:
+    def _crashed(self, crashes: int, rerun: int) -> None:
+        """A worker died and `rerun` unfinished jobs (its own; locally, every job of the broken pool) go again: a
+        `WorkerReplaced` warning says so; more than `max_restarts` crashes within one batch end the stage."""
         self.restarts += 1
         if crashes > self.max_restarts:
             raise StageFailed(f"{self.what} workers ({self.name} backend) crashed {crashes} times within one batch "
                                f"of jobs ({self.restarts} over the run); giving up — the fault recurs (memory? the "
                                "simulator?)")
+        warnings.warn(f"one {self.what} worker died ({self.name} backend, crash {self.restarts} of this run); "
+                      f"{rerun} unfinished job{'s' if rerun != 1 else ''} run again on a new one", WorkerReplaced,
+                      stacklevel=2)
 
     def __enter__(self) -> "Backend":
         return self
@@ -183,7 +192,7 @@ class LocalPool(Backend):
                     yield i, result
             if lost:
                 crashes += 1
-                self._crashed(crashes)
+                self._crashed(crashes, len(lost))
                 self.pool.shutdown(wait=False, cancel_futures=True)
                 self.pool = self._new()
             pending = sorted(lost)
@@ -311,7 +320,7 @@ class RayActors(Backend):
                     crashes += 1
                     self._probes[actor.pid.remote()] = actor
                     queue.appendleft(i)
-                    self._crashed(crashes)
+                    self._crashed(crashes, 1)
                     continue
                 except BaseException:  # the job's own error: the actor is fine
                     self._idle.append(actor)

@@ -127,7 +127,7 @@ def test_a_stage_that_gives_up_is_one_line(capsys, monkeypatch):
     backend = LocalPool.__new__(LocalPool)  # the backends' own give-up, without starting workers
     backend.restarts, backend.max_restarts, backend.what, backend.name = 0, 0, "collection", "local"
     with pytest.raises(StageFailed, match="collection workers \\(local backend\\) crashed 1 times"):
-        backend._crashed(1)
+        backend._crashed(1, 1)
 
     def gives_up(args):
         raise StageFailed("VAE pretraining diverged: 21 consecutive non-finite steps up to step 40 (lr=1.0); the last "

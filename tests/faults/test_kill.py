@@ -2,7 +2,9 @@
 then a rerun. Nothing finished is lost, nothing is duplicated, no file is left corrupt, and the final result is the one an
 uninterrupted run gives — bit for bit for training (exact resume) and for the collected episodes, route for route for
 evaluation. The kill lands at a fraction, drawn from a seeded generator, of the time the uninterrupted run took on this
-machine. (The workers dying with a killed collect: tests/data/test_recorder_collect.py; Ctrl-C: tests/cli/test_cli.py.)"""
+machine. A second kind of trial kills one worker process of collect, evaluate and finetune (`--workers 2`) mid-run and
+lets the command go on: a new worker runs the lost jobs again, the command says so and ends as the uninterrupted run.
+(The workers dying with a killed collect: tests/data/test_recorder_collect.py; Ctrl-C: tests/cli/test_cli.py.)"""
 
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 SEED = 20261217
 # kill points per command: 1 in `make test`; a campaign sets more (docs/reliability.md "Fault trials")
 TRIALS = int(os.environ.get("CRISPDRIVE_KILL_TRIALS", "1"))
+# where a kill lands, as a fraction of the uninterrupted run's time: from the start-up to the last checkpoint
+KILL_WINDOW = (0.1, 0.9)
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="sends SIGKILL")
 
 
@@ -47,7 +51,7 @@ def _killed_then_rerun(args: list[str], t_full: float, k: int, reset) -> bool:
     before its kill (a faster start than the uninterrupted run's) is no trial: `reset()` restores its output as it was
     before the command and the kill is tried again at half the delay, up to 4 times. Returns True (the kill landed);
     AssertionError when it never did."""
-    delay = float(np.random.default_rng([SEED, k]).uniform(0.3, 0.6)) * t_full
+    delay = float(np.random.default_rng([SEED, k]).uniform(*KILL_WINDOW)) * t_full
     killed = False
     for _ in range(4):
         proc = subprocess.Popen(args, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -66,8 +70,58 @@ def _killed_then_rerun(args: list[str], t_full: float, k: int, reset) -> bool:
     if os.environ.get("CRISPDRIVE_KILL_LOG"):  # the campaign's record (docs/reliability.md "Fault trials")
         with open(os.environ["CRISPDRIVE_KILL_LOG"], "a") as f:
             f.write(json.dumps({"command": args[3], "trial": k, "delay_s": round(delay, 2),
-                                "of_s": round(t_full, 2), "killed": killed}) + "\n")
+                                "of_s": round(t_full, 2), "window": list(KILL_WINDOW), "killed": killed}) + "\n")
     return killed
+
+
+def _workers_of(pid: int) -> list[int]:
+    """The spawned worker processes (multiprocessing's spawn_main; not its resource tracker) whose parent is `pid`."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue  # gone meanwhile
+        if int(fields[1]) == pid and b"spawn_main" in cmdline:
+            out.append(int(stat.parent.name))
+    return sorted(out)
+
+
+def _worker_killed(args: list[str], t_full: float, k: int, reset, tmp: Path) -> str:
+    """Start `args`, SIGKILL one of its worker processes (a seeded choice) after a seeded fraction of `t_full`, and let
+    the command go on: it must end with exit 0 and say that a worker was replaced. A kill that lost no job (the work
+    was done, or no worker was up yet) is no trial: `reset()`, and again at another point, up to 4 times. Returns the
+    command's stderr."""
+    rng = np.random.default_rng([SEED, k])
+    delay = float(rng.uniform(0.3, 0.6)) * t_full
+    for attempt in range(4):
+        err = tmp / f"stderr-{k}-{attempt}.txt"
+        with open(err, "w") as f:
+            proc = subprocess.Popen(args, env=_env(), stdout=subprocess.DEVNULL, stderr=f, start_new_session=True)
+        workers = None  # None: the command ended before the kill; []: no worker up yet
+        try:
+            try:
+                proc.wait(timeout=delay)
+            except subprocess.TimeoutExpired:
+                workers = _workers_of(proc.pid)
+                if workers:
+                    os.kill(workers[int(rng.integers(len(workers)))], signal.SIGKILL)
+            rc = proc.wait(timeout=600)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+        text = err.read_text()
+        assert rc == 0, text[-2000:]
+        if "worker died" in text:
+            if os.environ.get("CRISPDRIVE_KILL_LOG"):
+                with open(os.environ["CRISPDRIVE_KILL_LOG"], "a") as f:
+                    f.write(json.dumps({"command": args[3], "worker_trial": k, "delay_s": round(delay, 2),
+                                        "of_s": round(t_full, 2), "replaced": True}) + "\n")
+            return text
+        reset()
+        delay *= 1.5 if workers == [] else 0.6  # too early / too late
+    raise AssertionError(f"{args[3]}: no worker kill lost a job in 4 tries (last delay {delay:.2f} s): no trial")
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
@@ -202,3 +256,49 @@ def test_evaluate_killed_and_rerun_scores_every_route_once_as_an_uninterrupted_r
         assert a == b, f"trial {k}"
         sb = json.loads((tmp_path / f"b{k}" / "summary.json").read_text())
         assert sa["driving_score"] == sb["driving_score"] and sa["num_routes"] == sb["num_routes"]
+
+
+def test_a_worker_killed_mid_run_is_replaced_and_each_command_ends_as_an_uninterrupted_run(wm_run, tmp_path):
+    """One worker process of collect, evaluate and finetune (2 workers each) killed mid-run: the command goes on, says
+    a worker was replaced, and its result is the uninterrupted run's — the same episodes (none twice, no temporary
+    left: a job whose episode was written before its worker died is not written again), the same route scores, the
+    same GRPO weights."""
+    collect = lambda out: _cli("collect", "--scenarios", "HardBrake,CutIn,StopSign", "--episodes", "6",  # noqa: E731
+                               "--workers", "2", "--out", str(out), "--image-size", "32", "--max-steps", "30",
+                               "--expert-styles", "uniform", "--quiet")
+    t_full = _run(collect(tmp_path / "ca"))
+    err = _worker_killed(collect(tmp_path / "cb"), t_full, 600, lambda: shutil.rmtree(tmp_path / "cb"), tmp_path)
+    assert "collection worker died" in err and err.count("Traceback") == 0
+    a, b = _episodes(tmp_path / "ca"), _episodes(tmp_path / "cb")
+    assert a.keys() == b.keys() and len(list((tmp_path / "cb").glob("ep-*.zip"))) == 6
+    assert all(np.array_equal(a[i][key], b[i][key]) for i in a for key in a[i])
+    assert not list((tmp_path / "cb").glob(".tmp-*"))
+
+    evaluate = lambda out: _cli("evaluate", "--agent", "lane-keep", "--seeds", "1000000",  # noqa: E731
+                                "--max-steps", "30", "--out", str(out), "--workers", "2", "--quiet")
+    t_full = _run(evaluate(tmp_path / "ea"))
+    err = _worker_killed(evaluate(tmp_path / "eb"), t_full, 601, lambda: shutil.rmtree(tmp_path / "eb"), tmp_path)
+    assert "evaluation worker died" in err
+    assert _routes(tmp_path / "ea") == _routes(tmp_path / "eb")  # every route once, the same scores
+
+    def grpo_run(name: str) -> Path:
+        """A run of the world model and a 2-update PPO policy, as before finetune (a reset of the trial's run)."""
+        run = tmp_path / name
+        shutil.rmtree(run, ignore_errors=True)
+        shutil.copytree(wm_run[0] / "world_model", run / "world_model")
+        if name == "ga":
+            _run(_cli("train-policy", "--run", str(run), "--preset", "debug", "--device", "cpu", "--quiet",
+                      "--set", "updates=2"))
+        else:
+            shutil.copytree(tmp_path / "ga" / "policy", run / "policy")
+        return run
+
+    finetune = lambda run: _cli("finetune", "--run", str(run), "--preset", "debug", "--quiet",  # noqa: E731
+                                "--set", "grpo_updates=2", "--set", "workers=2")
+    g = grpo_run("ga")
+    t_full = _run(finetune(g))
+    h = grpo_run("gb")
+    err = _worker_killed(finetune(h), t_full, 602, lambda: grpo_run("gb"), tmp_path)
+    assert "rollout worker died" in err
+    wa, wb = (_newest_weights(r / "grpo" / "ckpt") for r in (g, h))
+    assert wa.name == wb.name and _equal(_state(wa), _state(wb))

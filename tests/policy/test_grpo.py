@@ -15,6 +15,7 @@ from crispdrive.policy.config import PolicyConfig, get_preset
 from crispdrive.policy.grpo import ClosedLoopRollout, finetune, group_advantages, grpo_step
 from crispdrive.policy.ppo import load_policy, train_policy
 from crispdrive.utils.checkpoint import CheckpointFallbackWarning, CorruptCheckpointError
+from crispdrive.utils.backends import WorkerReplaced
 
 from ..utils.corrupt import flip_tensor_bytes, truncate
 
@@ -153,7 +154,8 @@ def test_a_crashed_worker_is_replaced_and_its_group_rerun(ppo_run, tmp_path):
     shutil.copytree(ppo_run / "policy", run / "policy")
     marker = tmp_path / "crashed"
     cfg = get_preset("debug").override(grpo_updates=1, grpo_max_steps=5, workers=2)
-    m = finetune(run, cfg, progress=False, crash_marker=str(marker))
+    with pytest.warns(WorkerReplaced, match="one rollout worker died"):
+        m = finetune(run, cfg, progress=False, crash_marker=str(marker))
     assert marker.exists() and m["restarts"] == 1
     assert m["last"]["rollouts"] == cfg.group_size  # nothing dropped
 
@@ -173,7 +175,8 @@ def test_grpo_on_ray_with_a_dead_actor_gives_the_local_policy(ppo_run, ray_local
         local = finetune(runs["local"], cfg.override(workers=1), progress=False)
     finally:
         torch.set_num_threads(threads)
-    ray = finetune(runs["ray"], cfg.override(workers=2), progress=False, crash_marker=str(marker), backend="ray")
+    with pytest.warns(WorkerReplaced, match="one rollout worker died"):
+        ray = finetune(runs["ray"], cfg.override(workers=2), progress=False, crash_marker=str(marker), backend="ray")
     assert marker.exists() and ray["restarts"] == 1 and local["restarts"] == 0
     assert ray["last"]["rollouts"] == local["last"]["rollouts"] == cfg.group_size
     for k in ("mean_return", "driving_score", "steps"):

@@ -14,7 +14,7 @@ from crispdrive.data.format import episode_identity, read_episode, scan_episodes
 from crispdrive.eval.bench import get_bench
 from crispdrive.eval.runner import evaluate
 from crispdrive.sim.config import SimConfig
-from crispdrive.utils.backends import BackendSpec, MissingExtraError, check_backend, make_backend
+from crispdrive.utils.backends import BackendSpec, MissingExtraError, WorkerReplaced, check_backend, make_backend
 
 SMALL = SimConfig(image_width=32, image_height=32)
 
@@ -46,7 +46,9 @@ def test_a_worker_that_dies_is_replaced_and_its_job_run_again(name, request, tmp
     marker = tmp_path / "crashed"
     jobs = list(range(6))
     with make_backend(BackendSpec(name, crash_marker=str(marker)), 2) as backend:
-        assert backend.map(math.factorial, jobs) == [math.factorial(j) for j in jobs]  # in order, nothing dropped
+        with pytest.warns(WorkerReplaced, match=rf"one job worker died \({name} backend, crash 1 of this run\); \d+ "
+                                                "unfinished jobs? run again"):
+            assert backend.map(math.factorial, jobs) == [math.factorial(j) for j in jobs]  # in order, nothing dropped
         assert marker.exists() and backend.restarts == 1
         assert sorted(backend.map_unordered(math.factorial, [4, 5])) == [(0, 24), (1, 120)]  # the workers work on
         with pytest.raises(ValueError, match="factorial"):  # a job's own error reaches the caller, not retried
@@ -93,8 +95,9 @@ def test_evaluate_on_ray_gives_the_same_route_records_as_the_local_pool(ray_loca
     kw = dict(styles=["conservative", "aggressive"], sim=SMALL, max_steps=20, progress=False)
     local = evaluate("expert", bench, tmp_path / "local", workers=1, **kw)  # the local backend in this process
     marker = tmp_path / "crashed"
-    ray = evaluate("expert", bench, tmp_path / "ray", workers=2, backend=BackendSpec("ray", crash_marker=str(marker)),
-                   **kw)
+    with pytest.warns(WorkerReplaced, match="one evaluation worker died"):
+        ray = evaluate("expert", bench, tmp_path / "ray", workers=2,
+                       backend=BackendSpec("ray", crash_marker=str(marker)), **kw)
     assert marker.exists()  # one Ray worker died mid-evaluation; its route was driven again
     assert local["num_routes"] == ray["num_routes"] == 4
 
