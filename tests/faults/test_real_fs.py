@@ -97,3 +97,54 @@ def test_a_read_only_directory_is_a_one_line_error_for_every_writing_command(tmp
         err = _one_line_error(_cli(command, *args), command)
         assert "Read-only file system" in err and str(ro) in err, (command, err)
     assert not any(ro.iterdir())
+
+
+NOBODY = 65534
+
+
+def _as_nobody(*args: str, home: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """The CLI run as an unprivileged user (uid/gid 65534) through util-linux's setpriv."""
+    env = dict(os.environ, HOME=str(home), PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", sys.executable,
+                           "-m", "crispdrive.cli.main", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture
+def shared_dir():
+    """A root-owned directory others may read but not write (0755), outside pytest's private (0700) tmp tree."""
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        pytest.skip("needs root and setpriv to run a command as another user")
+    import tempfile
+
+    where = Path(tempfile.mkdtemp(prefix="crispdrive-perm-"))
+    where.chmod(0o755)
+    yield where
+    shutil.rmtree(where, ignore_errors=True)
+
+
+def test_a_directory_the_user_may_not_write_is_a_one_line_error_for_every_writing_command(shared_dir):
+    """File permissions, really: root bypasses them (the read-only mount above binds it), so each writing command runs
+    as an unprivileged user into a directory it may read but not write — EACCES from the kernel, not injected."""
+    data = shared_dir / "ds"
+    assert _cli("collect", "--episodes", "1", "--out", str(data), "--semantic", *COLLECT).returncode == 0
+    home = shared_dir / "home"
+    home.mkdir()
+    os.chown(home, NOBODY, NOBODY)
+    locked = shared_dir / "locked"
+    locked.mkdir(mode=0o755)
+    before = sorted(p.name for p in data.iterdir())
+    for command, args in (
+            ("collect", ["--episodes", "1", "--out", str(locked / "ds"), *COLLECT]),
+            ("collect", ["--episodes", "2", "--out", str(data), *COLLECT[:-1], "--semantic", "--quiet"]),  # add to it
+            ("evaluate", ["--agent", "lane-keep", "--seeds", "1000000", "--scenarios", "CutIn", "--max-steps", "5",
+                          "--out", str(locked / "ev"), "--quiet"]),
+            ("train-world-model", ["--data", str(data), "--preset", "debug", "--run", str(locked / "run"), "--device",
+                                   "cpu", "--quiet", "--set", "steps=2"]),
+            ("snapshot", ["--scenario", "CutIn", "--out", str(locked / "snap.png"), "--image-size", "32"]),
+            ("train-segmenter", ["--data", str(data), "--out", str(locked / "seg.safetensors"), "--steps", "2",
+                                 "--quiet"])):
+        err = _one_line_error(_as_nobody(command, *args, home=home), command)
+        assert "Permission denied" in err and str(shared_dir) in err, (command, err)
+    assert not any(locked.iterdir())
+    assert sorted(p.name for p in data.iterdir()) == before  # the dataset it could read is untouched
