@@ -315,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="crispdrive", description=__doc__)
     p.add_argument("--debug", action="store_true",
                    help="show the full traceback of an error instead of its one-line message (before the command)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads of this process (before the command; default: one per core). Two jobs side by "
+                        "side on the same cores: give each a share (--threads 1 on 2 cores) — with the default both "
+                        "run several times slower (BENCHMARKS.md 'Two torch processes on two cores')")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("scenarios", help="list the scenario types and their abilities")
@@ -434,6 +438,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def set_threads(n: int) -> None:
+    """`--threads N`: torch's intra-op threads in this process (worker processes keep their one thread each)."""
+    if n < 1:
+        raise ValueError(f"--threads {n}: must be at least 1")
+    import torch
+
+    torch.set_num_threads(n)
+
+
 def describe_error(e: BaseException) -> str:
     """One line for an anticipated failure: the message, with what to do for the operating system's errors (a path
     that cannot be written, a full disk) and for memory; `crispdrive --debug ...` shows the traceback."""
@@ -463,6 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     from ..utils.errors import StageFailed
 
     try:
+        if args.threads is not None:
+            set_threads(args.threads)
         return int(args.fn(args) or 0)
     except (ValueError, OSError, MissingExtraError, MemoryError, StageFailed) as e:  # anticipated: bad input,
         # paths, disk, memory, a stage that gave up (diverged, workers crashing; crispdrive.utils.errors)

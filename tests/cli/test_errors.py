@@ -139,3 +139,22 @@ def test_a_stage_that_gives_up_is_one_line(capsys, monkeypatch):
     assert err.count("\n") == 1 and "VAE pretraining diverged" in err and "Traceback" not in err
     with pytest.raises(StageFailed):
         main(["--debug", "scenarios"])
+
+
+def test_threads_sets_this_process_and_a_bad_count_is_one_line(capsys, monkeypatch):
+    import torch
+
+    import crispdrive.cli.main as cli
+
+    seen = []
+    monkeypatch.setattr(cli, "cmd_scenarios", lambda args: seen.append(torch.get_num_threads()) or 0)
+    before = torch.get_num_threads()
+    try:
+        assert main(["--threads", "1", "scenarios"]) == 0 and seen == [1]
+    finally:
+        torch.set_num_threads(before)
+    for bad in ("0", "-2"):
+        assert main(["--threads", bad, "scenarios"]) == 2
+        err = capsys.readouterr().err
+        assert err == f"crispdrive scenarios: error: --threads {bad}: must be at least 1\n"
+    assert len(seen) == 1  # refused before the command ran
