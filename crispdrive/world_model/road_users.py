@@ -8,12 +8,12 @@ a small head reads these two numbers from the heads' features and its squared er
     L_lead = || Road(e_t) - [d_lead / 40; d_near / 30] ||²,   weighted by alpha_lead on both head paths
 
 d_lead is the nearest road user ahead in the ego's corridor (0 < x < 40 m, |y| < 2.5 m in the ego frame; 40 m when
-there is none), d_near the nearest road user's centre distance, clipped at 30 m. With `loss.lead_static_weight` = w > 0
-each step's term is weighted 1 + w when that lead is a static road user (a parked or crashed car, a barrier, a cone:
-`ActorClass.STATIC`), so the few steps on which the expert's data holds a blocker in the lane are not drowned by the
-many with a car ahead (BENCHMARKS.md "Where the collisions are"; w = 0 weighs every step alike). Like the relevance labels these
-come from the episode's ground truth and are used at training time only; the agent still drives from the cameras
-(docs/design.md, "auxiliary lead readout"). alpha_lead = 0 is the paper's L_w.
+there is none), d_near the nearest road user's centre distance, clipped at 30 m. With `loss.lead_static_weight`
+= w > 0 each step's term is weighted 1 + w when that lead is a static road user (a parked or crashed car, a barrier,
+a cone: `ActorClass.STATIC`), so the few steps on which the expert's data holds a blocker in the lane are not drowned
+by the many with a car ahead (BENCHMARKS.md "Where the collisions are"; w = 0 weighs every step alike). Like the
+relevance labels these come from the episode's ground truth and are used at training time only; the agent still
+drives from the cameras (docs/design.md, "auxiliary lead readout"). alpha_lead = 0 is the paper's L_w.
 
 `policy_input="features_road"` (a policy option, not in the paper) appends the head's prediction to the policy's
 input — the same readout of the same features in imagination and in closed loop (`with_road_readout`).
@@ -64,7 +64,7 @@ def static_lead(ego: Tensor, agents: Tensor, mask: Tensor) -> Tensor:
     """(...) bool: the step's lead (the nearest road user in the corridor, as in `lead_and_nearest`) is a static road
     user (`agents` column 1, the class, == `ActorClass.STATIC`). False where nothing is ahead."""
     _check_shapes(ego, agents, mask, "static_lead")
-    if agents.shape[-1] < 2 or agents.shape[-2] == 0:
+    if agents.shape[-2] == 0:
         return torch.zeros(ego.shape[:-1], dtype=torch.bool, device=ego.device)
     fx, _, ahead = _ego_frame(ego, agents, mask)
     nearest = torch.where(ahead, fx, float("inf")).argmin(-1, keepdim=True)

@@ -104,7 +104,8 @@ NOBODY = 65534
 
 def _as_nobody(*args: str, home: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     """The CLI run as an unprivileged user (uid/gid 65534) through util-linux's setpriv."""
-    env = dict(os.environ, HOME=str(home), PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    env = dict(os.environ, HOME=str(home),
+               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
     return subprocess.run(["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups", sys.executable,
                            "-m", "crispdrive.cli.main", *args], env=env, capture_output=True, text=True,
                           timeout=timeout)
