@@ -258,6 +258,7 @@ def test_evaluate_killed_and_rerun_scores_every_route_once_as_an_uninterrupted_r
         assert sa["driving_score"] == sb["driving_score"] and sa["num_routes"] == sb["num_routes"]
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the worker processes in /proc")
 def test_a_worker_killed_mid_run_is_replaced_and_each_command_ends_as_an_uninterrupted_run(wm_run, tmp_path):
     """One worker process of collect, evaluate and finetune (2 workers each) killed mid-run: the command goes on, says
     a worker was replaced, and its result is the uninterrupted run's — the same episodes (none twice, no temporary
