@@ -31,6 +31,7 @@ from its caller; `driver` is the spec recorded in the directory's settings and i
 from __future__ import annotations
 
 import time
+import uuid
 import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -103,9 +104,10 @@ def episode_style(scenario: str, seed: int, cfg: CollectConfig) -> float | None:
 
 
 def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = None,
-                driver: Agent | None = None) -> dict:
+                driver: Agent | None = None, collection: str | None = None) -> dict:
     """Drive one route with the expert, or with `driver` (an agent, required when `cfg.driver` is not "expert") as
-    the expert labels each step; write it under `out` (if given) and return a summary."""
+    the expert labels each step; write it under `out` (if given) and return a summary. `collection` (the id of the
+    `collect` call that runs this job) is recorded in the episode's meta as "collection"."""
     from ..sim import make_env
     from .recorder import EpisodeRecorder
 
@@ -150,7 +152,7 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                 "route_completion": float(info["route"]["completion"]), "end_reason": reason,
                 "expert": asdict(expert_cfg), "expert_style": expert_cfg.style,
                 "driver": cfg.driver, "driver_style": agent_style,
-                "description": world.scenario.description}
+                "description": world.scenario.description, **({"collection": collection} if collection else {})}
         episode = rec.finish(terminated=terminated, meta=meta)
         path = write_episode(out, episode) if out is not None else None
         return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,
@@ -160,15 +162,18 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
         env.close()
 
 
-def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Path) -> dict | None:
-    """The summary of the episode of this job already in `out` (as `run_episode` returns it, with `"found": True`),
-    or None. A job is run again when its worker died; the episode may have been written before the worker died,
-    and writing it twice is refused (`DuplicateEpisodeError`), so the job is done."""
+def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Path, collection: str) -> dict | None:
+    """The summary of the episode of this job that the same `collect` call (`collection`) already wrote into `out` (as
+    `run_episode` returns it, with `"found": True`), or None. A job is run again when its worker died; the episode may
+    have been written before the worker died, and writing it twice is refused (`DuplicateEpisodeError`), so the job is
+    done. An episode another writer put there meanwhile is not this call's: the write refuses it as before."""
     path = find_episode(out, {"scenario": scenario, "seed": int(seed),
                               "expert_style": episode_style(scenario, seed, cfg)})
     if path is None:
         return None
     h = read_header(path)
+    if h.meta.get("collection") != collection:
+        return None
     events = h.meta.get("events") or []
     return {"scenario": scenario, "seed": int(seed), "steps": h.length - 1, "path": str(path),  # + the first obs
             "completion": h.meta.get("route_completion"), "end_reason": h.meta.get("end_reason"), "steps_per_s": None,
@@ -176,15 +181,15 @@ def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Pat
 
 
 def _worker(args):
-    scenario, seed, cfg, out, make_driver = args
-    found = written_summary(scenario, seed, cfg, out)
+    scenario, seed, cfg, out, make_driver, collection = args
+    found = written_summary(scenario, seed, cfg, out, collection)
     if found is not None:
         return found
     if make_driver is None:
-        return run_episode(scenario, seed, cfg, out)
+        return run_episode(scenario, seed, cfg, out, collection=collection)
     driver = make_driver()
     try:
-        return run_episode(scenario, seed, cfg, out, driver=driver)
+        return run_episode(scenario, seed, cfg, out, driver=driver, collection=collection)
     finally:
         driver.close()
 
@@ -256,7 +261,9 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
         # an agent driver: one torch thread per worker, as evaluation's workers (utils.workers.one_torch_thread)
         init = None if make_driver is None else one_torch_thread
         with make_backend(backend, cfg.workers, initializer=init, what="collection") as pool:
-            for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out), make_driver) for sc, sd in jobs]):
+            collection = uuid.uuid4().hex  # this call's id in its episodes (`written_summary`)
+            for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out), make_driver, collection)
+                                                           for sc, sd in jobs]):
                 results.append(summary)
                 if bar:
                     bar.update(1)

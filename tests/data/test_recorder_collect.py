@@ -184,18 +184,23 @@ def test_a_duplicate_written_by_a_worker_is_refused(tmp_path):
 
 def test_a_job_run_again_after_its_worker_died_finds_the_episode_it_wrote(tmp_path):
     """A worker can die after writing its episode and before returning it; the job runs again and must find that
-    episode rather than fail on the duplicate (tests/faults/test_kill.py kills workers of a real collect)."""
+    episode rather than fail on the duplicate (tests/faults/test_kill.py kills workers of a real collect). Only the
+    same collect call's episode counts: one another writer put there is still refused by the write."""
     from crispdrive.data.collect import _worker, written_summary
+    from crispdrive.data.format import DuplicateEpisodeError
 
     cfg = CollectConfig(episodes=1, scenarios=("CutIn",), sim=SMALL, max_steps=5)
-    assert written_summary("CutIn", 0, cfg, tmp_path) is None
-    first = _worker(("CutIn", 0, cfg, str(tmp_path), None))
-    again = _worker(("CutIn", 0, cfg, str(tmp_path), None))  # as the new worker runs the lost job
+    assert written_summary("CutIn", 0, cfg, tmp_path, "call-1") is None
+    first = _worker(("CutIn", 0, cfg, str(tmp_path), None, "call-1"))
+    again = _worker(("CutIn", 0, cfg, str(tmp_path), None, "call-1"))  # as the new worker runs the lost job
     assert again["found"] is True and "found" not in first
-    assert {k: again[k] for k in ("scenario", "seed", "steps", "path", "end_reason", "collisions")} == \
-        {k: first[k] for k in ("scenario", "seed", "steps", "path", "end_reason", "collisions")}
+    keys = ("scenario", "seed", "steps", "path", "end_reason", "collisions")
+    assert {k: again[k] for k in keys} == {k: first[k] for k in keys}
     assert len(list(tmp_path.glob("ep-*.zip"))) == 1
-    assert written_summary("CutIn", 1, cfg, tmp_path) is None  # another job is not done
+    assert written_summary("CutIn", 1, cfg, tmp_path, "call-1") is None  # another job is not done
+    assert written_summary("CutIn", 0, cfg, tmp_path, "call-2") is None  # another call's episode is not this one's
+    with pytest.raises(DuplicateEpisodeError):
+        _worker(("CutIn", 0, cfg, str(tmp_path), None, "call-2"))
 
 
 def test_window_dataset_over_collected_data(dataset):
