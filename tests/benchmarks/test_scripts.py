@@ -423,3 +423,15 @@ def test_bench_contention(tmp_path):
         assert finite_positive(v["alone_it_per_s"], v["slowdown"], v["throughput_ratio"], *v["together_it_per_s"])
         assert len(v["together_it_per_s"]) == 2
     assert json.loads(out_json.read_text())["copies"] == 2
+
+
+def test_bench_threads(tmp_path):
+    out_json = tmp_path / "threads.json"
+    res = load_script("bench_threads").main(["--threads", "1", "--jobs", "2", "--work", str(tmp_path / "w"),
+                                             "--json", str(out_json), "--", "snapshot", "--scenario", "CutIn",
+                                             "--out", "{run}/snap.png", "--image-size", "32", "--step", "2"])
+    assert finite_positive(res["alone_s"], res["alone_threads_s"], *res["together_s"], *res["together_threads_s"],
+                           res["all_done_ratio_default"], res["all_done_ratio_threads"])
+    assert len(res["together_s"]) == len(res["together_threads_s"]) == 2
+    assert (tmp_path / "w" / "together_t1" / "snap.png").exists()  # each job wrote into its own run directory
+    assert json.loads(out_json.read_text())["jobs"] == 2
