@@ -107,7 +107,7 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                 driver: Agent | None = None, collection: str | None = None) -> dict:
     """Drive one route with the expert, or with `driver` (an agent, required when `cfg.driver` is not "expert") as
     the expert labels each step; write it under `out` (if given) and return a summary. `collection` (the id of the
-    `collect` call that runs this job) is recorded in the episode's meta as "collection"."""
+    `collect` call that runs this job) is recorded in the file's header as its writer (`EpisodeHeader.writer`)."""
     from ..sim import make_env
     from .recorder import EpisodeRecorder
 
@@ -152,9 +152,9 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                 "route_completion": float(info["route"]["completion"]), "end_reason": reason,
                 "expert": asdict(expert_cfg), "expert_style": expert_cfg.style,
                 "driver": cfg.driver, "driver_style": agent_style,
-                "description": world.scenario.description, **({"collection": collection} if collection else {})}
+                "description": world.scenario.description}
         episode = rec.finish(terminated=terminated, meta=meta)
-        path = write_episode(out, episode) if out is not None else None
+        path = write_episode(out, episode, writer=collection) if out is not None else None
         return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,
                 "completion": meta["route_completion"], "end_reason": reason, "steps_per_s": steps / max(elapsed, 1e-9),
                 "collisions": sum(e["type"] == "collision" for e in rec.events)}
@@ -172,7 +172,7 @@ def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Pat
     if path is None:
         return None
     h = read_header(path)
-    if h.meta.get("collection") != collection:
+    if not collection or h.writer != collection:
         return None
     events = h.meta.get("events") or []
     return {"scenario": scenario, "seed": int(seed), "steps": h.length - 1, "path": str(path),  # + the first obs

@@ -380,6 +380,7 @@ class EpisodeHeader:
     meta: dict[str, Any]
     compression: dict[str, Any]
     created: str = ""
+    writer: str = ""  # who wrote the file (`write_episode(writer=...)`): a write-time record, like `created`
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -432,6 +433,7 @@ def _parse_header(raw: bytes, path: Path, names: set[str]) -> EpisodeHeader:
         header = EpisodeHeader(
             format_version=int(version), length=T, chunk_len=int(d["chunk_len"]), steps=steps, static=static,
             meta=dict(d.get("meta", {})), compression=dict(d.get("compression", {})), created=str(d.get("created", "")),
+            writer=str(d.get("writer", "")),
         )
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise EpisodeCorruptError(path, f"header.json is malformed ({type(e).__name__}: {e})") from e
@@ -724,8 +726,12 @@ def _check_unique(root: Path, episode: Episode) -> None:
 
 def write_episode(root: os.PathLike | str, episode: Episode, *, chunk_len: int = DEFAULT_CHUNK_LEN,
                   compresslevel: int = DEFAULT_COMPRESSLEVEL, whole_max_bytes: int = DEFAULT_WHOLE_MAX_BYTES,
-                  name: str | None = None, validate: bool = True) -> Path:
+                  name: str | None = None, validate: bool = True, writer: str | None = None) -> Path:
     """Validate and atomically write ``episode`` into dataset ``root`` (created if missing). Returns the final path.
+
+    ``writer`` (optional) names who writes it — `crispdrive collect` gives its call's id — and is kept in the header
+    beside ``created`` (``EpisodeHeader.writer``), outside the episode's meta: two writes of the same episode differ
+    in these two fields only.
 
     ``name`` overrides the generated file name (must match ``ep-*.zip``). Raises FileExistsError if a file of that
     name exists, DuplicateEpisodeError (a FileExistsError) if the directory holds an episode of the same identity
@@ -762,6 +768,7 @@ def write_episode(root: os.PathLike | str, episode: Episode, *, chunk_len: int =
         "chunk_len": chunk_len,
         "compression": {"method": "deflate", "level": compresslevel},
         "created": _utcnow(),
+        **({"writer": writer} if writer else {}),
         "steps": {k: s.to_json() for k, s in steps_spec.items()},
         "static": {k: s.to_json() for k, s in static_spec.items()},
         "meta": episode.meta,

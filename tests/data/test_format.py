@@ -89,6 +89,14 @@ def test_header_describes_layout(tmp_path: Path) -> None:
     assert read_static(path)["intrinsics"].shape == (2, 3, 3)
 
 
+def test_the_writer_is_kept_in_the_header_outside_the_meta(tmp_path: Path) -> None:
+    ep = synthetic_episode(10, seed=3)
+    a = read_header(write_episode(tmp_path / "a", ep, writer="call-1"))
+    b = read_header(write_episode(tmp_path / "b", ep))
+    assert a.writer == "call-1" and b.writer == ""  # none given: none recorded
+    assert a.meta == b.meta == ep.meta  # the episode itself is the same
+
+
 def test_read_episode_key_subset(tmp_path: Path) -> None:
     ep = synthetic_episode(20)
     path = write_episode(tmp_path, ep)
