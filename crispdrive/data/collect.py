@@ -261,14 +261,14 @@ def collect(out: str | Path, cfg: CollectConfig, progress: bool = True,
         # an agent driver: one torch thread per worker, as evaluation's workers (utils.workers.one_torch_thread)
         init = None if make_driver is None else one_torch_thread
         with make_backend(backend, cfg.workers, initializer=init, what="collection") as pool:
-            collection = uuid.uuid4().hex  # this call's id in its episodes (`written_summary`)
+            collection = uuid.uuid4().hex  # this call's id, its episode files' writer (`written_summary`)
             for _, summary in pool.map_unordered(_worker, [(sc, sd, cfg, str(out), make_driver, collection)
                                                            for sc, sd in jobs]):
                 results.append(summary)
                 if bar:
                     bar.update(1)
                     bar.set_postfix_str(f"{summary['scenario']} seed={summary['seed']}")
-        cleanup_partial(out)  # the workers are gone: a temporary file left by one that died mid-write goes too
+        cleanup_partial(out)  # every job done: a temporary file left by a worker that died mid-write goes too
     except KeyboardInterrupt:
         cleanup_partial(out)  # the temporary files of the episodes that were in flight
         raise Interrupted(_interrupted_message(out, before, len(jobs))) from None
