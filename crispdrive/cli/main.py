@@ -6,11 +6,13 @@ import argparse
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 # KEY=VALUE pairs -> a config's override keywords, typed by its fields; an unknown key or a value that does not fit
 # its field's type is refused, naming it (the one --set parser)
 from ..utils.overrides import parse_overrides
+from .boundary import describe_error, one_line_warnings, set_threads
 
 # torchrun's own parser reads a `--run` after the script as an abbreviation of its --run-path (an error)
 TORCHRUN_RUN = "whose parser takes --run for its own --run-path"
@@ -438,43 +440,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def set_threads(n: int) -> None:
-    """`--threads N`: torch's intra-op threads in this process (worker processes keep their one thread each)."""
-    if n < 1:
-        raise ValueError(f"--threads {n}: must be at least 1")
-    import torch
-
-    torch.set_num_threads(n)
-
-
-def describe_error(e: BaseException) -> str:
-    """One line for an anticipated failure: the message, with what to do for the operating system's errors (a path
-    that cannot be written, a full disk) and for memory; `crispdrive --debug ...` shows the traceback."""
-    import errno
-
-    if isinstance(e, MemoryError):
-        return ("out of memory" + (f" ({e})" if str(e) else "") + "; use smaller sizes (--image-size, batch, "
-                "workers) or a machine with more memory")
-    if isinstance(e, OSError) and not isinstance(e, (FileNotFoundError, FileExistsError)) and e.errno is not None:
-        where = f" {e.filename!r}" if e.filename else ""
-        reason = e.strerror or str(e)
-        hint = {errno.EACCES: "choose a directory you may write to, or change its permissions",
-                errno.EPERM: "choose a directory you may write to, or change its permissions",
-                errno.EROFS: "the file system is read-only; choose another output directory",
-                errno.ENOSPC: "the disk is full; free space (finished files are kept) and rerun to resume",
-                errno.EDQUOT: "the disk quota is used up; free space and rerun to resume",
-                errno.EISDIR: "give a file path, not a directory",
-                errno.ENOTDIR: "a parent of the path is a file, not a directory"}.get(e.errno)
-        return f"{reason}:{where}" + (f" ({hint})" if hint else "")
-    return str(e) or type(e).__name__
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from ..utils.backends import MissingExtraError
     from ..utils.errors import StageFailed
 
+    python_format = warnings.formatwarning
+    if not args.debug:
+        warnings.formatwarning = one_line_warnings(args.command)
     try:
         if args.threads is not None:
             set_threads(args.threads)
@@ -492,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
                   else "what was finished is kept; a rerun with the same settings resumes")
         print(f"crispdrive {args.command}: interrupted; {detail}", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = python_format
 
 
 if __name__ == "__main__":  # pragma: no cover

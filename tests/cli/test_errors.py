@@ -158,3 +158,15 @@ def test_threads_sets_this_process_and_a_bad_count_is_one_line(capsys, monkeypat
         err = capsys.readouterr().err
         assert err == f"crispdrive scenarios: error: --threads {bad}: must be at least 1\n"
     assert len(seen) == 1  # refused before the command ran
+
+
+def test_warnings_are_one_line_naming_the_command():
+    import warnings
+
+    from crispdrive.cli.boundary import one_line_warnings
+
+    fmt = one_line_warnings("collect")
+    assert fmt("one collection worker died", RuntimeWarning, "/x/backends.py", 12, "self._crashed(1, 2)") == \
+        "crispdrive collect: warning: one collection worker died (RuntimeWarning)\n"
+    before = warnings.formatwarning
+    assert main(["scenarios"]) == 0 and warnings.formatwarning is before  # restored after the command

@@ -269,7 +269,8 @@ def test_a_worker_killed_mid_run_is_replaced_and_each_command_ends_as_an_uninter
                                "--expert-styles", "uniform", "--quiet")
     t_full = _run(collect(tmp_path / "ca"))
     err = _worker_killed(collect(tmp_path / "cb"), t_full, 600, lambda: shutil.rmtree(tmp_path / "cb"), tmp_path)
-    assert "collection worker died" in err and err.count("Traceback") == 0
+    assert "crispdrive collect: warning: one collection worker died (local backend, crash 1 of this run)" in err
+    assert err.count("Traceback") == 0 and "backends.py" not in err  # one line, not Python's file and source line
     a, b = _episodes(tmp_path / "ca"), _episodes(tmp_path / "cb")
     assert a.keys() == b.keys() and len(list((tmp_path / "cb").glob("ep-*.zip"))) == 6
     assert all(np.array_equal(a[i][key], b[i][key]) for i in a for key in a[i])
@@ -279,7 +280,7 @@ def test_a_worker_killed_mid_run_is_replaced_and_each_command_ends_as_an_uninter
                                 "--max-steps", "30", "--out", str(out), "--workers", "2", "--quiet")
     t_full = _run(evaluate(tmp_path / "ea"))
     err = _worker_killed(evaluate(tmp_path / "eb"), t_full, 601, lambda: shutil.rmtree(tmp_path / "eb"), tmp_path)
-    assert "evaluation worker died" in err
+    assert "crispdrive evaluate: warning: one evaluation worker died" in err
     assert _routes(tmp_path / "ea") == _routes(tmp_path / "eb")  # every route once, the same scores
 
     def grpo_run(name: str) -> Path:
@@ -300,6 +301,6 @@ def test_a_worker_killed_mid_run_is_replaced_and_each_command_ends_as_an_uninter
     t_full = _run(finetune(g))
     h = grpo_run("gb")
     err = _worker_killed(finetune(h), t_full, 602, lambda: grpo_run("gb"), tmp_path)
-    assert "rollout worker died" in err
+    assert "crispdrive finetune: warning: one rollout worker died" in err
     wa, wb = (_newest_weights(r / "grpo" / "ckpt") for r in (g, h))
     assert wa.name == wb.name and _equal(_state(wa), _state(wb))
