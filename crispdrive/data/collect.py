@@ -155,11 +155,17 @@ def run_episode(scenario: str, seed: int, cfg: CollectConfig, out: str | None = 
                 "description": world.scenario.description}
         episode = rec.finish(terminated=terminated, meta=meta)
         path = write_episode(out, episode, writer=collection) if out is not None else None
-        return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,
-                "completion": meta["route_completion"], "end_reason": reason, "steps_per_s": steps / max(elapsed, 1e-9),
-                "collisions": sum(e["type"] == "collision" for e in rec.events)}
+        return _summary(scenario, seed, steps, path, meta, rec.events, steps_per_s=steps / max(elapsed, 1e-9))
     finally:
         env.close()
+
+
+def _summary(scenario: str, seed: int, steps: int, path, meta: dict, events: list,
+             steps_per_s: float | None = None) -> dict:
+    """What `run_episode` returns for an episode of `steps` steps written at `path` (None: not written)."""
+    return {"scenario": scenario, "seed": int(seed), "steps": steps, "path": str(path) if path else None,
+            "completion": meta.get("route_completion"), "end_reason": meta.get("end_reason"),
+            "steps_per_s": steps_per_s, "collisions": sum(e.get("type") == "collision" for e in events)}
 
 
 def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Path, collection: str) -> dict | None:
@@ -174,10 +180,8 @@ def written_summary(scenario: str, seed: int, cfg: CollectConfig, out: str | Pat
     h = read_header(path)
     if not collection or h.writer != collection:
         return None
-    events = h.meta.get("events") or []
-    return {"scenario": scenario, "seed": int(seed), "steps": h.length - 1, "path": str(path),  # + the first obs
-            "completion": h.meta.get("route_completion"), "end_reason": h.meta.get("end_reason"), "steps_per_s": None,
-            "collisions": sum(e.get("type") == "collision" for e in events), "found": True}
+    # the header's length counts the first observation too
+    return {**_summary(scenario, seed, h.length - 1, path, h.meta, h.meta.get("events") or []), "found": True}
 
 
 def _worker(args):
