@@ -305,7 +305,7 @@ def _check_run(run: str) -> None:
 def _add_stage_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", "--run-dir", dest="run", required=True,
                    help="run directory holding the trained world model (--run-dir under torchrun, " + TORCHRUN_RUN + ")")
-    p.add_argument("--preset", default="demo", help="debug | demo | paper")
+    p.add_argument("--preset", default="demo", help="debug | demo | bench | paper")
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="continue from the newest checkpoint in RUN (default on)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -391,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("train-world-model", help="stage 1: VAE, latent cache and the Crisp-Drive world model")
     w.add_argument("--data", required=True, help="dataset directory written by crispdrive collect")
-    w.add_argument("--preset", default="demo", help="debug | demo | paper")
+    w.add_argument("--preset", default="demo", help="debug | demo | bench | paper")
     w.add_argument("--run", "--run-dir", dest="run", required=True,
                    help="run directory (later stages add to it); --run-dir under torchrun (" + TORCHRUN_RUN + ")")
     w.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
@@ -417,7 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="demo_out")
     d.add_argument("--episodes", type=int, default=None, help="episodes to collect (default: four per scenario)")
     d.add_argument("--workers", type=int, default=2)
-    d.add_argument("--preset", default="demo", help="preset of the world-model and policy stages (debug | demo)")
+    d.add_argument("--preset", default="demo", help="the world-model and policy stages' preset (debug | demo | bench)")
     d.add_argument("--eval-seeds", default=None, help="crisp-bench evaluation seeds (default: 1000000)")
     d.add_argument("--set-wm", action="append", metavar="KEY=VALUE", help="world-model config override")
     d.add_argument("--set-policy", action="append", metavar="KEY=VALUE", help="policy config override")

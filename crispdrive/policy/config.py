@@ -238,6 +238,10 @@ PRESETS: dict[str, PolicyConfig] = {
                           grpo=GRPOSection(updates=200, groups_per_update=8, group_size=6, max_steps=1000), workers=8),
 }
 
+# bench: the demo with the readout penalty in imagination (ppo.lead_penalty; docs/design.md, BENCHMARKS.md "The bench
+# preset"); it needs a world model with the lead readout (every world-model preset but paper trains one)
+PRESETS["bench"] = PRESETS["demo"].override(lead_penalty=4.0)
+
 
 def get_preset(name: str) -> PolicyConfig:
     try:

@@ -298,6 +298,12 @@ PRESETS: dict[str, WorldModelConfig] = {
                               recon_target="pixels", seq_len=64, batch_size=16, steps=200_000),
 }
 
+# bench: the demo with the measured best recipe for the headline (issue 19; BENCHMARKS.md "The VAE was undertrained",
+# "The bench preset"): the VAE pretrained 4 x longer (it keeps the road users) and the road-user map from the cameras'
+# semantic masks (agent_map.py; its data is collected with --semantic). About an hour of the 2-hour bench budget on 2
+# cores, where the demo holds 30 minutes. Defined as the demo plus these three, so the two cannot drift apart.
+PRESETS["bench"] = PRESETS["demo"].override(vae_steps=2400, alpha_agent_map=10.0, agent_recon_weight=10.0)
+
 
 # Checkpoints written before `model_hz` existed stepped at the control rate of their data.
 LEGACY_MODEL_HZ = 10.0
