@@ -174,3 +174,86 @@ def seed_summary(seeds: list[SeedEvals], baseline: list[dict] | None = None, com
         out["grpo_vs_baseline_seed_averaged"] = {
             st: seed_averaged_paired([s.grpo for s in seeds], baseline, st) for st in styles}
     return out
+
+
+# --- A claim's verdict: row A against row B, paired on the same training seeds and the same routes -----------------
+
+VERDICTS = ("better", "worse", "not resolved")
+
+
+def _sign_flip_p(d: np.ndarray, n_perm: int, rng_seed: int) -> float:
+    """Two-sided sign-flip permutation test of mean(d) = 0 for paired differences d (one per unit): exact over all
+    2^n sign patterns up to n = 16, otherwise `n_perm` random patterns (a fixed generator, so the p-value is
+    reproducible), counted with the observed one ((1 + k) / (1 + n_perm)). 1.0 when every difference is 0."""
+    d = np.asarray(d, float)
+    observed = abs(d.mean())
+    if observed == 0.0:
+        return 1.0
+    n = len(d)
+    if n <= 16:
+        signs = 1 - 2 * ((np.arange(2 ** n)[:, None] >> np.arange(n)) & 1)
+        means = np.abs(signs @ d) / n
+        return float(np.mean(means >= observed - 1e-12 * max(1.0, observed)))
+    rng = np.random.default_rng(rng_seed)
+    signs = rng.choice((-1.0, 1.0), size=(n_perm, n))
+    k = int(np.sum(np.abs(signs @ d) / n >= observed - 1e-12 * max(1.0, observed)))
+    return (1 + k) / (1 + n_perm)
+
+
+def claim_verdict(differences, higher_is_better: bool = True, alpha: float = 0.05, n_perm: int = 20_000,
+                  rng_seed: int = 0) -> dict:
+    """The verdict on "row A beats row B" from paired differences A − B, an array of (training seeds × units): the
+    same seed's runs of both rows, measured on the same units (evaluation routes, or open-loop windows).
+
+    - Over seeds: each seed's mean difference over the units, their mean ± standard error over seeds, and the exact
+      sign-flip test over seeds (`seed_p`; with n seeds it cannot go below 2 / 2^n: 0.25 at 3 seeds, 0.0625 at 5).
+    - Over units: each unit's difference averaged over the seeds, and the sign-flip permutation test of their mean
+      (`unit_p`), which reaches small p-values on 75 routes but holds the trained models fixed.
+
+    Verdict "better" / "worse" (in the direction `higher_is_better` says is good) when the seed-level test resolves
+    it (seed_p < alpha, possible from 6 seeds on), or, with fewer seeds, when the unit-level test does (unit_p <
+    alpha) *and* every seed's difference has the same sign — otherwise "not resolved". Rows that differ on one seed
+    and agree on the others are therefore never called resolved, whatever the routes say."""
+    d = np.asarray(differences, float)
+    if d.ndim == 1:
+        d = d[:, None]
+    if d.ndim != 2 or d.shape[0] < 1 or d.shape[1] < 1:
+        raise ValueError(f"claim_verdict: differences must be (seeds, units) with at least one of each; got shape "
+                         f"{np.shape(differences)}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError("claim_verdict: a difference is NaN or infinite (a unit missing from one row?)")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"claim_verdict: alpha={alpha!r} must lie in (0, 1)")
+    per_seed = d.mean(axis=1)
+    n = len(per_seed)
+    se = float(per_seed.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    seed_p = _sign_flip_p(per_seed, n_perm, rng_seed)
+    unit_p = _sign_flip_p(d.mean(axis=0), n_perm, rng_seed) if d.shape[1] > 1 else None
+    mean = float(per_seed.mean())
+    good = mean > 0 if higher_is_better else mean < 0
+    unanimous = bool(np.all(per_seed > 0) or np.all(per_seed < 0))
+    if 2.0 / 2 ** n < alpha:
+        resolved, rule = seed_p < alpha, "seed-level sign-flip test"
+    else:
+        resolved = unit_p is not None and unit_p < alpha and unanimous
+        rule = "unit-level sign-flip test, every seed the same sign"
+    verdict = ("better" if good else "worse") if resolved and mean != 0 else "not resolved"
+    return {"seeds": n, "units": int(d.shape[1]), "mean": mean, "se": se,
+            "per_seed": [float(x) for x in per_seed], "seed_p": seed_p, "unit_p": unit_p,
+            "unanimous": unanimous, "alpha": alpha, "rule": rule, "higher_is_better": higher_is_better,
+            "verdict": verdict}
+
+
+def paired_claim(a: list[list[dict]], b: list[list[dict]], style_a=None, style_b=None, **kw) -> dict:
+    """`claim_verdict` on the driving score of two rows' evaluations: a[i] and b[i] are `crispdrive evaluate` records of
+    the two rows trained with the same seed i; routes are paired by id (those every evaluation holds)."""
+    if len(a) != len(b) or not a:
+        raise ValueError(f"paired_claim: give the same number (>= 1) of seed evaluations per row; got {len(a)} and "
+                         f"{len(b)}")
+    sa = [_route_scores(e, style_a, f"row A, seed {i}") for i, e in enumerate(a)]
+    sb = [_route_scores(e, style_b, f"row B, seed {i}") for i, e in enumerate(b)]
+    common = sorted(set.intersection(*(set(s) for s in sa + sb)))
+    if not common:
+        raise ValueError("paired_claim: no route is in every evaluation of both rows")
+    d = np.array([[x[k] - y[k] for k in common] for x, y in zip(sa, sb)])
+    return {"routes": len(common), **claim_verdict(d, **kw)}

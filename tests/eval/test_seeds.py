@@ -2,12 +2,13 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from crispdrive.eval.criteria import INFRACTION_KEYS
 from crispdrive.eval.runner import RESULTS_FORMAT
-from crispdrive.eval.seeds import (SeedEvals, load_records, paired_score, seed_averaged_paired, seed_summary,
-                                   style_checks)
+from crispdrive.eval.seeds import (SeedEvals, _sign_flip_p, claim_verdict, load_records, paired_claim, paired_score,
+                                   seed_averaged_paired, seed_summary, style_checks)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -123,3 +124,70 @@ def test_policy_seeds_script_prints_the_table(tmp_path, capsys):
         mod.main(["--grpo", str(g[0]), "--baseline", str(tmp_path / "missing")])
     assert exit_.value.code == 2
     assert "no results.json" in capsys.readouterr().err
+
+
+# --- claim verdicts ---------------------------------------------------------------------------------------------------
+
+def test_sign_flip_p_exact_small_cases():
+    # 3 positive differences: of 8 sign patterns only all-plus and all-minus reach the observed |mean|
+    assert _sign_flip_p([1.0, 2.0, 3.0], 1000, 0) == pytest.approx(0.25)
+    assert _sign_flip_p([0.0, 0.0], 1000, 0) == 1.0
+    # |sums| over the 8 patterns of (2, 1, -1): 2, 0, 4, 2 and their mirrors; 6 reach the observed 2
+    assert _sign_flip_p([2.0, 1.0, -1.0], 1000, 0) == pytest.approx(0.75)
+
+
+def test_sign_flip_p_monte_carlo_is_reproducible_and_small_for_a_clear_shift():
+    rng = np.random.default_rng(1)
+    d = rng.normal(3.0, 10.0, size=75)
+    p1, p2 = _sign_flip_p(d, 5000, 7), _sign_flip_p(d, 5000, 7)
+    assert p1 == p2 and p1 < 0.05
+    assert _sign_flip_p(np.tile([1.0, -1.0], 38), 500, 0) == 1.0  # mean exactly 0
+
+
+def test_claim_verdict_three_seeds_needs_routes_and_unanimity():
+    rng = np.random.default_rng(0)
+    routes = rng.normal(0.0, 15.0, size=75)
+    better = np.stack([routes + 8.0 + rng.normal(0, 2, 75) for _ in range(3)])
+    v = claim_verdict(better)
+    assert v["verdict"] == "better" and v["seeds"] == 3 and v["units"] == 75
+    assert v["seed_p"] == pytest.approx(0.25) and v["unit_p"] < 0.05 and v["unanimous"]
+    assert v["mean"] > 0 and v["se"] > 0 and len(v["per_seed"]) == 3
+    # the same differences for a lower-is-better quantity are a worse row
+    assert claim_verdict(better, higher_is_better=False)["verdict"] == "worse"
+    # one seed the other way: not resolved, however clear the routes are on average
+    split = better.copy()
+    split[2] -= 30.0
+    v2 = claim_verdict(split)
+    assert not v2["unanimous"] and v2["verdict"] == "not resolved"
+
+
+def test_claim_verdict_noise_is_not_resolved_and_many_seeds_use_the_seed_test():
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, 10.0, size=(3, 75))
+    assert claim_verdict(noise)["verdict"] == "not resolved"
+    six = np.stack([np.full(20, 2.0 + i) for i in range(6)])
+    v = claim_verdict(six)
+    assert v["rule"].startswith("seed-level") and v["seed_p"] == pytest.approx(2 / 64) and v["verdict"] == "better"
+    # one unit per seed (e.g. FID of each seed's model): only the seed-level test exists
+    one = claim_verdict([[1.0], [2.0], [3.0]])
+    assert one["unit_p"] is None and one["verdict"] == "not resolved"
+
+
+def test_claim_verdict_refuses_bad_input():
+    with pytest.raises(ValueError, match="NaN"):
+        claim_verdict([[1.0, float("nan")]])
+    with pytest.raises(ValueError, match="shape"):
+        claim_verdict(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="alpha"):
+        claim_verdict([[1.0, 2.0]], alpha=1.5)
+
+
+def test_paired_claim_pairs_routes_by_id_across_seeds():
+    def ev(scores):
+        return [rec(f"r{i}", None, s) for i, s in enumerate(scores)]
+    a = [ev([60.0 + i, 70.0, 80.0, 90.0]) for i in range(3)]
+    b = [ev([50.0, 60.0, 70.0]) for _ in range(3)]  # r3 missing from B: left out
+    c = paired_claim(a, b)
+    assert c["routes"] == 3 and c["per_seed"] == pytest.approx([10.0, 10.333333, 10.666667])
+    with pytest.raises(ValueError, match="same number"):
+        paired_claim(a, b[:2])
