@@ -200,8 +200,8 @@ def _sign_flip_p(d: np.ndarray, n_perm: int, rng_seed: int) -> float:
     return (1 + k) / (1 + n_perm)
 
 
-def claim_verdict(differences, higher_is_better: bool = True, alpha: float = 0.05, n_perm: int = 20_000,
-                  rng_seed: int = 0) -> dict:
+def claim_verdict(differences, higher_is_better: bool = True, alpha: float = 0.05, min_seeds: int = 3,
+                  n_perm: int = 20_000, rng_seed: int = 0) -> dict:
     """The verdict on "row A beats row B" from paired differences A − B, an array of (training seeds × units): the
     same seed's runs of both rows, measured on the same units (evaluation routes, or open-loop windows).
 
@@ -213,7 +213,9 @@ def claim_verdict(differences, higher_is_better: bool = True, alpha: float = 0.0
     Verdict "better" / "worse" (in the direction `higher_is_better` says is good) when the seed-level test resolves
     it (seed_p < alpha, possible from 6 seeds on), or, with fewer seeds, when the unit-level test does (unit_p <
     alpha) *and* every seed's difference has the same sign — otherwise "not resolved". Rows that differ on one seed
-    and agree on the others are therefore never called resolved, whatever the routes say."""
+    and agree on the others are therefore never called resolved, whatever the routes say; nor is anything measured
+    on fewer than `min_seeds` training seeds (3: the issue's bar), since one seed's routes say nothing about
+    another training run."""
     d = np.asarray(differences, float)
     if d.ndim == 1:
         d = d[:, None]
@@ -232,7 +234,9 @@ def claim_verdict(differences, higher_is_better: bool = True, alpha: float = 0.0
     mean = float(per_seed.mean())
     good = mean > 0 if higher_is_better else mean < 0
     unanimous = bool(np.all(per_seed > 0) or np.all(per_seed < 0))
-    if 2.0 / 2 ** n < alpha:
+    if n < min_seeds:
+        resolved, rule = False, f"fewer than {min_seeds} training seeds: never resolved"
+    elif 2.0 / 2 ** n < alpha:
         resolved, rule = seed_p < alpha, "seed-level sign-flip test"
     else:
         resolved = unit_p is not None and unit_p < alpha and unanimous

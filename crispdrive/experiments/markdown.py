@@ -51,6 +51,20 @@ def table_markdown(doc: dict) -> str:
             paper_digits = 1 if c.startswith(("FID", "FVD")) else _digits(c)  # the paper's Inception/I3D scale
             cells.append(f"{ours} / {_fmt(r['paper'].get(c), paper_digits)}")
         lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    verdicts = doc.get("verdicts") or {}
+    if verdicts:
+        ref = next(iter(verdicts.values()))["against"]
+        lines += ["", f"Paired against **{ref}** (driving score, {ref} minus the row, per route and training seed; "
+                  "docs/experiments.md \"A claim's verdict\"):", "",
+                  "| row | difference ± SE over seeds | per seed | p (routes) | p (seeds) | verdict |",
+                  "|---|---|---|---|---|---|"]
+        for name, v in verdicts.items():
+            se = "" if v["se"] != v["se"] else f" ± {v['se']:.1f}"  # NaN with one seed
+            unit_p = "–" if v["unit_p"] is None else f"{v['unit_p']:.3f}"
+            word = {"better": f"{ref} better", "worse": f"{ref} worse"}.get(v["verdict"], "not resolved")
+            lines.append(f"| {name} | {v['mean']:+.1f}{se} ({v['seeds']} seeds, {v['units']} routes) | "
+                         f"{', '.join(f'{x:+.1f}' for x in v['per_seed'])} | {unit_p} | {v['seed_p']:.3f} | "
+                         f"**{word}** |")
     n = sorted({r["values"][c]["n"] for r in doc["rows"] for c in cols if r["values"][c]["n"]})
     lines += ["", f"n (training seeds measured per cell): {', '.join(map(str, n)) or '0'}", ""]
     lines += [f"- {note}" for note in doc.get("notes", [])]

@@ -526,16 +526,63 @@ def run_table(ws: Workspace, table: Table, rows: list[str] | None = None, comman
             if row.name in done_rows:
                 result_rows.append(done_rows[row.name])
             continue
-        per_seed = {}
+        per_seed, route_ds = {}, {}
         for seed in ws.cfg.seeds:
             per_seed[seed] = measure_row(ws, table, row, seed)
+            if _pairable(table, row):
+                route_ds[str(seed)] = route_scores(ws.closed_loop(row, seed)["eval_dir"])
         values = {c: _mean_std([per_seed[s].get(c) for s in per_seed]) for c in table.columns}
-        result_rows.append({"name": row.name, "switches": {"world_model": row.wm, "policy": row.policy,
-                                                           "grpo": row.grpo, "style": row.style},
-                            "values": values, "per_seed": {str(k): v for k, v in per_seed.items()},
-                            "paper": {c: row.paper.get(c) for c in table.columns}})
+        entry = {"name": row.name, "switches": {"world_model": row.wm, "policy": row.policy,
+                                                "grpo": row.grpo, "style": row.style},
+                 "values": values, "per_seed": {str(k): v for k, v in per_seed.items()},
+                 "paper": {c: row.paper.get(c) for c in table.columns}}
+        if route_ds:
+            entry["route_ds"] = route_ds
+        result_rows.append(entry)
         _write_table(ws, table, result_rows, command, scale)
     return _write_table(ws, table, result_rows, command, scale)
+
+
+def _pairable(table: Table, row: Row) -> bool:
+    """A row whose driving score is compared route by route with the table's reference row."""
+    return table.reference is not None and "DS" in table.columns and row.closed_loop and row.style is None
+
+
+def route_scores(eval_dir: str | Path) -> dict[str, float]:
+    """Each route's driving score in one `crispdrive evaluate` directory, averaged over the styles it was driven in
+    (the table's DS column is that mean over the routes)."""
+    from ..eval.seeds import load_records
+
+    by: dict[str, list[float]] = {}
+    for r in load_records(eval_dir):
+        by.setdefault(r["route_id"], []).append(float(r["scores"]["score_composed"]))
+    return {k: float(np.mean(v)) for k, v in sorted(by.items())}
+
+
+def row_verdicts(table: Table, rows: list[dict]) -> dict[str, dict]:
+    """For every row with per-route scores other than the reference: the reference's driving score minus the row's,
+    paired by training seed and route, and its verdict (eval.seeds.claim_verdict: "better" = the reference, the
+    paper's "ours", drives better). Seeds and routes are those both rows hold; a row without a common seed is left
+    out."""
+    from ..eval.seeds import claim_verdict
+
+    ref = next((r for r in rows if r["name"] == table.reference and r.get("route_ds")), None)
+    if ref is None:
+        return {}
+    out = {}
+    for r in rows:
+        if r is ref or not r.get("route_ds"):
+            continue
+        seeds = sorted(set(ref["route_ds"]) & set(r["route_ds"]), key=int)
+        if not seeds:
+            continue
+        routes = sorted(set.intersection(*(set(x["route_ds"][s]) for x in (ref, r) for s in seeds)))
+        if not routes:
+            continue
+        d = [[ref["route_ds"][s][k] - r["route_ds"][s][k] for k in routes] for s in seeds]
+        out[r["name"]] = {"against": table.reference, "metric": "DS", "difference": "reference - row",
+                          "seeds_used": [int(s) for s in seeds], **claim_verdict(d)}
+    return out
 
 
 def _extractor_note(ws: Workspace) -> list[str]:
@@ -564,7 +611,8 @@ def _write_table(ws: Workspace, table: Table, rows: list[dict], command: str, sc
            "paper_label": table.paper_label, "columns": list(table.columns),
            "column_headers": {k: COLUMNS[k][0] for k in table.columns},
            "higher_is_better": {k: COLUMNS[k][1] for k in table.columns},
-           "rows": rows, "notes": notes, "command": command, "scale": scale, "config": c.to_dict(),
+           "rows": rows, "verdicts": row_verdicts(table, rows), "notes": notes, "command": command, "scale": scale,
+           "config": c.to_dict(),
            "complete": len(rows) == len(table.rows), "written": time.strftime("%Y-%m-%d %H:%M:%S")}
     _write_json(ws.out / f"{table.key}.json", doc)
     from ..utils.atomic import atomic_write_text

@@ -47,6 +47,9 @@ class Table:
     columns: tuple[str, ...]
     rows: tuple[Row, ...]
     notes: tuple[str, ...] = ()
+    # the row the paper's claim is about ("ours"): every other closed-loop row gets a paired verdict against it
+    # (runner.row_verdicts; docs/experiments.md "A claim's verdict")
+    reference: str | None = None
 
     def row(self, name: str) -> Row:
         for r in self.rows:
@@ -82,7 +85,8 @@ TABLES: dict[str, Table] = {t.key: t for t in (
     ), notes=("Every row's policy is style-conditioned and trained on sampled styles; 'Multi-style GRPO' x = the "
               "PPO policy is evaluated without the GRPO stage.",
               "'Relevance Process' x = the two-branch state without the relevance decomposition (relevance=split); "
-              "Base WM = the single-branch RSSM of the same width (world_model/baselines.py).")),
+              "Base WM = the single-branch RSSM of the same width (world_model/baselines.py)."),
+       reference="Full Crisp-Drive"),
     Table("table4", "Table 4", "Ablation of relevance modelling", _T4, (
         Row("(a) None: full z_t", wm={"relevance": "undivided"}, paper=_p(_T4, 54.23, 44.25, 84.17, 16.42)),
         Row("(b) z_t -> (z_ego, z_env)", wm={"relevance": "split"}, paper=_p(_T4, 69.12, 51.53, 119.21, 19.01)),
@@ -91,7 +95,7 @@ TABLES: dict[str, Table] = {t.key: t for t in (
         Row("(e) Attn_d", wm={"relevance_labels": "dist"}, paper=_p(_T4, 79.16, 59.28, 175.64, 41.73)),
         Row("(f) Attn_TTC", wm={"relevance_labels": "ttc"}, paper=_p(_T4, 80.74, 60.51, 181.92, 44.36)),
         Row("(g) Attn_d+TTC (ours)", paper=_p(_T4, 84.12, 63.21, 192.27, 49.51)),
-    )),
+    ), reference="(g) Attn_d+TTC (ours)"),
     Table("table5", "Table 5", "Temporal modelling architectures (same history m and budget)", _T5, (
         Row("No history", wm={"temporal": "none"}, paper=_p(_T5, 70.11, 49.23, 81.50, 549.80, 12.40)),
         Row("Mean pooling", wm={"temporal": "mean"}, paper=_p(_T5, 74.36, 53.18, 78.62, 526.40, 12.73)),
@@ -99,7 +103,8 @@ TABLES: dict[str, Table] = {t.key: t for t in (
         Row("Cross-attention w/o gate", wm={"temporal": "xattn"}, paper=_p(_T5, 81.05, 60.02, 72.31, 458.74, 14.26)),
         Row("Gated cross-attention (ours)", paper=_p(_T5, 84.12, 63.21, 69.40, 428.20, 14.61)),
     ), notes=("Lat. = median wall time of one closed-loop control step of the camera-only agent (6 cameras -> "
-              "encoder -> posterior -> e~ -> action) at batch 1 on one CPU thread; the paper's is on its GPU.",)),
+              "encoder -> posterior -> e~ -> action) at batch 1 on one CPU thread; the paper's is on its GPU.",),
+       reference="Gated cross-attention (ours)"),
     Table("table6", "Table 6", "Policy optimisation mechanisms (same PPO initialisation)", _T6, (
         Row("PPO", grpo=False, paper=_p(_T6, 65.07, 49.12, 20.55, 0.151)),
         Row("PPO-longer", policy={"variant": "ppo_longer"}, grpo=False, paper=_p(_T6, 67.84, 51.07, 24.63, 0.173)),
@@ -107,7 +112,7 @@ TABLES: dict[str, Table] = {t.key: t for t in (
             paper=_p(_T6, 73.26, 55.42, 34.17, 0.314)),
         Row("GRPO w/o KL", policy={"beta_kl": 0.0}, paper=_p(_T6, 80.48, 60.17, 45.82, 0.468)),
         Row("Full GRPO", paper=_p(_T6, 84.12, 63.21, 49.51, 0.524)),
-    )),
+    ), reference="Full GRPO"),
     Table("table7", "Table 7", "Temporal consistency regularisation: closed loop and open-loop imagined rollouts", _T7, (
         Row("DreamerV3-style (Base WM)", wm={"architecture": "single_branch"}, closed_loop=False,
             paper=_p(_T7, None, None, None, None, 45.8, 452.0, 72.3, 573.2, 90.5, 696.8, 145.1, 879.3, 0.102, 32.214)),
@@ -121,7 +126,8 @@ TABLES: dict[str, Table] = {t.key: t for t in (
             paper=_p(_T7, 84.12, 63.21, 192.27, 49.51, 12.3, 99.3, 24.7, 257.3, 46.5, 372.5, 69.4, 428.2, 0.392,
                      55.122)),
     ), notes=("Iso-Dream++-style = our two-branch RSSM without the temporal and relevance modules (not the authors' "
-              "code); DreamerV3-style = our single-branch RSSM (open loop only, as in the paper).",)),
+              "code); DreamerV3-style = our single-branch RSSM (open loop only, as in the paper).",),
+       reference="Ours with Temporal Reg."),
     Table("table8", "Table 8", "Style-conditioned multi-ability (same routes and seeds)", ABILITY_COLUMNS, (
         Row("C (conservative)", style="conservative", paper=_p(ABILITY_COLUMNS, 38.12, 45.00, 80.00, 65.00, 72.00, 60.02)),
         Row("M (moderate)", style="moderate", paper=_p(ABILITY_COLUMNS, 45.22, 65.00, 80.00, 65.00, 70.00, 65.04)),
@@ -142,7 +148,7 @@ TABLES: dict[str, Table] = {t.key: t for t in (
         Row("tau = 9", policy={"horizon": 9}, paper=_p(_T9, 88.43, 66.33, 201.77, 473)),
         Row("tau = 12", policy={"horizon": 12}, paper=_p(_T9, 86.23, 65.57, 199.34, 723)),
     ), notes=("Latency = median wall time of imagining one PPO batch of tau-step rollouts (the experiment's PPO "
-              "batch) on this machine; the paper does not say what its latency measures.",)),
+              "batch) on this machine; the paper does not say what its latency measures.",), reference="tau = 6"),
 )}
 
 

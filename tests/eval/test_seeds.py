@@ -168,6 +168,9 @@ def test_claim_verdict_noise_is_not_resolved_and_many_seeds_use_the_seed_test():
     six = np.stack([np.full(20, 2.0 + i) for i in range(6)])
     v = claim_verdict(six)
     assert v["rule"].startswith("seed-level") and v["seed_p"] == pytest.approx(2 / 64) and v["verdict"] == "better"
+    # one or two seeds are never resolved, however clear their routes
+    assert claim_verdict(six[:2] + np.arange(20))["verdict"] == "not resolved"
+    assert claim_verdict(six[:2], min_seeds=2)["verdict"] == "better"
     # one unit per seed (e.g. FID of each seed's model): only the seed-level test exists
     one = claim_verdict([[1.0], [2.0], [3.0]])
     assert one["unit_p"] is None and one["verdict"] == "not resolved"

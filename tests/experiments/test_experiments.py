@@ -57,6 +57,31 @@ def test_markdown_marks_the_best_and_shows_the_paper():
     assert "a note" in md and "crispdrive experiment table6" in md
 
 
+def test_row_verdicts_pair_seeds_and_routes_and_print_under_the_table():
+    t = TABLES["table5"]
+    routes = [f"r{i}" for i in range(40)]
+
+    def row(name, shift, seeds=("0", "1", "2")):
+        return {"name": name, "route_ds": {s: {k: 50.0 + (i % 7) + shift + int(s) for i, k in enumerate(routes)}
+                                           for s in seeds}}
+    rows = [row("No history", -10.0), row("Mean pooling", 0.0), row(t.reference, 0.0),
+            row("GRU history", -5.0, seeds=("0", "1")), {"name": "Cross-attention w/o gate"}]
+    v = runner_mod.row_verdicts(t, rows)
+    assert set(v) == {"No history", "Mean pooling", "GRU history"}  # the row without per-route scores is left out
+    assert v["No history"]["verdict"] == "better" and v["No history"]["mean"] == pytest.approx(10.0)
+    assert v["Mean pooling"]["verdict"] == "not resolved"  # equal on every route
+    assert v["GRU history"]["seeds_used"] == [0, 1] and v["GRU history"]["verdict"] == "not resolved"  # 2 seeds
+    assert runner_mod.row_verdicts(t, rows[:2]) == {}  # no reference measured
+    doc = {"paper_label": "Table 5", "title": "t", "columns": ["DS"], "column_headers": {"DS": "DS"},
+           "higher_is_better": {"DS": True}, "complete": False, "verdicts": v,
+           "rows": [{"name": r["name"], "values": {"DS": {"mean": 1.0, "std": None, "n": 1}}, "paper": {}}
+                    for r in rows]}
+    md = table_markdown(doc)
+    assert f"Paired against **{t.reference}**" in md
+    assert f"| No history | +10.0 ± 0.0 (3 seeds, 40 routes) | +10.0, +10.0, +10.0 |" in md
+    assert f"**{t.reference} better** |" in md and "**not resolved** |" in md
+
+
 @pytest.fixture(scope="module")
 def debug_experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp")
@@ -76,6 +101,11 @@ def test_debug_table_runs_and_writes_json_and_markdown(debug_experiment):
             assert v["n"] == 1 and v["mean"] is not None and v["std"] is None
         assert 0.0 <= r["values"]["Diversity"]["mean"] <= 1.0
         assert r["paper"]["DS"] in (65.07, 84.12)
+    # each row's per-route scores, and the PPO row's verdict against the table's reference (one seed: unresolved)
+    assert all(set(r["route_ds"]) == {"0"} and r["route_ds"]["0"] for r in doc["rows"])
+    v = doc["verdicts"]
+    assert list(v) == ["PPO"] and v["PPO"]["against"] == "Full GRPO" and v["PPO"]["verdict"] == "not resolved"
+    assert v["PPO"]["units"] == len(doc["rows"][0]["route_ds"]["0"])
     on_disk = json.loads((out / "table6.json").read_text())
     assert on_disk["rows"] == json.loads(json.dumps(doc["rows"]))
     assert "| PPO |" in (out / "table6.md").read_text()
