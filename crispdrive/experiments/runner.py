@@ -337,6 +337,13 @@ class Workspace:
         return self._unit(f"latency-step-{run.name}-{stage}",
                           lambda: agent_step_latency(run, stage, self.sim(), self.cfg.latency_repeats))
 
+    def latency_imagined_step(self, row: Row, seed: int) -> dict:
+        run = self.ppo(Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS}),
+                       seed)
+        cfg = self.policy_config(row, seed)
+        return self._unit(f"latency-imag-step-{run.name}",
+                          lambda: imagined_step_latency(run, cfg, self.cfg.latency_repeats))
+
     def latency_imagination(self, row: Row, seed: int) -> dict:
         run = self.ppo(Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS}),
                        seed)
@@ -453,6 +460,29 @@ def imagination_latency(run: Path, cfg, repeats: int) -> dict:
             "what": "imagine one PPO batch of tau-step rollouts"}
 
 
+def imagined_step_latency(run: Path, cfg, repeats: int) -> dict:
+    """Median ms of one imagined step at batch 1 on one CPU thread — prior, temporal refinement (where the temporal
+    module runs: the driving agent's posterior update never runs it), relevance, e~, the policy's sample, reward,
+    continuation and critic: the tau-step rollout of one start state, divided by tau."""
+    import torch
+
+    from ..policy.imagination import StartStates, imagine_batch
+    from ..policy.ppo import load_policy
+    from ..core.style import StyleSpace
+    from ..world_model.checkpoint import load_world_model
+
+    model = load_world_model(run / "world_model").eval()
+    ac, pcfg, _ = load_policy(run, "ppo")
+    starts = StartStates.build(model, run / "world_model" / "latents", pcfg.context, progress=False)
+    gen = torch.Generator().manual_seed(0)
+    space = StyleSpace()
+    with torch.no_grad(), _OneThread():
+        ms = _median_ms(lambda: imagine_batch(model, ac, starts, space, 1, pcfg.horizon, pcfg.policy_input, gen,
+                                              pcfg.obs_measurements), repeats)
+    return {"ms": ms / pcfg.horizon, "batch": 1, "horizon": pcfg.horizon, "threads": 1, "repeats": repeats,
+            "what": "one imagined step (prior, temporal refinement, policy, heads), batch 1"}
+
+
 # ---------------------------------------------------------------------------------------------------- a table
 def measure_row(ws: Workspace, table: Table, row: Row, seed: int) -> dict[str, float | None]:
     """The row's value in every column of `table`, for one training seed."""
@@ -478,6 +508,8 @@ def measure_row(ws: Workspace, table: Table, row: Row, seed: int) -> dict[str, f
             values[c] = _openloop_value(ol, c)
     if "Lat_step_ms" in cols and row.closed_loop:
         values["Lat_step_ms"] = ws.latency_step(row, seed)["ms"]
+    if "Lat_imag_step_ms" in cols:
+        values["Lat_imag_step_ms"] = ws.latency_imagined_step(row, seed)["ms"]
     if "Lat_imag_ms" in cols:
         values["Lat_imag_ms"] = ws.latency_imagination(row, seed)["ms"]
     return values

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 # column key -> (header, higher is better)
 COLUMNS: dict[str, tuple[str, bool]] = {
     "DS": ("DS", True), "SR": ("SR %", True), "DE": ("DE", True), "Comf": ("Comf. %", True),
-    "Diversity": ("Diversity", True), "Lat_step_ms": ("Lat. ms/step", False), "Lat_imag_ms": ("Latency ms", False),
+    "Diversity": ("Diversity", True), "Lat_step_ms": ("Lat. ms/step", False), "Lat_imag_step_ms": ("Lat. ms/imagined step", False),
+    "Lat_imag_ms": ("Latency ms", False),
     **{f"FID_{h}s": (f"FID {h}s", False) for h in (1, 3, 5, 10)},
     **{f"FVD_{h}s": (f"FVD {h}s", False) for h in (1, 3, 5, 10)},
     "NTA_IoU": ("NTA-IoU", True), "NTL_IoU": ("NTL-IoU", True),
@@ -68,7 +69,7 @@ FULL = Row("Full Crisp-Drive")
 
 _T3 = ("DS", "SR", "DE", "FID_10s", "FVD_10s", "Diversity")
 _T4 = ("DS", "SR", "DE", "Comf")
-_T5 = ("DS", "SR", "FID_10s", "FVD_10s", "Lat_step_ms")
+_T5 = ("DS", "SR", "FID_10s", "FVD_10s", "Lat_imag_step_ms")
 _T6 = ("DS", "SR", "Comf", "Diversity")
 _T7 = ("DS", "SR", "DE", "Comf", "FID_1s", "FVD_1s", "FID_3s", "FVD_3s", "FID_5s", "FVD_5s", "FID_10s", "FVD_10s",
        "NTA_IoU", "NTL_IoU")
@@ -102,8 +103,11 @@ TABLES: dict[str, Table] = {t.key: t for t in (
         Row("GRU history", wm={"temporal": "gru"}, paper=_p(_T5, 77.82, 56.21, 75.48, 493.65, 13.58)),
         Row("Cross-attention w/o gate", wm={"temporal": "xattn"}, paper=_p(_T5, 81.05, 60.02, 72.31, 458.74, 14.26)),
         Row("Gated cross-attention (ours)", paper=_p(_T5, 84.12, 63.21, 69.40, 428.20, 14.61)),
-    ), notes=("Lat. = median wall time of one closed-loop control step of the camera-only agent (6 cameras -> "
-              "encoder -> posterior -> e~ -> action) at batch 1 on one CPU thread; the paper's is on its GPU.",),
+    ), notes=("Lat. = median wall time of one imagined step (prior, the temporal module, relevance, e~, the "
+              "policy's sample, reward, continuation, critic) at batch 1 on one CPU thread: where the temporal "
+              "module runs. The camera-only agent's control step does not run it (its posterior update needs no "
+              "refined prior), so that latency is the same for every row; the paper's column is on its GPU and "
+              "does not say which step it times.",),
        reference="Gated cross-attention (ours)"),
     Table("table6", "Table 6", "Policy optimisation mechanisms (same PPO initialisation)", _T6, (
         Row("PPO", grpo=False, paper=_p(_T6, 65.07, 49.12, 20.55, 0.151)),

@@ -165,12 +165,12 @@ def test_openloop_values_are_read_by_horizon():
 
 def test_openloop_and_latency_columns_at_debug_scale(debug_experiment):
     """Table 5's row of the full model: FID / FVD from the open-loop sets the experiment collects itself (semantic
-    masks, a segmenter trained on them) and the agent's per-step latency."""
+    masks, a segmenter trained on them) and the latency of an imagined step."""
     out, cfg, _ = debug_experiment
     ws = Workspace(out, cfg, device="cpu", progress=False)
     doc = run_table(ws, TABLES["table5"], rows=["Gated cross-attention (ours)"], command="test", scale="debug")
     v = doc["rows"][0]["values"]
-    assert v["Lat_step_ms"]["mean"] > 0
+    assert v["Lat_imag_step_ms"]["mean"] > 0
     # debug horizons are 1 and 1.5 s (2 and 3 model steps at 2 Hz within 40-step episodes): the 10 s columns stay
     # empty, and say so by being None
     assert v["FID_10s"]["mean"] is None
@@ -230,3 +230,23 @@ def test_world_model_keys_change_with_the_style_anchors(monkeypatch):
 
     monkeypatch.setattr(style, "StyleSpace", Legacy)
     assert runner._wm_key_dict(cfg) == cfg.flat()  # the runs made before the record (and the sections) keep their keys
+
+
+def test_the_imagined_step_latency_runs_the_temporal_module_and_the_agent_step_does_not(debug_experiment,
+                                                                                      monkeypatch):
+    """Table 5's latency must time where its rows differ: the temporal module runs in every imagined step, never in
+    the camera-only agent's control step (issue 24)."""
+    from crispdrive.world_model.temporal import GatedCrossAttentionRefiner
+
+    out, cfg, _ = debug_experiment
+    calls = []
+    real = GatedCrossAttentionRefiner._refine_checked
+    monkeypatch.setattr(GatedCrossAttentionRefiner, "_refine_checked",
+                        lambda self, *a: calls.append(1) or real(self, *a))
+    run = next(p for p in (out / "runs").iterdir() if p.name.startswith("ppo"))
+    pcfg = Workspace(out, cfg, device="cpu", progress=False).policy_config(TABLES["table6"].row("PPO"), 0)
+    r = runner_mod.imagined_step_latency(run, pcfg, repeats=2)
+    assert r["batch"] == 1 and r["ms"] > 0 and len(calls) >= 2 * r["horizon"]
+    calls.clear()
+    runner_mod.agent_step_latency(run, "ppo", Workspace(out, cfg, device="cpu", progress=False).sim(), repeats=2)
+    assert calls == []
