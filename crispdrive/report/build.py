@@ -19,7 +19,7 @@ import numpy as np
 
 from . import figures
 from .html import Bullets, FigureBlock, Heading, Para, Report, TableBlock, slug, write
-from .sources import (STAGE_TITLES, EvalInfo, RunInfo, check_dataset, load_eval, load_experiments, load_run,
+from .sources import (STAGE_TITLES, EvalInfo, PathNamer, RunInfo, check_dataset, load_eval, load_experiments, load_run,
                       per_seed_stats)
 from ..core.style import NAMED_STYLES as STYLE_VALUES
 from .tables import (ABILITY_COLUMNS, ABILITY_KEYS, METRIC_COLUMNS, PAPER_METHOD, PAPER_SOURCE, Cell, Row, Table,
@@ -624,6 +624,11 @@ def build_report(runs=(), evals=(), experiments=None, data=None, out="report", t
     if skipped:
         rep.add(Heading("Left out", key="left-out"))
         rep.add(Bullets(skipped))
+    # the report names its sources relative to the repository, or by run name — never as this machine's scratch
+    # paths (sources.PathNamer)
+    namer = PathNamer([*(r.path for r in run_infos), *(e.path for e in eval_infos), experiments, data_p])
+    rep = namer.apply(rep)
+    skipped = namer.apply(skipped)
     with timer("write"):
         _remove_previous_images(out)
         paths = write(rep, out)
@@ -636,8 +641,9 @@ def build_report(runs=(), evals=(), experiments=None, data=None, out="report", t
                 "images": sorted(str(p) for p in paths["images"].glob("*.png")) if paths["images"].is_dir() else [],
                 "figures": len(rep.figures), "skipped": skipped, "seconds": timer.times,
                 "total_seconds": round(time.time() - t0, 3),
-                "inputs": {"runs": [str(r.path) for r in run_infos], "evals": [str(e.path) for e in eval_infos],
-                           "experiments": str(experiments) if experiments else None,
-                           "data": str(data_p) if data_p else None}}
+                "inputs": namer.apply({"runs": [str(r.path) for r in run_infos],
+                                       "evals": [str(e.path) for e in eval_infos],
+                                       "experiments": str(experiments) if experiments else None,
+                                       "data": str(data_p) if data_p else None})}
     (out / "report.json").write_text(json.dumps(manifest, indent=1))
     return manifest

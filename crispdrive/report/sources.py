@@ -4,8 +4,11 @@ a dataset directory. Every error names the command-line argument it came from.""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import os
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +31,55 @@ def short_path(p: Path) -> str:
     if p.name in GENERIC_NAMES and p.parent.name:
         return f"{p.parent.name}/{p.name}"
     return p.name or str(p)
+
+
+# An absolute path inside a sentence: a "/" that does not follow a word character, ".", "~", ":", "/" or "<" (so
+# km/h, 3/4, ./x, URLs and closing tags are left alone), then two or more parts of path characters.
+_ABS_PATH = re.compile(r"(?<![\w.~:/<])/[\w.+#@=-]+(?:/[\w.+#@=-]+)+/?")
+
+
+class PathNamer:
+    """Absolute paths in the report's text as any reader can use them, not as the machine that made it spelled them
+    (issue 24: a committed report named /tmp/demo3/run, /tmp/full_grpo, ...): a path under `root` (the working
+    directory: the repository, when run from it) becomes relative to it; one elsewhere becomes relative to the deepest
+    directory that holds the parents of every input outside the root — /tmp/demo3/run and /tmp/full_grpo read
+    demo3/run and full_grpo, their run names; anything else keeps only its last two parts."""
+
+    def __init__(self, inputs, root: str | Path | None = None):
+        self.root = Path(root if root is not None else Path.cwd()).resolve()
+        outside = [Path(p).resolve() for p in inputs if p is not None]
+        outside = [p for p in outside if not p.is_relative_to(self.root)]
+        self.base = Path(os.path.commonpath([str(p.parent) for p in outside])) if outside else None
+
+    def path(self, p: str) -> str:
+        q = Path(os.path.normpath(p))
+        for base in (self.root, self.base):
+            if base is not None and q.is_relative_to(base) and q != base:
+                return str(q.relative_to(base))
+        return "/".join(q.parts[-2:]) if len(q.parts) > 2 else q.name or str(q)
+
+    def text(self, s: str) -> str:
+        def sub(m: re.Match) -> str:
+            whole = m.group(0)
+            core = whole.rstrip(".")  # a path that ends a sentence
+            return self.path(core) + whole[len(core):]
+        return _ABS_PATH.sub(sub, s)
+
+    def apply(self, obj):
+        """`obj` with every string inside it (dataclass fields, lists, tuples, dict keys and values) passed through
+        `text`; bytes (the figures' PNGs) and numbers untouched."""
+        if isinstance(obj, str):
+            return self.text(obj)
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            return dataclasses.replace(obj, **{f.name: self.apply(getattr(obj, f.name))
+                                               for f in dataclasses.fields(obj) if f.init})
+        if isinstance(obj, list):
+            return [self.apply(x) for x in obj]
+        if isinstance(obj, tuple):
+            return tuple(self.apply(x) for x in obj)
+        if isinstance(obj, dict):
+            return {self.apply(k): self.apply(v) for k, v in obj.items()}
+        return obj
 
 
 def _read_json(path: Path, arg: str):

@@ -262,6 +262,24 @@ def test_report_from_evaluations_and_experiments(tmp_path):
         assert (tmp_path / "out" / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "http" not in md
     assert not m["skipped"]
+    # sources are named by run name, never by this machine's absolute paths (issue 24)
+    assert str(tmp_path) not in html and str(tmp_path) not in md
+    assert str(tmp_path) not in json.dumps(m["inputs"]) and m["inputs"]["evals"] == ["grpo", "lane"]
+    assert "runs/r1#grpo" in html
+
+
+def test_path_namer_relative_to_the_repository_or_the_inputs():
+    from crispdrive.report.sources import PathNamer
+
+    n = PathNamer(["/tmp/demo3/run", "/tmp/full_grpo", "/repo/docs/results"], root="/repo")
+    assert n.text("ran `crispdrive experiment all --out /tmp/exp_demo --results /repo/docs/results`") == \
+        "ran `crispdrive experiment all --out exp_demo --results docs/results`"
+    assert n.text("agent /tmp/full_grpo#grpo; checkpoint of /tmp/demo3/run/world_model.") == \
+        "agent full_grpo#grpo; checkpoint of demo3/run/world_model."
+    # units, fractions, relative paths, URLs and closing tags are not paths
+    for same in ("9 m/s and km/h, 3/4", "demo_out/run", "./x/y", "see https://a.org/b/c", "a</td>"):
+        assert n.text(same) == same
+    assert n.text("/elsewhere/deep/run/x") == "run/x"  # outside every root: its last two parts
 
 
 def test_missing_trajectories_are_reported_not_fatal(tmp_path):
