@@ -7,6 +7,8 @@ tests that the faster paths compute the same function (tests/benchmarks/test_ref
   temporal module re-projecting all m raw history entries at every step (`TemporalRefiner.forward`);
 - `reference_imagine`: ẽ and the head features recomputed over the whole causal prefix at every imagined step
   (`WorldModel.decide`), the raw history as above;
+- the temporal module on its per-branch operators at every batch size (never the composed weights of its
+  small-batch inference path, `crispdrive.world_model.temporal.FUSED_MAX_BATCH`);
 - the relevance module with its region projections formed (`W_K z_env_j`, `W_S z_env_j`, `W_V z_env_j` for each
   of the N_reg regions), as eqs. soft_relevance / semantic_consistency read.
 
@@ -138,12 +140,20 @@ def reference_relevance(module):
     return ref
 
 
+def reference_temporal(module):
+    """A shallow copy of a temporal module (same weights) that never runs on composed weights."""
+    ref = copy.copy(module)
+    ref._fused = lambda x: False
+    return ref
+
+
 def use_reference(model: WorldModel) -> WorldModel:
     """A shallow copy of `model` (the same modules and weights) whose filter, imagination and relevance module run
     the code paths before issue 25. Training it trains `model`'s parameters."""
     ref = copy.copy(model)
     ref._modules = dict(model._modules)  # own module table: replacing the relevance leaves `model` as it is
     ref._modules["relevance"] = reference_relevance(model.relevance)
+    ref._modules["temporal"] = reference_temporal(model.temporal)
     ref.filter = types.MethodType(reference_filter, ref)
     ref.imagine = types.MethodType(reference_imagine, ref)
     return ref

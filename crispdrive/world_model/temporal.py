@@ -15,6 +15,15 @@ that entry alone — ψ, and for the attention variants the key and value projec
 instead of m times (once per later step that reads it); the world model's filter and imagination do so. ``encode``
 of the ``none`` variant is the identity.
 
+Small-batch inference (the attention variants, issue 25): with gradients off and at most ``FUSED_MAX_BATCH`` rows —
+the driving agent's and a single rollout's case, where a step costs what its operators cost to launch, not their
+arithmetic — ``encode`` and ``_refine`` run on weights composed from the module's own parameters (ψ folded into the
+key and value projections; the two query projections, scaled by 1/√dh, in one block-diagonal map, beside the gate
+MLPs' ẑ parts; the output projections beside the gate MLPs' a parts; the gates' second layers block-diagonal), so
+the module is 14 arithmetic operators instead of 30. The same function to float rounding (a test holds it to 1e-5);
+composed weights are rebuilt whenever a parameter changes (``torch``'s version counter). Larger batches and
+training keep the per-branch operators, which do less arithmetic.
+
 Shared rules (enforced in the base class, so every variant obeys them):
 
 * Masked entries cannot influence the output: they are zeroed before any projection and get exactly zero weight
@@ -55,6 +64,9 @@ from torch import Tensor, nn
 from .config import TEMPORAL_KINDS
 
 GATE_BIAS_INIT = 2.0
+# rows up to which the attention variants' inference runs on composed weights (module docstring); above it the
+# composed block-diagonal maps would do ~1.7 x the arithmetic of the per-branch ones
+FUSED_MAX_BATCH = 64
 
 
 @dataclass
@@ -234,8 +246,32 @@ class CrossAttentionRefiner(TemporalRefiner):
 
     def encode(self, entries: Tensor) -> Tensor:
         """[K; V] of each entry: the key and value projections of ψ(entry)."""
+        if self._fused(entries):
+            w = self._composed()
+            return nn.functional.linear(entries, w["kv_w"], w["kv_b"])
         p = self.psi(entries)
         return torch.cat([self.k_proj(p), self.v_proj(p)], -1)
+
+    @staticmethod
+    def _fused(x: Tensor) -> bool:
+        """The small-batch inference path (module docstring): gradients off, at most FUSED_MAX_BATCH rows."""
+        return not torch.is_grad_enabled() and x.numel() <= FUSED_MAX_BATCH * x.shape[-1]
+
+    def _composed(self) -> dict[str, Tensor]:
+        """The composed weights of the small-batch path, cached until any parameter changes (moved, loaded, stepped)."""
+        # (inference tensors — parameters made under torch.inference_mode — keep no version: only their storage)
+        key = tuple((p.data_ptr(), None if p.is_inference() else p._version) for p in self.parameters())
+        if self.__dict__.get("_composed_key") != key:
+            with torch.no_grad():
+                self.__dict__["_composed_cache"] = self._compose()
+            self.__dict__["_composed_key"] = key
+        return self.__dict__["_composed_cache"]
+
+    def _compose(self) -> dict[str, Tensor]:
+        wk, wv = self.k_proj.weight @ self.psi.weight, self.v_proj.weight @ self.psi.weight
+        bk = self.k_proj.weight @ self.psi.bias + self.k_proj.bias
+        bv = self.v_proj.weight @ self.psi.bias + self.v_proj.bias
+        return {"kv_w": torch.cat([wk, wv], 0), "kv_b": torch.cat([bk, bv], 0)}
 
     def attend(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """The attended history (a_ego (B, d_ego), a_env (B, d_env)) from the encoded history (B, m, 2 d_model).
@@ -285,10 +321,52 @@ class GatedCrossAttentionRefiner(CrossAttentionRefiner):
         self.phi_env = _gate_mlp(d_env, d_model)
 
     def _refine(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
+        if self._fused(z_env):
+            return self._refine_composed(z_ego, z_env, history, mask)
         a_ego, a_env = self.attend(z_ego, z_env, history, mask)
         g_ego = torch.sigmoid(self.phi_ego(torch.cat([z_ego, a_ego], -1)))
         g_env = torch.sigmoid(self.phi_env(torch.cat([z_env, a_env], -1)))
         return TemporalOutput(_blend(z_ego, a_ego, g_ego), _blend(z_env, a_env, g_env), torch.cat([g_ego, g_env], -1))
+
+    def _compose(self) -> dict[str, Tensor]:
+        """With z = [ẑ_ego; ẑ_env] and o = [o_ego; o_env] (the attention's two tokens, heads concatenated):
+        [q / √dh; φ's ẑ parts] = W_z z + b_z, [a; φ's a parts] = W_o o + b_o (a = the output projections, composed
+        into φ's first layers), gates σ(W_2 SiLU(·) + b_2) — every map block-diagonal over the branches."""
+        out = super()._compose()
+        de, dv, dm = self.d_ego, self.d_env, self.d_model
+        scale = 1.0 / math.sqrt(dm // self.n_heads)
+        w1e, b1e, w2e, b2e = self.phi_ego[0].weight, self.phi_ego[0].bias, self.phi_ego[2].weight, self.phi_ego[2].bias
+        w1v, b1v, w2v, b2v = self.phi_env[0].weight, self.phi_env[0].bias, self.phi_env[2].weight, self.phi_env[2].bias
+        zeros = w1e.new_zeros
+        # z -> [q_ego, q_env, hidden_ego (from z_ego), hidden_env (from z_env)]
+        w_z = torch.cat([torch.block_diag(self.q_ego.weight, self.q_env.weight) * scale,
+                         torch.block_diag(w1e[:, :de], w1v[:, :dv])], 0)
+        b_z = torch.cat([torch.cat([self.q_ego.bias, self.q_env.bias]) * scale, zeros(2 * dm)])
+        # o -> [a_ego, a_env, hidden_ego (from a_ego), hidden_env (from a_env)]
+        woe, boe, wov, bov = self.out_ego.weight, self.out_ego.bias, self.out_env.weight, self.out_env.bias
+        w_o = torch.cat([torch.block_diag(woe, wov), torch.block_diag(w1e[:, de:] @ woe, w1v[:, dv:] @ wov)], 0)
+        b_o = torch.cat([boe, bov, w1e[:, de:] @ boe + b1e, w1v[:, dv:] @ bov + b1v])
+        out.update(z_w=w_z, z_b=b_z, o_w=w_o, o_b=b_o, g_w=torch.block_diag(w2e, w2v), g_b=torch.cat([b2e, b2v]))
+        return out
+
+    def _refine_composed(self, z_ego: Tensor, z_env: Tensor, history: Tensor, mask: Tensor | None) -> TemporalOutput:
+        """`_refine` on the composed weights: the same function to float rounding, in half the operators."""
+        w = self._composed()
+        B, m, _ = history.shape
+        h, dh, dm, ds = self.n_heads, self.d_model // self.n_heads, self.d_model, self.d_state
+        z = torch.cat([z_ego, z_env], -1)
+        zq = nn.functional.linear(z, w["z_w"], w["z_b"])  # [q (2 dm, scaled); hidden from z (2 dm)]
+        q = zq[:, :2 * dm].reshape(B, 2, 1, h, dh)
+        kv = history.view(B, 1, m, 2, h, dh)
+        scores = (q * kv[:, :, :, 0]).sum(-1)  # (B, 2, m, h)
+        if mask is not None:
+            scores = scores.masked_fill(~mask[:, None, :, None], float("-inf"))
+        o = (scores.softmax(2)[..., None] * kv[:, :, :, 1]).sum(2).reshape(B, 2 * dm)
+        ao = nn.functional.linear(o, w["o_w"], w["o_b"])  # [a (d_state); hidden from a (2 dm)]
+        a = ao[:, :ds]
+        g = torch.sigmoid(nn.functional.linear(nn.functional.silu(ao[:, ds:] + zq[:, 2 * dm:]), w["g_w"], w["g_b"]))
+        zt = _blend(z, a, g)
+        return TemporalOutput(zt[:, :self.d_ego], zt[:, self.d_ego:], g)
 
 
 def make_temporal(kind: str, d_ego: int, d_env: int, d_model: int = 64, n_heads: int = 2) -> TemporalRefiner:

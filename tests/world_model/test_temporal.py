@@ -268,3 +268,35 @@ def test_refine_with_rollout_history_end_to_end():
         out = mod(z[:, :D_EGO], z[:, D_EGO:], buf, mask)
         buf, mask = ph.push(buf, mask, z)
         assert out.z_env.shape == (2, D_ENV)
+
+
+@pytest.mark.parametrize("kind", ["xattn", "gated_xattn"])
+def test_small_batch_inference_on_composed_weights_is_the_same_function(kind):
+    """With gradients off and few rows the attention variants run on weights composed from their parameters
+    (issue 25): the same outputs to float rounding — masked, empty and NaN-padded rows included — and the composed
+    weights follow every change of a parameter."""
+    mod = make(kind)
+    z_ego, z_env, history, mask = inputs()
+    history[~mask] = float("nan")
+    with torch.enable_grad():
+        ref_enc = mod.encode(history)
+        ref = mod.refine_encoded(z_ego, z_env, ref_enc, mask)
+    with torch.no_grad():
+        enc = mod.encode(history)
+        out = mod.refine_encoded(z_ego, z_env, enc, mask)
+    valid = mask[..., None].expand_as(enc)
+    torch.testing.assert_close(enc[valid], ref_enc[valid], rtol=1e-5, atol=1e-5)
+    for name in ("z_ego", "z_env", "gate"):
+        if getattr(ref, name) is not None:
+            torch.testing.assert_close(getattr(out, name), getattr(ref, name).detach(), rtol=1e-5, atol=1e-5)
+    assert torch.equal(out.z_ego[3], z_ego[3])  # no valid history: the raw prior, bit for bit
+    # an optimiser step changes the parameters: the next inference call composes them again
+    opt = torch.optim.SGD(mod.parameters(), lr=0.5)
+    mod.refine_encoded(z_ego, z_env, mod.encode(history.nan_to_num()), mask).z_env.square().sum().backward()
+    opt.step()
+    with torch.enable_grad():
+        ref2 = mod.refine_encoded(z_ego, z_env, mod.encode(history), mask)
+    with torch.no_grad():
+        out2 = mod.refine_encoded(z_ego, z_env, mod.encode(history), mask)
+    assert not torch.allclose(out2.z_env, out.z_env)
+    torch.testing.assert_close(out2.z_env, ref2.z_env.detach(), rtol=1e-5, atol=1e-5)
