@@ -20,7 +20,8 @@ the driving agent's and a single rollout's case, where a step costs what its ope
 arithmetic — ``encode`` and ``_refine`` run on weights composed from the module's own parameters (ψ folded into the
 key and value projections; the two query projections, scaled by 1/√dh, in one block-diagonal map, beside the gate
 MLPs' ẑ parts; the output projections beside the gate MLPs' a parts; the gates' second layers block-diagonal), so
-the module is 14 arithmetic operators instead of 30. The same function to float rounding (a test holds it to 1e-5);
+a step of the module (refine + encode, the mask check included) runs 16 operators besides views instead of
+30 (counted with torch.profiler). The same function to float rounding (a test holds it to 1e-5);
 composed weights are rebuilt whenever a parameter changes (``torch``'s version counter). Larger batches and
 training keep the per-branch operators, which do less arithmetic.
 
