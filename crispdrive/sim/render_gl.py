@@ -67,6 +67,32 @@ _INSTALL_HINT = (
 _GL_INIT_PID: int | None = None
 
 
+PROGRAM_TRIES = 3
+
+
+def _program(ctx: Any, vertex_shader: str, fragment_shader: str, uniforms: tuple[str, ...]) -> Any:
+    """A linked program that has every uniform the renderer sets. Once (2026-12-18, the fault suite, kill tests
+    beside it) Mesa's llvmpipe returned a program without one of them — a KeyError deep inside moderngl; the cause
+    is not known (a shader-cache entry read while another process wrote it is suspected). Such a program is
+    compiled again, up to PROGRAM_TRIES times with a warning; then a RuntimeError names the uniform and the way
+    out."""
+    import warnings
+
+    for attempt in range(1, PROGRAM_TRIES + 1):
+        prog = ctx.program(vertex_shader=vertex_shader, fragment_shader=fragment_shader)
+        missing = [u for u in uniforms if u not in prog]
+        if not missing:
+            return prog
+        prog.release()
+        if attempt < PROGRAM_TRIES:
+            warnings.warn(f"the OpenGL driver linked a camera shader without its uniform(s) {', '.join(missing)} "
+                          f"(try {attempt} of {PROGRAM_TRIES}); compiling it again", RuntimeWarning, stacklevel=3)
+    raise RuntimeError(
+        f"the OpenGL driver ({ctx.info.get('GL_RENDERER', '?')}) links the camera shader without its uniform(s) "
+        f"{', '.join(missing)} after {PROGRAM_TRIES} tries; if Mesa's shader cache is damaged, remove it "
+        "(~/.cache/mesa_shader_cache) or run with MESA_SHADER_CACHE_DISABLE=true")
+
+
 def create_context(backend: str | None = "egl") -> Any:
     """Create a standalone (headless) moderngl context, OpenGL >= 3.3.
 
@@ -371,10 +397,10 @@ class MultiCameraRenderer:
         o["depth_rb"] = ctx.depth_renderbuffer((w, n * h))
         o["fbo_all"] = ctx.framebuffer(color_attachments=[o["rgb_rb"], o["sem_rb"]], depth_attachment=o["depth_rb"])
         o["fbo_rgb"] = ctx.framebuffer(color_attachments=[o["rgb_rb"]], depth_attachment=o["depth_rb"])
-        o["prog_static"] = ctx.program(vertex_shader=_STATIC_VS, fragment_shader=_FS)
-        o["prog_box"] = ctx.program(vertex_shader=_BOX_VS, fragment_shader=_FS)
+        o["prog_static"] = _program(ctx, _STATIC_VS, _FS, ("u_mvp",))
+        o["prog_box"] = _program(ctx, _BOX_VS, _FS, ("u_mvp", "u_sun"))
         o["prog_box"]["u_sun"].value = tuple(float(v) for v in SUN_DIR)
-        o["prog_bg"] = ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS)
+        o["prog_bg"] = _program(ctx, _BG_VS, _BG_FS, ("u_size", "u_sky_horizon", "u_sky_zenith", "u_ground", "u_ray"))
         bg = o["prog_bg"]
         bg["u_size"].value = (float(w), float(h))
         bg["u_sky_horizon"].value = SKY_HORIZON_RGB

@@ -422,3 +422,41 @@ def test_semantic_to_rgb_and_tiles():
         semantic_to_rgb(np.zeros((2, 2), np.float32))
     t = tile_images(np.zeros((5, 8, 10, 3), np.uint8), cols=3, pad=2)
     assert t.shape == (8 * 2 + 2, 10 * 3 + 2 * 2, 3)
+
+
+
+class _FakeProgram:
+    def __init__(self, members):
+        self.members, self.released = set(members), False
+
+    def __contains__(self, name):
+        return name in self.members
+
+    def release(self):
+        self.released = True
+
+
+class _FakeContext:
+    """Links programs whose uniforms are the given sets, one per call; then the last again."""
+
+    info = {"GL_RENDERER": "fake"}
+
+    def __init__(self, *member_sets):
+        self.sets, self.made = list(member_sets), []
+
+    def program(self, vertex_shader, fragment_shader):
+        self.made.append(_FakeProgram(self.sets.pop(0) if len(self.sets) > 1 else self.sets[0]))
+        return self.made[-1]
+
+
+def test_a_program_linked_without_a_uniform_is_compiled_again_then_named():
+    from crispdrive.sim.render_gl import PROGRAM_TRIES, _program
+
+    ctx = _FakeContext({"u_a"}, {"u_a", "u_b"})
+    with pytest.warns(RuntimeWarning, match="u_b"):
+        prog = _program(ctx, "vs", "fs", ("u_a", "u_b"))
+    assert prog is ctx.made[1] and ctx.made[0].released and not prog.released
+    never = _FakeContext({"u_a"})
+    with pytest.warns(RuntimeWarning), pytest.raises(RuntimeError, match=r"u_b after \d+ tries.*MESA_SHADER_CACHE"):
+        _program(never, "vs", "fs", ("u_a", "u_b"))
+    assert len(never.made) == PROGRAM_TRIES and all(p.released for p in never.made)
