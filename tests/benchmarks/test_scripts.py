@@ -435,3 +435,20 @@ def test_bench_threads(tmp_path):
     assert len(res["together_s"]) == len(res["together_threads_s"]) == 2
     assert (tmp_path / "w" / "together_t1" / "snap.png").exists()  # each job wrote into its own run directory
     assert json.loads(out_json.read_text())["jobs"] == 2
+
+
+def test_compare_rows_on_evaluate_output_and_routes_csv(eval_dirs, tmp_path, capsys):
+    """Directories and their routes.csv give the same figures; a row against itself is never resolved."""
+    p = eval_dirs["ppo"]
+    out_json = tmp_path / "cmp.json"
+    script = load_script("compare_rows")
+    res = script.main(["--a", *[str(p)] * 3, "--b", *[str(p / "routes.csv")] * 3, "--json", str(out_json)])
+    v = res["verdict"]
+    assert v["seeds"] == 3 and v["mean"] == 0 and v["verdict"] == "not resolved"
+    assert res["a"] == res["b"] and 0 <= res["a"][0]["driving_score"] <= 100
+    assert "verdict: **not resolved**" in capsys.readouterr().out
+    assert json.loads(out_json.read_text())["verdict"]["routes"] == v["routes"] > 0
+    with pytest.raises(SystemExit, match="pick one with --style"):
+        script.main(["--a", str(eval_dirs["grpo"]), "--b", str(p)])
+    with pytest.raises(SystemExit, match="same number"):
+        script.main(["--a", str(p), "--b", str(p), str(p)])
