@@ -11,7 +11,7 @@ from pathlib import Path
 def cmd_experiment(args) -> int:
     from ..eval.bench import parse_seeds
     from ..experiments.config import get_preset
-    from ..experiments.runner import Workspace, run_table
+    from ..experiments.runner import Workspace, plan, plan_markdown, run_table
     from ..experiments.tables import TABLES, get_table
     from ..policy.config import PolicyConfig
     from ..policy.config import get_preset as policy_preset_of
@@ -41,6 +41,10 @@ def cmd_experiment(args) -> int:
     rows = [r.strip() for r in args.rows.split(";")] if args.rows else None
     if rows and len(tables) != 1:
         raise ValueError("--rows names rows of one table; give one TABLE with it")
+    if args.plan:
+        p = plan(args.out, cfg, tables, rows)
+        print(plan_markdown(p))
+        return 0
     ws = Workspace(args.out, cfg, device=args.device, progress=not args.quiet, data=args.data,
                    vae_from=args.vae_from)
     command = "crispdrive " + " ".join(shlex.quote(a) for a in (args.argv or sys.argv[1:]))
@@ -65,7 +69,7 @@ def register(sub) -> None:
                                    "resumes; rows shared between tables are trained once per --out.")
     e.add_argument("table", help="table3 .. table10, a comma-separated list, or all")
     e.add_argument("--out", required=True, help="experiment directory (shared by the tables run into it)")
-    e.add_argument("--preset", default="demo", help="debug | demo | paper (the shared budget)")
+    e.add_argument("--preset", default="demo", help="debug | demo | bench | paper (the shared budget)")
     e.add_argument("--data", default=None, help="an existing expert dataset to train on (default: collect one)")
     e.add_argument("--vae-from", default=None,
                    help="reuse a pretrained camera VAE: a directory with vae.safetensors (RUN/world_model/vae)")
@@ -78,6 +82,8 @@ def register(sub) -> None:
     e.add_argument("--set-wm", action="append", metavar="KEY=VALUE", help="world-model override for every row")
     e.add_argument("--set-policy", action="append", metavar="KEY=VALUE", help="policy override for every row")
     e.add_argument("--results", default=None, help="also copy TABLE.json / TABLE.md here (e.g. docs/results)")
+    e.add_argument("--plan", action="store_true",
+                   help="only print what the tables would train and evaluate into --out (nothing is run or written)")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(fn=cmd_experiment, argv=None)
 

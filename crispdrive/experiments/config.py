@@ -77,6 +77,12 @@ PRESETS: dict[str, ExperimentConfig] = {
     # 2 GRPO updates, one evaluation seed (15 routes x 3 styles), one training seed.
     "demo": ExperimentConfig(wm={"steps": 250}, policy={"updates": 30, "grpo_updates": 2, "groups_per_update": 2,
                                                         "group_size": 4, "grpo_max_steps": 150}),
+    # The budget issue 24 asks for: the bench world-model and policy presets (the recipe of the headline), 3 training
+    # seeds per row, the whole crisp-bench (the 5 evaluation seeds: 75 routes) in the 3 styles. `crispdrive
+    # experiment TABLE --preset bench --out D --plan` counts what a table needs; on 2 CPU cores it is hours per
+    # table, not the issue's 2.5 (BENCHMARKS.md "The bench experiment budget").
+    "bench": ExperimentConfig(wm_preset="bench", policy_preset="bench", seeds=(0, 1, 2),
+                              eval_seeds=(1_000_000, 1_000_001, 1_000_002, 1_000_003, 1_000_004)),
     # The paper's protocol for GPU users: paper presets, 5 training seeds, the 5 crisp-bench evaluation seeds.
     "paper": ExperimentConfig(wm_preset="paper", policy_preset="paper", episodes=2000, seeds=(0, 1, 2, 3, 4),
                               eval_seeds=(1_000_000, 1_000_001, 1_000_002, 1_000_003, 1_000_004), workers=8,

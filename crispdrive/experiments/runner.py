@@ -77,14 +77,53 @@ def _write_json(path: Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1, default=float))
 
 
-class Workspace:
+class RunKeys:
+    """Where each (row, seed)'s world model and policy runs live in an experiment directory — pure functions of the
+    budget and the row's switches, shared by the runner (Workspace) and the plan (`plan`), which trains nothing."""
+
+    def __init__(self, out: str | Path, cfg: ExperimentConfig):
+        self.out, self.cfg = Path(out), cfg
+
+    def wm_config(self, row: Row, seed: int):
+        from ..world_model.config import get_preset
+
+        return get_preset(self.cfg.wm_preset).override(**{**self.cfg.wm, **row.wm, "seed": seed})
+
+    def policy_config(self, row: Row, seed: int):
+        from ..policy.config import get_preset
+
+        return get_preset(self.cfg.policy_preset).override(**{**self.cfg.policy, **row.policy, "seed": seed,
+                                                               "workers": self.cfg.workers})
+
+    def wm_dir(self, row: Row, seed: int) -> Path:
+        return self.out / "wm" / _key("wm", _wm_key_dict(self.wm_config(row, seed))) / "world_model"
+
+    def ppo_dir(self, row: Row, seed: int) -> Path:
+        key = _key("ppo", {"wm": str(self.wm_dir(row, seed)), "policy": _key_dict(self.policy_config(row, seed))})
+        return self.out / "runs" / key
+
+    @staticmethod
+    def ppo_row(row: Row) -> Row:
+        """The row whose PPO run a GRPO row (or an imagination latency) builds on: its PPO switches only."""
+        return Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS})
+
+    def grpo_dir(self, row: Row, seed: int) -> Path:
+        ppo = self.ppo_dir(self.ppo_row(row), seed)
+        return self.out / "runs" / _key("grpo", {"ppo": str(ppo), "policy": _key_dict(self.policy_config(row, seed))})
+
+    def policy_dir(self, row: Row, seed: int) -> tuple[Path, str]:
+        return (self.grpo_dir(row, seed), "grpo") if row.grpo else (self.ppo_dir(row, seed), "ppo")
+
+
+class Workspace(RunKeys):
     """Builds (or finds) every artefact a row needs: data, VAE, world models, policies, evaluations, measurements."""
 
     def __init__(self, out: str | Path, cfg: ExperimentConfig, device: str = "auto", progress: bool = True,
                  data: str | Path | None = None, vae_from: str | Path | None = None):
         from ..utils.device import resolve_device
 
-        self.out, self.cfg, self.progress = Path(out), cfg, progress
+        super().__init__(out, cfg)
+        self.progress = progress
         self.device = resolve_device(device)
         self.out.mkdir(parents=True, exist_ok=True)
         self._check_config()
@@ -113,17 +152,6 @@ class Workspace:
                                  f"{', '.join(diff)}); use another --out or the same settings")
         else:
             _write_json(path, {"format": FORMAT, "version": VERSION, "config": mine})
-
-    def wm_config(self, row: Row, seed: int):
-        from ..world_model.config import get_preset
-
-        return get_preset(self.cfg.wm_preset).override(**{**self.cfg.wm, **row.wm, "seed": seed})
-
-    def policy_config(self, row: Row, seed: int):
-        from ..policy.config import get_preset
-
-        return get_preset(self.cfg.policy_preset).override(**{**self.cfg.policy, **row.policy, "seed": seed,
-                                                               "workers": self.cfg.workers})
 
     def sim(self):
         from ..sim.config import SimConfig
@@ -207,8 +235,8 @@ class Workspace:
         if cfg.recon_target != "latent":
             raise ValueError("crispdrive experiment trains latent-path world models (recon_target=latent): the "
                              "rows share one frozen VAE and its latent cache")
-        key = _key("wm", _wm_key_dict(cfg))
-        wm_dir = self.out / "wm" / key / "world_model"
+        wm_dir = self.wm_dir(row, seed)
+        key = wm_dir.parent.name
         if (wm_dir / "metrics.json").exists():
             return wm_dir
         vae_dir, latents = self.vae_and_latents()
@@ -226,8 +254,8 @@ class Workspace:
 
         wm_dir = self.world_model(row, seed)
         cfg = self.policy_config(row, seed)
-        key = _key("ppo", {"wm": str(wm_dir), "policy": _key_dict(cfg)})
-        run = self.out / "runs" / key
+        run = self.ppo_dir(row, seed)
+        key = run.name
         with _locked(self.out, key):
             _link(wm_dir, run / "world_model")
             if not (run / "policy" / "metrics.json").exists() or _updates(run / "policy") < cfg.ppo_updates:
@@ -238,11 +266,10 @@ class Workspace:
     def grpo(self, row: Row, seed: int) -> Path:
         from ..policy.grpo import finetune
 
-        ppo_row = Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS})
-        ppo_run = self.ppo(ppo_row, seed)
+        ppo_run = self.ppo(self.ppo_row(row), seed)
         cfg = self.policy_config(row, seed)
-        key = _key("grpo", {"ppo": str(ppo_run), "policy": _key_dict(cfg)})
-        run = self.out / "runs" / key
+        run = self.grpo_dir(row, seed)
+        key = run.name
         with _locked(self.out, key):
             _link(ppo_run / "world_model", run / "world_model")
             _link(ppo_run / "policy", run / "policy")
@@ -338,15 +365,13 @@ class Workspace:
                           lambda: agent_step_latency(run, stage, self.sim(), self.cfg.latency_repeats))
 
     def latency_imagined_step(self, row: Row, seed: int) -> dict:
-        run = self.ppo(Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS}),
-                       seed)
+        run = self.ppo(self.ppo_row(row), seed)
         cfg = self.policy_config(row, seed)
         return self._unit(f"latency-imag-step-{run.name}",
                           lambda: imagined_step_latency(run, cfg, self.cfg.latency_repeats))
 
     def latency_imagination(self, row: Row, seed: int) -> dict:
-        run = self.ppo(Row(row.name, wm=row.wm, policy={k: v for k, v in row.policy.items() if k in PPO_FIELDS}),
-                       seed)
+        run = self.ppo(self.ppo_row(row), seed)
         cfg = self.policy_config(row, seed)
         return self._unit(f"latency-imag-{run.name}",
                           lambda: imagination_latency(run, cfg, self.cfg.latency_repeats))
@@ -481,6 +506,81 @@ def imagined_step_latency(run: Path, cfg, repeats: int) -> dict:
                                               pcfg.obs_measurements), repeats)
     return {"ms": ms / pcfg.horizon, "batch": 1, "horizon": pcfg.horizon, "threads": 1, "repeats": repeats,
             "what": "one imagined step (prior, temporal refinement, policy, heads), batch 1"}
+
+
+# ---------------------------------------------------------------------------------------------------- a plan
+def plan(out: str | Path, cfg: ExperimentConfig, tables: list[Table], rows: list[str] | None = None) -> dict:
+    """What running `tables` (or the named rows of one) into `out` under budget `cfg` would train and measure, without
+    doing any of it or writing anything: the distinct world models, PPO and GRPO runs, closed-loop evaluations (with
+    the routes x styles each drives) and open-loop measurements — a unit shared by rows, seeds or tables counted
+    once, and one already in `out` marked done. Times are not estimated here: multiply by the per-unit times of
+    BENCHMARKS.md on the machine at hand."""
+    from ..eval.bench import get_bench
+
+    keys = RunKeys(out, cfg)
+    bench = get_bench("crisp-bench").with_seeds(list(cfg.eval_seeds))
+    n_routes = sum(1 for r in bench.routes if not cfg.eval_scenarios or r.scenario in cfg.eval_scenarios)
+    units: dict[str, dict[str, dict]] = {k: {} for k in ("world_models", "ppo", "grpo", "evaluations", "openloop")}
+
+    def note(kind: str, path: Path, done: bool, what: str, **extra) -> None:
+        u = units[kind].setdefault(path.name if kind != "world_models" else path.parent.name,
+                                   {"done": done, "for": [], **extra})
+        if what not in u["for"]:
+            u["for"].append(what)
+
+    def world_model(row: Row, seed: int, what: str) -> None:
+        d = keys.wm_dir(row, seed)
+        note("world_models", d, (d / "metrics.json").exists(), what)
+
+    def ppo(row: Row, seed: int, what: str) -> Path:
+        world_model(row, seed, what)
+        d = keys.ppo_dir(row, seed)
+        note("ppo", d, (d / "policy" / "metrics.json").exists(), what)
+        return d
+
+    def policy(row: Row, seed: int, what: str) -> tuple[Path, str]:
+        if not row.grpo:
+            return ppo(row, seed, what), "ppo"
+        ppo(keys.ppo_row(row), seed, what)
+        d = keys.grpo_dir(row, seed)
+        note("grpo", d, (d / "grpo" / "metrics.json").exists(), what)
+        return d, "grpo"
+
+    for table in tables:
+        cols = set(table.columns)
+        closed = cols & {"DS", "SR", "DE", "Comf", "Diversity", *ABILITY_COLUMNS}
+        for row in [table.row(r) for r in rows] if rows else table.rows:
+            for seed in cfg.seeds:
+                what = f"{table.key}: {row.name} (seed {seed})"
+                if (cols & set(SAFETY_COLUMNS)) or (closed and row.closed_loop) or \
+                        ("Lat_step_ms" in cols and row.closed_loop):
+                    run, stage = policy(row, seed, what)
+                    unit = Path(f"closed-{run.name}-{stage}")
+                    note("evaluations", unit, (keys.out / "units" / f"{unit}.json").exists(), what,
+                         routes=n_routes, styles=len(cfg.styles))
+                if cols & OPENLOOP_COLUMNS:
+                    world_model(row, seed, what)
+                    unit = Path(f"openloop-{keys.wm_dir(row, seed).parent.name}")
+                    note("openloop", unit, (keys.out / "units" / f"{unit}.json").exists(), what)
+                if cols & {"Lat_imag_step_ms", "Lat_imag_ms"}:
+                    ppo(keys.ppo_row(row), seed, what)
+    todo = {k: sum(not u["done"] for u in v.values()) for k, v in units.items()}
+    return {"out": str(out), "config": cfg.to_dict(), "tables": [t.key for t in tables], "units": units,
+            "to_do": todo, "done": {k: len(v) - todo[k] for k, v in units.items()},
+            "routes_to_drive": sum(u["routes"] * u["styles"] for u in units["evaluations"].values()
+                                   if not u["done"]),
+            "shared": "the camera VAE and the data once per directory (shared/), done: "
+                      f"{(Path(out) / 'shared' / 'vae').is_dir()}"}
+
+
+def plan_markdown(p: dict) -> str:
+    names = {"world_models": "world models (dynamics training)", "ppo": "PPO runs", "grpo": "GRPO runs",
+             "evaluations": "closed-loop evaluations", "openloop": "open-loop measurements"}
+    lines = [f"Plan for {', '.join(p['tables'])} into {p['out']} (nothing has been run):", "",
+             "| unit | to do | already done |", "|---|---|---|"]
+    lines += [f"| {names[k]} | {p['to_do'][k]} | {p['done'][k]} |" for k in names]
+    lines += ["", f"Routes to drive: {p['routes_to_drive']:,} (each evaluation: routes x styles). {p['shared']}."]
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------------------- a table

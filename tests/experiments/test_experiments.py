@@ -250,3 +250,20 @@ def test_the_imagined_step_latency_runs_the_temporal_module_and_the_agent_step_d
     calls.clear()
     runner_mod.agent_step_latency(run, "ppo", Workspace(out, cfg, device="cpu", progress=False).sim(), repeats=2)
     assert calls == []
+
+
+def test_plan_counts_shared_units_once_and_knows_what_is_done(debug_experiment, tmp_path):
+    out, cfg, _ = debug_experiment
+    done = runner_mod.plan(out, cfg, [TABLES["table6"]], rows=["PPO", "Full GRPO"])
+    # the two rows share one world model and one PPO run; everything they need is in the directory already
+    assert done["done"] == {"world_models": 1, "ppo": 1, "grpo": 1, "evaluations": 2, "openloop": 0}
+    assert sum(done["to_do"].values()) == 0 and done["routes_to_drive"] == 0
+    rest = runner_mod.plan(out, cfg, [TABLES["table6"]])
+    assert rest["to_do"]["world_models"] == 0 and rest["to_do"]["ppo"] == 2  # PPO-longer, trajectory return
+    assert rest["to_do"]["evaluations"] == 3 and rest["routes_to_drive"] == 3 * len(cfg.styles)  # 1 route each
+    # the bench budget: 3 seeds of every distinct world model of Table 5, nothing written where it would run
+    bench = get_preset("bench")
+    p = runner_mod.plan(tmp_path / "never", bench, [TABLES["table5"]])
+    assert p["to_do"]["world_models"] == 5 * 3 and p["routes_to_drive"] == 5 * 3 * 75 * 3
+    assert not (tmp_path / "never").exists()
+    assert "| world models (dynamics training) | 15 | 0 |" in runner_mod.plan_markdown(p)
