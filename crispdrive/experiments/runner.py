@@ -464,20 +464,27 @@ def agent_step_latency(run: Path, stage: str, sim, repeats: int) -> dict:
     return {"ms": ms, "repeats": repeats, "threads": 1, "what": "camera-only agent control step, batch 1"}
 
 
-def imagination_latency(run: Path, cfg, repeats: int) -> dict:
-    """Median ms of imagining one PPO batch of tau-step rollouts (the policy samples every step)."""
-    import torch
-
-    from ..policy.imagination import StartStates, imagine_batch
+def _imagination_parts(run: Path):
+    """What timing imagination needs: the run's world model, its PPO policy and config, and its start states."""
+    from ..policy.imagination import StartStates
     from ..policy.ppo import load_policy
-    from ..core.style import StyleSpace
     from ..world_model.checkpoint import load_world_model
 
     model = load_world_model(run / "world_model").eval()
     ac, pcfg, _ = load_policy(run, "ppo")
     starts = StartStates.build(model, run / "world_model" / "latents", pcfg.context, progress=False)
-    gen = torch.Generator().manual_seed(0)
-    space = StyleSpace()
+    return model, ac, pcfg, starts
+
+
+def imagination_latency(run: Path, cfg, repeats: int) -> dict:
+    """Median ms of imagining one PPO batch of tau-step rollouts (the policy samples every step)."""
+    import torch
+
+    from ..core.style import StyleSpace
+    from ..policy.imagination import imagine_batch
+
+    model, ac, pcfg, starts = _imagination_parts(run)
+    gen, space = torch.Generator().manual_seed(0), StyleSpace()
     with torch.no_grad():
         ms = _median_ms(lambda: imagine_batch(model, ac, starts, space, pcfg.batch, pcfg.horizon, pcfg.policy_input,
                                               gen, pcfg.obs_measurements), max(3, repeats // 5), warmup=1)
@@ -491,16 +498,11 @@ def imagined_step_latency(run: Path, cfg, repeats: int) -> dict:
     continuation and critic: the tau-step rollout of one start state, divided by tau."""
     import torch
 
-    from ..policy.imagination import StartStates, imagine_batch
-    from ..policy.ppo import load_policy
     from ..core.style import StyleSpace
-    from ..world_model.checkpoint import load_world_model
+    from ..policy.imagination import imagine_batch
 
-    model = load_world_model(run / "world_model").eval()
-    ac, pcfg, _ = load_policy(run, "ppo")
-    starts = StartStates.build(model, run / "world_model" / "latents", pcfg.context, progress=False)
-    gen = torch.Generator().manual_seed(0)
-    space = StyleSpace()
+    model, ac, pcfg, starts = _imagination_parts(run)
+    gen, space = torch.Generator().manual_seed(0), StyleSpace()
     with torch.no_grad(), _OneThread():
         ms = _median_ms(lambda: imagine_batch(model, ac, starts, space, 1, pcfg.horizon, pcfg.policy_input, gen,
                                               pcfg.obs_measurements), repeats)
