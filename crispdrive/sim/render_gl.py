@@ -33,6 +33,9 @@ context raises ``RuntimeError``. Moreover, once a process has created any contex
 create one at all (EGL hangs; ``create_context`` raises instead): either keep the parent GL-free until the workers
 are started, or start them with ``spawn``/``forkserver``. Several renderers can coexist in one process: each call
 makes its own context current and restores the previous one.
+
+Why one module of this length: the shader sources, the GL objects linked from them and the passes that draw with
+them share one context's lifecycle (created lazily, released together, never across processes).
 """
 
 from __future__ import annotations
@@ -71,11 +74,8 @@ PROGRAM_TRIES = 3
 
 
 def _program(ctx: Any, vertex_shader: str, fragment_shader: str, uniforms: tuple[str, ...]) -> Any:
-    """A linked program that has every uniform the renderer sets. Once (2026-12-18, the fault suite, kill tests
-    beside it) Mesa's llvmpipe returned a program without one of them — a KeyError deep inside moderngl; the cause
-    is not known (a shader-cache entry read while another process wrote it is suspected). Such a program is
-    compiled again, up to PROGRAM_TRIES times with a warning; then a RuntimeError names the uniform and the way
-    out."""
+    """A linked program with every uniform the renderer sets. Once (the fault suite, kill tests beside it) llvmpipe
+    linked one without a uniform — a KeyError deep in moderngl, cause unknown: compile again (a warning), then name it."""
     import warnings
 
     for attempt in range(1, PROGRAM_TRIES + 1):
@@ -87,10 +87,9 @@ def _program(ctx: Any, vertex_shader: str, fragment_shader: str, uniforms: tuple
         if attempt < PROGRAM_TRIES:
             warnings.warn(f"the OpenGL driver linked a camera shader without its uniform(s) {', '.join(missing)} "
                           f"(try {attempt} of {PROGRAM_TRIES}); compiling it again", RuntimeWarning, stacklevel=3)
-    raise RuntimeError(
-        f"the OpenGL driver ({ctx.info.get('GL_RENDERER', '?')}) links the camera shader without its uniform(s) "
-        f"{', '.join(missing)} after {PROGRAM_TRIES} tries; if Mesa's shader cache is damaged, remove it "
-        "(~/.cache/mesa_shader_cache) or run with MESA_SHADER_CACHE_DISABLE=true")
+    raise RuntimeError(f"the OpenGL driver ({ctx.info.get('GL_RENDERER', '?')}) links the camera shader without its "
+                       f"uniform(s) {', '.join(missing)} after {PROGRAM_TRIES} tries; if Mesa's shader cache is "
+                       "damaged, remove it (~/.cache/mesa_shader_cache) or run with MESA_SHADER_CACHE_DISABLE=true")
 
 
 def create_context(backend: str | None = "egl") -> Any:
