@@ -260,8 +260,13 @@ class CrossAttentionRefiner(TemporalRefiner):
 
     def _composed(self) -> dict[str, Tensor]:
         """The composed weights of the small-batch path, cached until any parameter changes (moved, loaded, stepped)."""
-        # (inference tensors — parameters made under torch.inference_mode — keep no version: only their storage)
-        key = tuple((p.data_ptr(), None if p.is_inference() else p._version) for p in self.parameters())
+        # The parameter list is taken once (walking the module tree each call cost more than the module's operators);
+        # a parameter *replaced* afterwards is not seen — load_state_dict, .to() and optimisers update in place.
+        # (Inference tensors — parameters made under torch.inference_mode — keep no version: only their storage.)
+        params = self.__dict__.get("_composed_params")
+        if params is None:
+            params = self.__dict__["_composed_params"] = list(self.parameters())
+        key = tuple((p.data_ptr(), None if p.is_inference() else p._version) for p in params)
         if self.__dict__.get("_composed_key") != key:
             with torch.no_grad():
                 self.__dict__["_composed_cache"] = self._compose()
