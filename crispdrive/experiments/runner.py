@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import ExperimentConfig
-from .tables import ABILITY_COLUMNS, COLUMNS, OPENLOOP_COLUMNS, SAFETY_COLUMNS, Row, Table
+from .tables import (ABILITY_COLUMNS, CLOSED_LOOP_COLUMNS, COLUMNS, OPENLOOP_COLUMNS, SAFETY_COLUMNS, Row,
+                     Table)
 
 FORMAT = "crispdrive-experiment"
 VERSION = 1
@@ -550,7 +551,7 @@ def plan(out: str | Path, cfg: ExperimentConfig, tables: list[Table], rows: list
 
     for table in tables:
         cols = set(table.columns)
-        closed = cols & {"DS", "SR", "DE", "Comf", "Diversity", *ABILITY_COLUMNS}
+        closed = cols & CLOSED_LOOP_COLUMNS
         for row in [table.row(r) for r in rows] if rows else table.rows:
             for seed in cfg.seeds:
                 what = f"{table.key}: {row.name} (seed {seed})"
@@ -590,7 +591,7 @@ def measure_row(ws: Workspace, table: Table, row: Row, seed: int) -> dict[str, f
     """The row's value in every column of `table`, for one training seed."""
     values: dict[str, float | None] = {}
     cols = set(table.columns)
-    closed = cols & {"DS", "SR", "DE", "Comf", "Diversity", *ABILITY_COLUMNS}
+    closed = cols & CLOSED_LOOP_COLUMNS
     if cols & set(SAFETY_COLUMNS):
         st = ws.closed_loop(row, seed)["per_style"][row.style]
         values.update({"Success": st["success_rate"], "Coll": st["collision_rate"], "Dist": st["min_clearance_m"],

@@ -27,6 +27,7 @@ COLUMNS: dict[str, tuple[str, bool]] = {
 OPENLOOP_COLUMNS = {c for c in COLUMNS if c.startswith(("FID", "FVD", "NT"))}
 SAFETY_COLUMNS = ("Success", "Coll", "Dist", "Jerk")  # per style: eval/diversity.per_style_table
 ABILITY_COLUMNS = ("merging", "overtaking", "emergency_brake", "give_way", "traffic_sign", "mean")
+CLOSED_LOOP_COLUMNS = {"DS", "SR", "DE", "Comf", "Diversity", *ABILITY_COLUMNS}  # read from a row's evaluation
 
 
 @dataclass(frozen=True)
