@@ -41,9 +41,15 @@ def pool(e: Tensor, kind: str) -> Tensor:
     """(B, C, h, w) feature maps -> (B, d_g) per `kind` (config.ENCODER_POOLS)."""
     if kind == "flatten":
         return e.flatten(1)
+    # Over the cells of a (B, h * w, C) view — for the channels-last maps the encoder makes, a plain view — so that
+    # the backward pass writes channels-last gradients: amax over (h, w) cost a mask, a count and a division there,
+    # and a layout copy before the convolution's backward; a sum scaled on the pooled (B, C) instead of a mean
+    # leaves the backward's (B, h * w, C) gradient an expanded view. The same values (issue 25).
+    cells = e.permute(0, 2, 3, 1).flatten(1, 2)
+    avg = cells.sum(1) * (1.0 / cells.shape[1])
     if kind == "gap_max":
-        return torch.cat([e.mean(dim=(-2, -1)), e.amax(dim=(-2, -1))], -1)
-    return e.mean(dim=(-2, -1))
+        return torch.cat([avg, cells.max(1).values], -1)
+    return avg
 
 
 class MultiCameraEncoder(nn.Module):

@@ -128,6 +128,31 @@ def test_gap_max_pooling_keeps_a_one_cell_feature_the_average_dilutes():
     assert torch.isfinite(out.total) and m.encoder.w_f.weight.grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("kind", ["gap", "gap_max", "flatten"])
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_pooling_equals_the_plain_formula_in_values_and_gradients(kind, layout):
+    """`pool` runs over a (B, h*w, C) view for speed (issue 25); it is the plain mean / amax over (h, w)."""
+    from crispdrive.world_model.encoder import pool
+
+    def plain(e):
+        if kind == "flatten":
+            return e.flatten(1)
+        avg = e.mean(dim=(-2, -1))
+        return torch.cat([avg, e.amax(dim=(-2, -1))], -1) if kind == "gap_max" else avg
+
+    x = torch.randn(5, 7, 8, 8, generator=torch.Generator().manual_seed(0)).contiguous(memory_format=layout)
+    w = torch.randn(pool(x, kind).shape, generator=torch.Generator().manual_seed(1))
+    results = []
+    for fn in (lambda e: pool(e, kind), plain):
+        e = x.clone().requires_grad_(True)
+        out = fn(e)
+        (out * w).sum().backward()
+        results.append((out.detach(), e.grad))
+    (fast, fast_grad), (ref, ref_grad) = results
+    torch.testing.assert_close(fast, ref, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(fast_grad, ref_grad, rtol=1e-6, atol=1e-6)
+
+
 def test_losses_go_down_on_a_fixed_batch():
     m = model()
     bt = batch(m.cfg, b=4, t=8)
