@@ -108,10 +108,16 @@ def ppo_rollout(preset: str, batch: int, tau: int, reps: int) -> dict:
                 times[name] += t
     steps = batch * tau
     rate = {name: steps / _median(t) for name, t in times.items()}
+    # the share within each repetition (the two paths ran one after the other there), then the median and the
+    # quartiles over repetitions: less sensitive to a change of machine speed than the ratio of the two medians
+    paired = sorted(a / b - 1 for a, b in zip(times["new"], times["no_temporal"]))
     return {"batch": batch, "tau": tau, "reps": reps, "steps_per_s": rate["new"],
             "reference_steps_per_s": rate["reference"], "speedup": rate["new"] / rate["reference"],
             "no_temporal_steps_per_s": rate["no_temporal"],
-            "temporal_share": rate["no_temporal"] / rate["new"] - 1, "max_abs_diff": diff}
+            "temporal_share": rate["no_temporal"] / rate["new"] - 1,
+            "temporal_share_paired": _median(paired),
+            "temporal_share_paired_quartiles": [paired[len(paired) // 4], paired[(3 * len(paired)) // 4]],
+            "max_abs_diff": diff}
 
 
 @torch.inference_mode()
@@ -185,7 +191,10 @@ def markdown(res: dict) -> str:
         lines.append(f"PPO rollout, batch {p['batch']}, τ = {p['tau']}: **{p['steps_per_s']:,.0f}** imagined steps/s "
                      f"(reference {p['reference_steps_per_s']:,.0f}; ×{p['speedup']:.2f}), largest difference "
                      f"{p['max_abs_diff']:.1e}; without the temporal module {p['no_temporal_steps_per_s']:,.0f} "
-                     f"(its share of PPO's imagined step {100 * p['temporal_share']:+.1f} %)")
+                     f"(its share of PPO's imagined step {100 * p['temporal_share']:+.1f} %; within each repetition "
+                     f"median {100 * p['temporal_share_paired']:+.1f} %, quartiles "
+                     f"{100 * p['temporal_share_paired_quartiles'][0]:+.1f} / "
+                     f"{100 * p['temporal_share_paired_quartiles'][1]:+.1f} %)")
     lines += [f"roofline: {r['flops_per_step'] / 1e6:.2f} MFLOP per imagined step, matmul "
               f"{r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s → at most {r['bound_steps_per_s']:,.0f} steps/s; the "
               f"temporal module adds {100 * r['temporal_flop_share']:.1f} % of the step's FLOPs", "",

@@ -151,6 +151,8 @@ def test_bench_imagination(tmp_path):
         assert finite_positive(r["steps_per_s"], r["reference_steps_per_s"], r["no_temporal_steps_per_s"])
         assert r["max_abs_diff"] < 1e-4  # the faster path computes the reference's numbers
         assert r["speedup"] == pytest.approx(r["steps_per_s"] / r["reference_steps_per_s"])
+        low, high = r["temporal_share_paired_quartiles"]
+        assert math.isfinite(r["temporal_share_paired"]) and low <= r["temporal_share_paired"] <= high
     for r in res["wm_step"]:
         assert sorted(r["variants"]) == ["gated_xattn", "none"]
         assert all(finite_positive(*v.values()) for v in r["variants"].values())
