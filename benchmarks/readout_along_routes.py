@@ -33,6 +33,7 @@ from crispdrive.policy.config import get_preset  # noqa: E402
 from crispdrive.policy.ppo import build_actor_critic  # noqa: E402
 from crispdrive.sim.config import SimConfig  # noqa: E402
 from crispdrive.sim.scenarios import SCENARIO_NAMES  # noqa: E402
+from crispdrive.world_model.checkpoint import run_sim_config  # noqa: E402
 from crispdrive.world_model.road_users import LEAD_MAX, lead_and_nearest  # noqa: E402
 
 DEFAULT_SCENARIOS = "ParkedObstacle,Accident,ConstructionZoneTwoWays,HardBrake,LaneChangeSlowTraffic"
@@ -88,6 +89,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seeds", default="1000000,1000001", help="comma-separated route seeds")
     ap.add_argument("--max-steps", type=int, default=150, help="control steps per route (default 150)")
     ap.add_argument("--near", type=float, default=35.0, help="a road user this close ahead counts (m)")
+    ap.add_argument("--rig", type=Path, default=None,
+                    help="JSON camera rig to render (default: the rig RUN's world model was trained on)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args(argv)
     scenarios = [s for s in args.scenarios.split(",") if s]
@@ -100,6 +103,9 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--seeds {args.seeds!r} must be comma-separated integers")
     if args.max_steps < 1 or not 0 < args.near < LEAD_MAX:
         ap.error(f"--max-steps must be >= 1 and --near in (0, {LEAD_MAX})")
+    if args.rig is not None and not args.rig.is_file():
+        ap.error(f"--rig {args.rig}: no such file")
+    sim = SimConfig(rig=json.loads(args.rig.read_text())) if args.rig else run_sim_config(args.run)
     torch.set_num_threads(1)
     agent = ExpertWithReadout(args.run)
     agent.setup(0.5)
@@ -107,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
     for sc in scenarios:
         for seed in seeds:
             truth: list[float] = []
-            run_route(agent, RouteSpec(f"{sc}/{seed}", sc, seed), SimConfig(), style=0.5,
+            run_route(agent, RouteSpec(f"{sc}/{seed}", sc, seed), sim, style=0.5,
                       on_step=lambda info: truth.append(true_lead(info)), max_steps=args.max_steps)
             # pred[k] reads observation k; truth[k] is the state after step k, i.e. observation k + 1
             t, p = np.asarray(truth[:-1]), np.asarray(agent.pred[1:len(truth)])

@@ -47,11 +47,13 @@ def _sim_config(args):
         except ValueError as e:
             raise ValueError(f"--rig {path}: {e}") from None
     size = args.image_size
-    if size is None:  # evaluate: a trained run's agent sees the cameras at its world model's resolution
+    if size is None:  # evaluate / collect --agent: a trained run's agent sees the cameras its world model reads
         from ..sim.config import DEFAULT_IMAGE_SIZE
-        from ..world_model.checkpoint import run_image_size
+        from ..world_model.checkpoint import run_image_size, run_rig
 
         agent = getattr(args, "agent", None)
+        if rig is None and agent:
+            rig = run_rig(agent.split("#")[0])  # the rig of its training episodes (recorded by train-world-model)
         size = (run_image_size(agent.split("#")[0]) if agent else None) or DEFAULT_IMAGE_SIZE
     return SimConfig(num_cameras=args.cameras, image_width=size, image_height=size, rig=rig)
 
@@ -74,7 +76,8 @@ def _add_sim_args(p: argparse.ArgumentParser, size_of_run: bool = False) -> None
                else str(DEFAULT_IMAGE_SIZE))
     p.add_argument("--image-size", type=int, default=None if size_of_run else DEFAULT_IMAGE_SIZE,
                    help=f"square camera resolution in pixels (even; default {default})")
-    p.add_argument("--rig", default=None, help="JSON file of a custom camera rig (overrides --cameras/--image-size)")
+    p.add_argument("--rig", default=None, help="JSON file of a custom camera rig (overrides --cameras/--image-size)"
+                   + ("; default for a RUN agent: the rig its world model was trained on" if size_of_run else ""))
 
 
 def _add_backend_args(p: argparse.ArgumentParser, what: str) -> None:

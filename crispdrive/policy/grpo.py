@@ -43,7 +43,7 @@ from ..utils.errors import StageFailed
 from ..utils.workers import interrupted_training
 from ..utils.stage_log import StageLog
 from ..utils.backends import DEFAULT_MAX_RESTARTS, Backend, BackendSpec, check_backend, make_backend
-from ..world_model.checkpoint import run_image_size
+from ..world_model.checkpoint import run_sim_config
 from .actor_critic import ActorCritic, style_tensor
 from .config import NETWORK_FIELDS, PolicyConfig
 from .losses import discounted_return, grpo_loss, group_normalise, kl_estimator_k3
@@ -307,6 +307,6 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
 
 
 def _sim_of_run(run_dir: Path) -> SimConfig:
-    """Simulator settings whose cameras render at the world model's image size (defaults otherwise)."""
-    image = run_image_size(run_dir)
-    return SimConfig() if image is None else SimConfig(image_width=image, image_height=image)
+    """Simulator settings whose cameras are those the world model reads (its recorded rig, else the default rig at
+    its image size; `world_model.checkpoint.run_sim_config`)."""
+    return run_sim_config(run_dir)

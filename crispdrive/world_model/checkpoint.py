@@ -203,6 +203,55 @@ def run_image_size(run_dir: str | Path) -> int | None:
     return int(json.loads(path.read_text()).get("image_size", 64))
 
 
+RIG_FILE = "rig.json"  # RUN/world_model/rig.json: the camera rig of the episodes the world model was trained on
+
+
+def record_run_rig(wm_dir: str | Path, data_dir: str | Path) -> dict | None:
+    """Write WM/rig.json, the camera rig (`CameraRig.to_dict()` form) every episode of `data_dir` recorded, so that
+    the closed-loop stages render the cameras the model was trained on without being told again. Episodes without a
+    recorded rig (imported clips) or of several rigs write nothing (and remove a stale record); returns the rig."""
+    import json
+
+    from ..data.format import scan_episodes
+    from ..utils.atomic import atomic_write_text
+
+    rigs = {json.dumps(r.meta.get("rig"), sort_keys=True) for r in scan_episodes(data_dir)}
+    path = Path(wm_dir) / RIG_FILE
+    if len(rigs) != 1 or rigs == {"null"}:
+        path.unlink(missing_ok=True)
+        return None
+    rig = json.loads(rigs.pop())
+    atomic_write_text(path, json.dumps(rig, indent=1))
+    return rig
+
+
+def run_rig(run_dir: str | Path) -> dict | None:
+    """The camera rig RUN's world model was trained on (`record_run_rig`), or None where none is recorded (runs made
+    before the record, imported data): the closed-loop stages then render the simulator's default rig at
+    `run_image_size`."""
+    import json
+
+    path = Path(run_dir) / "world_model" / RIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); delete it, or rerun train-world-model to record it") from e
+
+
+def run_sim_config(run_dir: str | Path):
+    """`SimConfig` whose cameras are those RUN's world model reads: its recorded rig, else the default rig at its
+    image size, else the simulator's defaults."""
+    from ..sim.config import SimConfig
+
+    rig = run_rig(run_dir)
+    if rig is not None:
+        return SimConfig(rig=rig)
+    image = run_image_size(run_dir)
+    return SimConfig() if image is None else SimConfig(image_width=image, image_height=image)
+
+
 def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progress: bool = False) -> Path:
     """The latent cache the policy stages read start states from: RUN/world_model/latents on the latent path; on
     the pixel path (the `paper` preset) the training dataset encoded once with the newest checkpoint's jointly

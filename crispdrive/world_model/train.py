@@ -50,7 +50,7 @@ from ..utils.checkpoint import resolve_checkpoint
 from .agent_map import SEMANTIC_KEY
 from .baselines import single_branch_loss
 from .checkpoint import (AnyWorldModel, _read, _restore, load_world_model, load_world_model_vae, make_world_model,
-                         save_checkpoint)
+                         record_run_rig, save_checkpoint)
 from .config import WorldModelConfig
 from .losses import world_model_loss
 from .masked import step_mask
@@ -406,6 +406,8 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     wm = Path(run_dir) / "world_model"
     check_run_settings(wm, data_dir, cfg, resume)  # first: a bad --data or a refused resume writes nothing
     wm.mkdir(parents=True, exist_ok=True)
+    if current().is_main:
+        record_run_rig(wm, data_dir)  # the cameras the closed-loop stages render for this model (checkpoint.run_rig)
     vae_path = wm / "vae" / "vae.safetensors"
     vae_path.parent.mkdir(parents=True, exist_ok=True)
     dist = current()

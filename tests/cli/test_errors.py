@@ -106,6 +106,27 @@ def test_evaluate_renders_at_the_agent_runs_resolution(tmp_path):
     assert _sim_config(args).image_width == 128
     assert _sim_config(argparse.Namespace(**{**vars(args), "agent": "expert"})).image_width == 64
     assert _sim_config(argparse.Namespace(**{**vars(args), "image_size": 96})).image_width == 96  # the flag wins
+    assert _sim_config(args).rig is None  # no rig recorded: the default rig
+
+
+def test_evaluate_renders_the_rig_the_agent_run_was_trained_on(tmp_path):
+    import argparse
+    import json
+
+    from crispdrive.cli.main import _sim_config
+    from crispdrive.sim.cameras import CameraRig
+
+    rig = CameraRig.bench2drive(64, 64).to_dict()
+    rig["cameras"].append({**rig["cameras"][0], "name": "CAM_FRONT_TELE", "x": 0.0, "z": 2.0, "fov_deg": 30.0})
+    run = tmp_path / "run"
+    (run / "world_model").mkdir(parents=True)
+    (run / "world_model" / "config.json").write_text(json.dumps({"image_size": 64}))
+    (run / "world_model" / "rig.json").write_text(json.dumps(rig))  # as train-world-model records it
+    args = argparse.Namespace(rig=None, cameras=6, image_size=None, agent=f"{run}#ppo")
+    assert _sim_config(args).rig == rig
+    flag = tmp_path / "six.json"
+    flag.write_text(json.dumps(CameraRig.bench2drive(64, 64).to_dict()))
+    assert len(_sim_config(argparse.Namespace(**{**vars(args), "rig": str(flag)})).rig["cameras"]) == 6  # --rig wins
 
 
 @pytest.mark.parametrize("agent,words", [("no/such/run", "unknown agent 'no/such/run'"),

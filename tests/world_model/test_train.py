@@ -211,3 +211,42 @@ def test_a_resume_on_other_data_or_another_config_is_refused_before_any_work(tmp
     check_run_settings(wm, d2, cfg(), resume=False)  # started over on d2
     assert json.loads((wm / SETTINGS_FILE).read_text())["data"] != recorded["data"]
     check_run_settings(wm, d2, cfg(), resume=True)
+
+
+def _episodes_with_rigs(root, rigs):
+    from crispdrive.data.format import synthetic_episode
+
+    for i, rig in enumerate(rigs):
+        ep = synthetic_episode(4, seed=i)
+        ep.meta["seed"] = i
+        if rig is None:
+            ep.meta.pop("rig", None)
+        else:
+            ep.meta["rig"] = rig
+        write_episode(root, ep)
+    return root
+
+
+def test_the_run_records_the_rig_its_episodes_were_recorded_with(tmp_path):
+    from crispdrive.sim.cameras import CameraRig
+    from crispdrive.world_model.checkpoint import RIG_FILE, record_run_rig, run_rig, run_sim_config
+
+    tele = CameraRig.bench2drive(32, 32).to_dict()
+    tele["cameras"].append({**tele["cameras"][0], "name": "CAM_FRONT_TELE", "x": 0.0, "z": 2.0, "fov_deg": 30.0})
+    run = tmp_path / "run"
+    wm = run / "world_model"
+    wm.mkdir(parents=True)
+    assert run_rig(run) is None  # nothing recorded: the simulator's default rig
+    assert run_sim_config(run).rig is None and run_sim_config(run).num_cameras == 6
+    assert record_run_rig(wm, _episodes_with_rigs(tmp_path / "one", [tele, tele])) == tele
+    assert run_rig(run) == tele
+    rig = CameraRig.from_dict(run_sim_config(run).rig)
+    assert rig.names[-1] == "CAM_FRONT_TELE" and rig.num_cameras == 7
+    # episodes of two rigs, or without one, record nothing, and a stale record goes
+    other = CameraRig.bench2drive(32, 32).to_dict()
+    assert record_run_rig(wm, _episodes_with_rigs(tmp_path / "two", [tele, other])) is None
+    assert not (wm / RIG_FILE).exists() and run_rig(run) is None
+    assert record_run_rig(wm, _episodes_with_rigs(tmp_path / "none", [None])) is None
+    (wm / RIG_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match=RIG_FILE):
+        run_rig(run)
