@@ -263,7 +263,7 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
             warn_other_settings(found.meta["config"], cfg, what)
         start = restore(found, ac, {"opt": opt})
     (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    sim = sim or _sim_of_run(run_dir)
+    sim = sim or run_sim_config(run_dir)  # the cameras the world model reads (its recorded rig)
     d_feature = int(ppo_meta["d_feature"])
     meta = {"config": cfg.to_dict(), "stage": "grpo", "d_feature": d_feature, "ppo_step": ppo_meta["step"],
             "ppo": ppo_identity(run_dir), "world_model": world_model_identity(run_dir),
@@ -304,9 +304,3 @@ def finetune(run_dir: str | Path, cfg: PolicyConfig, resume: bool = True, progre
                "first": history[0] if history else None, "last": history[-1] if history else None}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
-
-
-def _sim_of_run(run_dir: Path) -> SimConfig:
-    """Simulator settings whose cameras are those the world model reads (its recorded rig, else the default rig at
-    its image size; `world_model.checkpoint.run_sim_config`)."""
-    return run_sim_config(run_dir)

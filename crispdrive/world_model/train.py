@@ -406,11 +406,11 @@ def train_world_model(data_dir: str | Path, run_dir: str | Path, cfg: WorldModel
     wm = Path(run_dir) / "world_model"
     check_run_settings(wm, data_dir, cfg, resume)  # first: a bad --data or a refused resume writes nothing
     wm.mkdir(parents=True, exist_ok=True)
-    if current().is_main:
-        record_run_rig(wm, data_dir)  # the cameras the closed-loop stages render for this model (checkpoint.run_rig)
     vae_path = wm / "vae" / "vae.safetensors"
     vae_path.parent.mkdir(parents=True, exist_ok=True)
     dist = current()
+    if dist.is_main:
+        record_run_rig(wm, data_dir)  # the cameras the closed-loop stages render for this model (checkpoint.run_rig)
     vae_summary = None
     # Under torchrun rank 0 pretrains the VAE and builds the latent cache while the others wait; the dynamics then
     # train on every rank (train_dynamics). Only rank 0 draws the pictures and writes metrics.json.
