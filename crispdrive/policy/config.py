@@ -122,6 +122,12 @@ class PolicyConfig(SectionedConfig):
     layers: int = 2
     d_style: int = 16
     context: int = 8  # observed steps opening the causal prefix of e~ (the agent keeps as many)
+    # datasets the world model did not train on, filtered by it (frozen) and joined to its own start-state table: PPO's
+    # imagined rollouts start from their states too and the expert-action term imitates their expert labels. With
+    # `crispdrive collect --agent RUN#ppo` data (a camera-only agent drives, the expert labels the states it reaches)
+    # this is a DAgger iteration (Ross et al. 2011; NOT in the paper; docs/design.md "Aggregated on-policy data").
+    # Encoded once with the world model's VAE into RUN/policy/extra-latents (world_model.checkpoint)
+    extra_data: tuple[str, ...] = ()
     ppo: PPOSection = field(default_factory=PPOSection)
     bc: BCSection = field(default_factory=BCSection)
     grpo: GRPOSection = field(default_factory=GRPOSection)
@@ -151,11 +157,15 @@ class PolicyConfig(SectionedConfig):
         "grpo_epochs": ("grpo", "epochs"), "grpo_lr": ("grpo", "lr"), "grpo_clip_eps": ("grpo", "clip_eps"),
         "beta_kl": ("grpo", "beta_kl"), "kl_estimator": ("grpo", "kl_estimator"),
         "grpo_max_steps": ("grpo", "max_steps"), "workers": (None, "workers"), "seed": (None, "seed"),
-        "checkpoint_every": (None, "checkpoint_every"),
+        "checkpoint_every": (None, "checkpoint_every"), "extra_data": (None, "extra_data"),
     }
 
     def __post_init__(self) -> None:
         self._coerce_sections()
+        extra = (self.extra_data,) if isinstance(self.extra_data, (str, bytes)) else tuple(self.extra_data)
+        if any(not isinstance(d, str) or not d.strip() for d in extra):
+            raise ValueError(f"PolicyConfig.extra_data={self.extra_data!r}: each entry must be a dataset directory")
+        object.__setattr__(self, "extra_data", tuple(d.strip() for d in extra))  # a stored record's list, or one path
         p, b, g = self.ppo, self.bc, self.grpo
         for name, value, allowed in (("ppo.variant", p.variant, PPO_VARIANTS), ("policy_input", self.policy_input,
                                                                                POLICY_INPUTS),

@@ -16,6 +16,7 @@ that interface (`observe_batch`, `observed_states`, `decision_features`, `imagin
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -110,30 +111,41 @@ class StartStates:
 
     @classmethod
     @torch.no_grad()
-    def build(cls, model: PolicyWorldModel, latent_dir: str | Path, context: int, max_steps: int = 100_000,
-              progress: bool = False, recurrence: str = "samples") -> "StartStates":
-        """The observed states of every cached step. `recurrence="samples"`: the training-time filter
-        (`observe_batch`, the recurrence driven by posterior samples), keeping the posterior means; "means": the
-        driving agent's filter (`filter_step`, the recurrence driven by posterior means), so the policy is trained
-        on exactly the states it meets in closed loop (docs/design.md)."""
+    def build(cls, model: PolicyWorldModel, latent_dir: str | Path | Sequence[str | Path], context: int,
+              max_steps: int = 100_000, progress: bool = False, recurrence: str = "samples") -> "StartStates":
+        """The observed states of every cached step of `latent_dir` — one latent cache, or several whose steps are
+        joined in order (the world model's own, then `PolicyConfig.extra_data`'s), at most `max_steps` in all.
+        `recurrence="samples"`: the training-time filter (`observe_batch`, the recurrence driven by posterior
+        samples), keeping the posterior means; "means": the driving agent's filter (`filter_step`, the recurrence
+        driven by posterior means), so the policy is trained on exactly the states it meets in closed loop
+        (docs/design.md)."""
         if recurrence not in START_STATES:
             raise ValueError(f"start_states={recurrence!r}; allowed: {', '.join(START_STATES)}")
+        dirs = [latent_dir] if isinstance(latent_dir, (str, Path)) else list(latent_dir)
         stride = frame_stride(model)
         # a latent cache on either path (the pixel path's: world_model.checkpoint.policy_latents)
         keys = ["lat_mean", "prev_action", "is_first", "speed", "command", "target_point"]
-        recs = [r for r in scan_episodes(latent_dir) if len(model_grid(r.length, stride)) >= context]
-        if not recs:
-            raise ValueError(f"{latent_dir}: no cached episode of at least context={context} model steps "
-                             f"({stride} control steps each)")
-        for rec in recs:
-            missing = [k for k in keys if k not in rec.steps]
-            if missing:
-                raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive collect); "
-                                 "the policy's start states need them")
+        for d in dirs:
+            recs = [r for r in scan_episodes(d) if len(model_grid(r.length, stride)) >= context]
+            if not recs:
+                raise ValueError(f"{d}: no cached episode of at least context={context} model steps "
+                                 f"({stride} control steps each)")
+            for rec in recs:
+                missing = [k for k in keys if k not in rec.steps]
+                if missing:
+                    raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive "
+                                     "collect); the policy's start states need them")
         states, actions, speed, meas, styles = [], [], [], [], []
         valid, offset = [], 0
-        for rec, phase, w in model_rate_sequences(latent_dir, stride, context, keys, extra=("expert_action", "action"),
-                                                  progress=progress, max_steps=max_steps):
+
+        def sequences():
+            for d in dirs:
+                if offset >= max_steps:
+                    return
+                yield from model_rate_sequences(d, stride, context, keys, extra=("expert_action", "action"),
+                                                progress=progress, max_steps=max_steps - offset)
+
+        for rec, phase, w in sequences():
             n = len(w["is_first"])
             label = "expert_action" if "expert_action" in w else "action"
             w.pop("action" if label == "expert_action" else "expert_action", None)

@@ -18,6 +18,7 @@ randomness of update k is a function of (seed, k) only.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 import warnings
@@ -33,7 +34,7 @@ from ..utils.stage_log import StageLog
 from ..utils.workers import interrupted_training
 from ..world_model.config import WorldModelConfig
 from ..world_model.interface import PolicyWorldModel
-from ..world_model.checkpoint import (check_world_model_styles, load_world_model,
+from ..world_model.checkpoint import (check_world_model_styles, encode_extra_episodes, load_world_model,
                                       load_world_model_config, policy_latents)
 from .actor_critic import ActorCritic, style_tensor
 from .config import PolicyConfig
@@ -227,6 +228,23 @@ def ppo_update(ac: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Po
     return out
 
 
+EXTRA_LATENTS = "extra-latents"  # RUN/policy/extra-latents/NAME-HASH: cfg.extra_data encoded with the world model's VAE
+
+
+def extra_latents(run_dir: str | Path, data_dirs: tuple[str, ...], progress: bool = False) -> list[Path]:
+    """The latent caches of the datasets `data_dirs` (PolicyConfig.extra_data) under RUN/policy/extra-latents, one per
+    dataset (named by its directory and a hash of its resolved path), built on first use with the VAE the world model
+    of RUN observes through (world_model.checkpoint.encode_extra_episodes; bad data refused there by name)."""
+    run_dir = Path(run_dir)
+    out = []
+    for d in data_dirs:
+        src = Path(d).expanduser().resolve()
+        tag = hashlib.sha1(str(src).encode()).hexdigest()[:8]
+        out.append(encode_extra_episodes(run_dir / "world_model", src,
+                                         run_dir / "policy" / EXTRA_LATENTS / f"{src.name}-{tag}", progress=progress))
+    return out
+
+
 def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, resume: bool = True,
                  progress: bool = True, stop_after: int | None = None) -> dict:
     """PPO in imagination on the world model of RUN; writes RUN/policy.
@@ -274,7 +292,13 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     dist.barrier()  # every rank has read the checkpoint before rank 0 may write the next one
     if dist.is_main:
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    starts = StartStates.build(model, latents, cfg.context, progress=progress,
+    # extra datasets (cfg.extra_data: e.g. DAgger's on-policy episodes) encoded with the world model's VAE by rank 0
+    if dist.is_main:
+        extra = extra_latents(run_dir, cfg.extra_data, progress)
+    dist.barrier()
+    if not dist.is_main:
+        extra = extra_latents(run_dir, cfg.extra_data, False)
+    starts = StartStates.build(model, [latents, *extra], cfg.context, progress=progress,
                                recurrence=cfg.ppo.start_states).to(device)
     model.to(device)
     ac.to(device)

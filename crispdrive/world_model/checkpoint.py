@@ -252,6 +252,54 @@ def run_sim_config(run_dir: str | Path):
     return SimConfig() if image is None else SimConfig(image_width=image, image_height=image)
 
 
+def world_model_vae_file(wm_dir: str | Path) -> Path:
+    """The VAE file whose encoder makes the latents the newest checkpoint observes: RUN/world_model/vae/vae.safetensors
+    on the latent path, the checkpoint's jointly fine-tuned VAE on the pixel path."""
+    wm_dir = Path(wm_dir)
+    stem, meta = _newest_checkpoint(wm_dir)
+    if meta.get("config", {}).get("recon_target", "latent") != "pixels":
+        return wm_dir / "vae" / "vae.safetensors"
+    return stem.parent / meta.get("vae_file", stem.name + VAE_SUFFIX)
+
+
+def encode_extra_episodes(wm_dir: str | Path, data_dir: str | Path, out_dir: str | Path,
+                          device: str | torch.device = "cpu", progress: bool = False) -> Path:
+    """Episodes the world model did not train on (`data_dir`: e.g. `crispdrive collect --agent`'s, a camera-only
+    agent driving, the expert labelling) encoded with the VAE it observes through into the latent cache `out_dir`, so
+    the policy stages can filter them with the frozen world model (`PolicyConfig.extra_data`). Resumable; a cache
+    built with another VAE (the world model was retrained on a new one) is rebuilt. Refused by name: a directory that
+    is no dataset, one without episodes, and episodes whose camera count differs from the world model's."""
+    from ..data.format import scan_episodes
+    from .latent_cache import StaleCacheError, build_latent_cache, check_cache
+
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    if not data_dir.is_dir():
+        raise ValueError(f"extra data {data_dir}: no such directory (a dataset written by crispdrive collect)")
+    try:
+        recs = scan_episodes(data_dir)
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(f"extra data {data_dir}: not a crispdrive dataset ({e})") from None
+    if not recs:
+        raise ValueError(f"extra data {data_dir}: the dataset holds no complete episode")
+    cams = load_world_model_config(wm_dir).num_cameras
+    for r in recs:
+        spec = r.steps.get("images")
+        if spec is None or len(spec.shape) != 4 or spec.shape[0] != cams:  # per step: (N_cam, H, W, 3)
+            got = "no images" if spec is None else f"images of (N_cam, H, W, 3) = {tuple(spec.shape)} per step"
+            raise ValueError(f"extra data {r.path}: {got}; the world model in {wm_dir} reads {cams} cameras; "
+                             "collect it with the world model's rig")
+    vae = world_model_vae_file(wm_dir)
+    try:
+        build_latent_cache(data_dir, vae, out_dir, device=device, progress=progress)
+    except StaleCacheError:  # our own derived cache, built with an older VAE: encode again
+        import shutil
+
+        shutil.rmtree(out_dir)
+        build_latent_cache(data_dir, vae, out_dir, device=device, progress=progress)
+    check_cache(out_dir, vae, data_dir)
+    return out_dir
+
+
 def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progress: bool = False) -> Path:
     """The latent cache the policy stages read start states from: RUN/world_model/latents on the latent path; on
     the pixel path (the `paper` preset) the training dataset encoded once with the newest checkpoint's jointly
@@ -269,7 +317,7 @@ def policy_latents(wm_dir: str | Path, device: str | torch.device = "cpu", progr
     if not data or not Path(data).is_dir():
         raise ValueError(f"the pixel-path world model {stem} records no readable training dataset "
                          f"(data_dir={data!r}); PPO's start states are encoded from it")
-    vae_file = stem.parent / meta.get("vae_file", stem.name + VAE_SUFFIX)
+    vae_file = world_model_vae_file(wm_dir)
     out = wm_dir / f"latents-{stem.name}"
     build_latent_cache(data, vae_file, out, device=device, progress=progress)
     check_cache(out, vae_file, data)

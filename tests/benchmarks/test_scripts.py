@@ -403,6 +403,26 @@ def test_action_response(wm_run, tmp_path):
         load_script("action_response").main(["--wm", str(wm_run / "nothing")])
 
 
+def test_action_response_steer(wm_run):
+    mod = load_script("action_response")
+    out = mod.main(["--wm", str(wm_run / "world_model"), "--starts", "16", "--near", "40", "--min-speed", "0",
+                    "--dim", "steer", "--steer", "0.5"])
+    (run,) = out["runs"]
+    g = run["groups"]["all"]
+    assert run["dim"] == "steer" and g["n"] == 16
+    for name in ("steer left", "straight", "steer right"):
+        assert all(math.isfinite(v) for v in g[name].values()), name
+    # the figures are the differences of the per-action ones
+    assert g["right_minus_left_target_y_3s_m"] == pytest.approx(
+        g["steer right"]["target_y_3s_mean_m"] - g["steer left"]["target_y_3s_mean_m"])
+    assert "throttle_minus_brake_gap_3s_m" not in g
+    # the actions held: left, straight and right at coast
+    assert mod.steer_actions(0.5) == {"steer left": (-0.5, 0.0), "straight": (0.0, 0.0), "steer right": (0.5, 0.0)}
+    for bad in (["--steer", "0"], ["--steer", "1.5"], ["--dim", "wheel"]):
+        with pytest.raises(SystemExit):
+            mod.main(["--wm", str(wm_run / "world_model"), "--dim", "steer", *bad])
+
+
 def test_imitation_by_scenario(policy_run, tmp_path):
     out_json = tmp_path / "imitation.json"
     out = load_script("imitation_by_scenario").main(["--run", str(policy_run), "--stage", "ppo",

@@ -463,3 +463,77 @@ def test_a_minibatch_with_a_non_finite_gradient_is_skipped_counted_and_never_app
     with pytest.raises(StageFailed, match="every one of its 4 minibatches"):
         ppo_update(ac, torch.optim.Adam(ac.parameters(), lr=cfg.lr), ro, cfg, torch.Generator().manual_seed(1))
     assert all(torch.equal(a, b) for a, b in zip(before, ac.parameters()))
+
+
+@pytest.fixture(scope="module")
+def extra_data(tmp_path_factory):
+    """Episodes the world model of `wm_run` did not train on (other routes; the same rig)."""
+    from crispdrive.cli.main import main
+
+    d = tmp_path_factory.mktemp("extra") / "ds"
+    assert main(["collect", "--scenarios", "ParkedObstacle", "--episodes", "1", "--seed-start", "7", "--out", str(d),
+                 "--image-size", "32", "--max-steps", "40", "--expert-styles", "uniform", "--quiet"]) == 0
+    return d
+
+
+def test_extra_data_joins_the_start_state_table(wm_run, extra_data, tmp_path):
+    from crispdrive.policy.ppo import EXTRA_LATENTS, extra_latents
+
+    from .conftest import expected_starts, sequence_lengths
+
+    run = tmp_path / "dagger"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    (cache,) = extra_latents(run, (str(extra_data),))
+    assert cache.parent == run / "policy" / EXTRA_LATENTS and cache.name.startswith("ds-")
+    model = load_world_model(run / "world_model")
+    own = run / "world_model" / "latents"
+    # the agent's filter (posterior means: no noise drawn), so the tables compare exactly
+    base, extra = (StartStates.build(model, d, context=4, recurrence="means") for d in (own, cache))
+    both = StartStates.build(model, [own, cache], context=4, recurrence="means")
+    # the extra episodes' states follow the world model's own, each sequence's starts from its context-th step
+    assert len(both) == len(base) + len(extra) and len(extra) > 0
+    lengths = sequence_lengths(model, own, 4) + sequence_lengths(model, cache, 4)
+    assert set(both.valid.tolist()) == expected_starts(lengths, 4)
+    n = base.z_ego.shape[0]
+    assert torch.equal(both.z_ego[:n], base.z_ego) and torch.equal(both.z_ego[n:], extra.z_ego)
+    assert torch.equal(both.actions[n:], extra.actions)
+    # max_steps counts over all the caches: a cap inside the first leaves the second out
+    assert len(StartStates.build(model, [own, cache], context=4, max_steps=1)) < len(both)
+    # PPO trains on the joined table (its expert-action term and its starts), and reuses the cache
+    stamp = {p: p.stat().st_mtime_ns for p in cache.glob("*")}
+    cfg = get_preset("debug").override(updates=1, bc_coef=1.0, extra_data=(str(extra_data),))
+    m = train_policy(run, cfg, CPU, progress=False)
+    assert m["start_states"] == len(both)
+    assert {p: p.stat().st_mtime_ns for p in cache.glob("*")} == stamp
+    assert json.loads((run / "policy" / "config.json").read_text())["extra_data"] == [str(extra_data)]
+
+
+def test_bad_extra_data_is_refused_by_name(wm_run, tmp_path):
+    from crispdrive.cli.main import main
+    from crispdrive.policy.ppo import extra_latents
+
+    run = tmp_path / "bad"
+    shutil.copytree(wm_run / "world_model", run / "world_model")
+    with pytest.raises(ValueError, match="extra data .*nowhere: no such directory"):
+        extra_latents(run, (str(tmp_path / "nowhere"),))
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(ValueError, match="extra data .*plain: not a crispdrive dataset"):
+        extra_latents(run, (str(tmp_path / "plain"),))
+    two = tmp_path / "two_cams"
+    assert main(["collect", "--scenarios", "HardBrake", "--episodes", "1", "--seed-start", "9", "--out", str(two),
+                 "--image-size", "32", "--max-steps", "12", "--cameras", "2", "--quiet"]) == 0
+    with pytest.raises(ValueError, match=r"\(2, 32, 32, 3\) per step; the world model .* reads 6 cameras"):
+        extra_latents(run, (str(two),))
+    assert not (run / "policy" / "extra-latents").exists() or not any((run / "policy" / "extra-latents").iterdir())
+
+
+def test_extra_data_config():
+    assert PolicyConfig().extra_data == ()
+    assert PolicyConfig().override(extra_data="D").extra_data == ("D",)
+    assert PolicyConfig.from_dict({**PolicyConfig().to_dict(), "extra_data": ["a", "b"]}).extra_data == ("a", "b")
+    from crispdrive.utils.overrides import parse_overrides
+
+    cfg = PolicyConfig()
+    assert cfg.override(**parse_overrides(["extra_data=a,b"], cfg)).extra_data == ("a", "b")
+    with pytest.raises(ValueError, match="extra_data"):
+        PolicyConfig().override(extra_data=("a", " "))
