@@ -18,7 +18,9 @@ and PPO in its imagination learns to accelerate towards the car ahead.
 
 `--dim steer` (overtaking: a blocker is passed only by leaving the lane): the pedal held at 0 (coast) and the steer at
 -s, 0 and +s (`--steer`, 0.3; positive steers right, the ego frame is x forward, y right). Read after 1 s and 3 s: the
-measurement head's decoding of the route's next target point (its lateral y, m) and the lead readout. In the real
+measurement head's decoding of the route's next target point (its lateral y, m) and the lead readout; for either
+dimension also what PPO is shown, the imagined reward summed over the 3 s (moderate style) and the predicted
+probability of surviving them. In the real
 world, steering right turns the ego right, so the target point, fixed on the route ahead, moves to the ego's left
 (y falls) and steering left moves it right; and a road user ahead in the lane leaves the ego's corridor, so the gap
 to the lead opens under either steer against straight. An imagination in which the target point does not move with
@@ -36,7 +38,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+from crispdrive.core.style import StyleSpace  # noqa: E402
+from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.policy.imagination import StartStates  # noqa: E402
+from crispdrive.policy.inputs import TARGET_POINT_GAIN  # noqa: E402
 from crispdrive.world_model.checkpoint import load_world_model, policy_latents  # noqa: E402
 from crispdrive.world_model.measurements import SPEED_SCALE  # noqa: E402
 from crispdrive.world_model.road_users import LEAD_MAX  # noqa: E402
@@ -44,6 +49,12 @@ from crispdrive.world_model.road_users import LEAD_MAX  # noqa: E402
 ACTIONS = {"full brake": -1.0, "coast": 0.0, "full throttle": 1.0}
 CONTEXT, HORIZON = 8, 6
 TP_SCALE = 20.0  # m per unit of the measurement vector's target-point entries (world_model.measurements)
+
+
+def r_squared(pred: torch.Tensor, true: torch.Tensor) -> float | None:
+    """1 - SSE / SST of `pred` against `true` (None where `true` does not vary)."""
+    sst = float(((true - true.mean()) ** 2).sum())
+    return None if sst <= 0 else 1.0 - float(((pred - true) ** 2).sum()) / sst
 
 
 def steer_actions(s: float) -> dict[str, tuple[float, float]]:
@@ -68,10 +79,17 @@ def response(wm: Path, starts: int, near: float, min_speed: float, seed: int = 1
         for label, sel in groups.items():
             out["groups"][label] = {"n": int(sel.sum()), "start_gap_median_m": float(d0[sel].median())
                                     if sel.any() else None}
+        c_mod = model.style_embedding(style_tensor(StyleSpace(), torch.tensor([0.5]))[1])  # (1, d): moderate
         m0 = model.meas_head(model.decision_features(traj)[-1])
+        # how well the head reads the target point's y where it is observed: decoded against recorded, start steps
+        rec_y = st.meas[idx, 2] / TARGET_POINT_GAIN * TP_SCALE
         for label, sel in groups.items():
             if sel.any():
-                out["groups"][label]["start_target_y_mean_m"] = float(m0[..., 2][sel].mean() * TP_SCALE)
+                dec_y = m0[..., 2][sel] * TP_SCALE
+                g = out["groups"][label]
+                g["start_target_y_mean_m"] = float(dec_y.mean())
+                g["start_target_y_recorded_std_m"] = float(rec_y[sel].std()) if int(sel.sum()) > 1 else 0.0
+                g["start_target_y_r2"] = r_squared(dec_y, rec_y[sel])
         for name, (steer_v, thr) in actions.items():
             torch.manual_seed(seed)  # the same prior noise under every action
             acts = torch.zeros(HORIZON, len(idx), 2)
@@ -80,13 +98,18 @@ def response(wm: Path, starts: int, near: float, min_speed: float, seed: int = 1
             gap = model.road_head(dec.features)[..., 0].clamp(min=0.0) * LEAD_MAX  # a distance: >= 0
             meas = model.meas_head(dec.features)
             speed, tp_y = meas[..., 0] * SPEED_SCALE, meas[..., 2] * TP_SCALE
+            # what PPO is shown: the imagined reward summed over the horizon (moderate style, s = 0.5) and the
+            # predicted probability that the 3 s are survived (the product of the continuations)
+            reward = model.reward(dec.features, c_mod.expand(HORIZON, len(idx), -1)).sum(0)
+            survive = torch.sigmoid(model.cont(dec.features)).prod(0)
             for label, sel in groups.items():
                 if not sel.any():
                     continue
                 out["groups"][label][name] = {
                     "gap_1s_median_m": float(gap[1][sel].median()), "gap_3s_median_m": float(gap[-1][sel].median()),
                     "speed_1s_mean_ms": float(speed[1][sel].mean()), "speed_3s_mean_ms": float(speed[-1][sel].mean()),
-                    "target_y_1s_mean_m": float(tp_y[1][sel].mean()), "target_y_3s_mean_m": float(tp_y[-1][sel].mean())}
+                    "target_y_1s_mean_m": float(tp_y[1][sel].mean()), "target_y_3s_mean_m": float(tp_y[-1][sel].mean()),
+                    "reward_3s_mean": float(reward[sel].mean()), "survive_3s_mean": float(survive[sel].mean())}
     for g in out["groups"].values():
         if "full throttle" in g:  # the sign that matters: throttle minus brake, in gap after 3 s
             g["throttle_minus_brake_gap_3s_m"] = g["full throttle"]["gap_3s_median_m"] - g["full brake"]["gap_3s_median_m"]
@@ -96,6 +119,9 @@ def response(wm: Path, starts: int, near: float, min_speed: float, seed: int = 1
             g["swerve_minus_straight_gap_3s_m"] = (0.5 * (g["steer right"]["gap_3s_median_m"]
                                                           + g["steer left"]["gap_3s_median_m"])
                                                    - g["straight"]["gap_3s_median_m"])
+            g["swerve_minus_straight_reward_3s"] = (0.5 * (g["steer right"]["reward_3s_mean"]
+                                                           + g["steer left"]["reward_3s_mean"])
+                                                    - g["straight"]["reward_3s_mean"])
     return out
 
 
@@ -126,7 +152,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(r["wm"])
         for label, g in r["groups"].items():
             line = "  ".join(f"{n}: gap {g[n]['gap_3s_median_m']:.1f} m, speed {g[n]['speed_3s_mean_ms']:.1f} m/s, "
-                             f"target y {g[n]['target_y_3s_mean_m']:+.1f} m" for n in names if n in g)
+                             f"target y {g[n]['target_y_3s_mean_m']:+.1f} m, reward {g[n]['reward_3s_mean']:+.2f}"
+                             for n in names if n in g)
             print(f"  {label} (n={g['n']}, start gap {g['start_gap_median_m']}): after 3 s  {line}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))

@@ -128,6 +128,11 @@ class LossSection:
     # that hold a road user. 0, 0 = the paper's L_w
     alpha_agent_map: float = 0.0
     agent_recon_weight: float = 0.0
+    # imagined ego motion (losses.imagined_motion_loss; docs/design.md "Imagined ego motion"): the measurement head's
+    # speed and target point decoded from a motion_horizon-step prior rollout under the recorded actions, against the
+    # recorded ones (m/s, m); needs use_measurements. 0 = the paper's L_w
+    alpha_motion: float = 0.0
+    motion_horizon: int = 6
     # Heads (decoder, reward, continuation) are trained on the posterior path and/or the refined-prior path; the
     # paper's loss reads refined priors (z~); posterior-path heads give sharper reconstructions. Both by default.
     posterior_head_weight: float = 1.0
@@ -178,6 +183,7 @@ class WorldModelConfig(SectionedConfig):
         "d_meas": ("encoder", "d_meas"), "alpha_m": ("loss", "alpha_m"), "alpha_lead": ("loss", "alpha_lead"),
         "terminal_weight": ("loss", "terminal_weight"), "terminal_fraction": (None, "terminal_fraction"),
         "alpha_agent_map": ("loss", "alpha_agent_map"), "agent_recon_weight": ("loss", "agent_recon_weight"),
+        "alpha_motion": ("loss", "alpha_motion"), "motion_horizon": ("loss", "motion_horizon"),
         "vae_base_ch": ("vae", "base_ch"), "vae_latent_ch": ("vae", "latent_ch"), "vae_n_down": ("vae", "n_down"),
         "vae_steps": ("vae", "steps"), "vae_batch": ("vae", "batch"), "vae_lr": ("vae", "lr"),
         "vae_beta": ("vae", "beta"), "vae_salient_weight": ("vae", "salient_weight"),
@@ -230,9 +236,19 @@ class WorldModelConfig(SectionedConfig):
         for name, value in (("loss.alpha_lead", w.alpha_lead), ("loss.lead_static_weight", w.lead_static_weight),
                             ("vae.salient_weight", v.salient_weight),
                             ("loss.alpha_agent_map", w.alpha_agent_map),
-                            ("loss.agent_recon_weight", w.agent_recon_weight), ("vae.agent_weight", v.agent_weight)):
+                            ("loss.agent_recon_weight", w.agent_recon_weight), ("vae.agent_weight", v.agent_weight),
+                            ("loss.alpha_motion", w.alpha_motion)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"WorldModelConfig.{name}={value!r} must be a finite weight >= 0")
+        if w.alpha_motion > 0:
+            if int(w.motion_horizon) < 1:
+                raise ValueError(f"WorldModelConfig.loss.motion_horizon={w.motion_horizon!r} must be >= 1")
+            if not self.use_measurements:
+                raise ValueError(f"WorldModelConfig.loss.alpha_motion={w.alpha_motion}: the imagined-motion term "
+                                 "decodes the measurements; it needs encoder.measurements=true (or alpha_motion=0)")
+            if self.seq_len < w.motion_horizon + 1:
+                raise ValueError(f"WorldModelConfig.loss.motion_horizon={w.motion_horizon} needs seq_len >= "
+                                 f"motion_horizon + 1 (seq_len={self.seq_len})")
         if not 0 < v.salient_threshold < 1:
             raise ValueError(f"WorldModelConfig.vae.salient_threshold={v.salient_threshold!r} must be in (0, 1)")
         if not (isinstance(self.model_hz, (int, float)) and math.isfinite(self.model_hz) and self.model_hz > 0):

@@ -8,7 +8,9 @@ per sequence, so the reward head learns r(s, a; alpha) from one episode rescored
 
 Two additions, each switchable: with ego measurements, alpha_m ||m^_t - m_t||^2 (measurements.py); with
 alpha_lead > 0, alpha_lead ||Road(e_t) - [d_lead/40; d_near/30]||^2 from privileged road-user records
-(road_users.py; 0 = the paper's L_w).
+(road_users.py; 0 = the paper's L_w). With alpha_motion > 0, the imagined ego-motion term
+(`imagined_motion_loss`): the measurement head's speed and target point decoded from a `motion_horizon`-step prior
+rollout under the recorded actions, against the recorded ones (0 = the paper's L_w).
 
 What I_t is depends on the reconstruction path (`cfg.recon_target`, docs/design.md "Reconstruction target"): on the
 latent path (`LatentRecon`, the default) the observations are the cached VAE latent maps and I_t is that latent map;
@@ -218,6 +220,44 @@ def weighted_heads(cfg, heads: dict[str, Tensor]) -> Tensor:
     return total + cfg.alpha_agent_map * heads["agents"] if "agents" in heads else total
 
 
+MOTION_SCALES = (10.0, 20.0, 20.0)  # m/s and m per unit of the measurement vector's speed and target point entries
+MOTION_CONTEXT = 8  # observed steps opening e~'s causal prefix before an imagined rollout (as PPO's starts)
+
+
+def motion_error(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """The imagined-motion error: pred, target (H, B, >= 3) measurement vectors (measurements.measurement_vector),
+    of which the speed and the target point's (x, y) are compared in physical units (m/s, m: `MOTION_SCALES`),
+    squared, summed over the three and averaged over the (H, B) steps `mask` marks (all when None)."""
+    scale = torch.tensor(MOTION_SCALES, dtype=pred.dtype, device=pred.device)
+    err = (((pred[..., :3] - target[..., :3]) * scale) ** 2).sum(-1)
+    return masked_mean(err, mask)
+
+
+def imagined_motion_loss(model, traj, batch: dict, meas: Tensor, mask: Tensor | None, horizon: int,
+                         generator: torch.Generator | None = None) -> Tensor | None:
+    """The imagined ego-motion term (NOT in the paper; `loss.alpha_motion`, docs/design.md "Imagined ego motion"):
+    from the posterior state at one start step s per batch (drawn from `generator`; at least MOTION_CONTEXT - 1 steps
+    into the window where it is long enough), the prior imagines `horizon` model steps under the *recorded* actions
+    (a_s .. a_{s+H-1}, i.e. prev_action of steps s+1 .. s+H) and the measurement head must decode, from the imagined
+    states, the speed and target point recorded at s+1 .. s+H (`motion_error`). The one-step prior path's measurement
+    term cannot teach this: a model step's steering moves the target point by ~0.8 m against its 3.3 m spread, a
+    0.002 share of a term the one-hot command dominates, while over 3 s the imagined target point must follow the
+    steering by metres. None when the window is too short for one rollout.
+    traj: the time-major `Trajectory` of `model.observe`; meas (B, T, 9); mask (T, B) or None."""
+    t = meas.shape[1]
+    if t < horizon + 1:
+        return None
+    lo, hi = min(MOTION_CONTEXT - 1, t - horizon - 1), t - horizon - 1
+    start = lo + int(torch.randint(hi - lo + 1, (1,), generator=generator)) if hi > lo else lo
+    actions = batch["prev_action"][:, start + 1:start + 1 + horizon].float().transpose(0, 1)  # (H, B, 2)
+    dec = model.imagine(traj, start, horizon, actions=actions, context=min(MOTION_CONTEXT, start + 1))
+    target = meas[:, start + 1:start + 1 + horizon].transpose(0, 1)
+    m = None
+    if mask is not None:  # a step counts where it and the start are real steps of the window
+        m = mask[start + 1:start + 1 + horizon] * mask[start][None]
+    return motion_error(model.meas_head(dec.features), target, m)
+
+
 @dataclass
 class LossOutput:
     """L_w (`total`, with its graph) and its named terms as detached 0-d tensors on the loss's device (`values`:
@@ -272,6 +312,11 @@ def world_model_loss(model, batch: dict, style: StyleSpace, generator: torch.Gen
             l_rel = relevance_bce(dec.rho.flatten(0, 1), y.transpose(0, 1).flatten(0, 1), rel_mask)
             terms[f"{path}/relevance"] = l_rel
             total = total + weight * cfg.beta_rel * l_rel
+    if cfg.loss.alpha_motion > 0 and meas is not None:
+        l_mot = imagined_motion_loss(model, traj, batch, meas, mask, cfg.loss.motion_horizon, generator)
+        if l_mot is not None:
+            terms["motion"] = l_mot
+            total = total + cfg.loss.alpha_motion * l_mot
     kl_ego = kl_with_free_nats(traj.post_ego, traj.prior_ego, cfg.free_nats, mask)
     kl_env = kl_with_free_nats(traj.post_env, traj.prior_env, cfg.free_nats, mask)
     terms["kl_ego"], terms["kl_env"] = kl_ego, kl_env

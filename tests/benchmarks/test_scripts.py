@@ -11,6 +11,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from .conftest import SCENARIOS, load_script
 
@@ -416,6 +417,13 @@ def test_action_response_steer(wm_run):
     assert g["right_minus_left_target_y_3s_m"] == pytest.approx(
         g["steer right"]["target_y_3s_mean_m"] - g["steer left"]["target_y_3s_mean_m"])
     assert "throttle_minus_brake_gap_3s_m" not in g
+    assert g["swerve_minus_straight_reward_3s"] == pytest.approx(0.5 * (
+        g["steer right"]["reward_3s_mean"] + g["steer left"]["reward_3s_mean"]) - g["straight"]["reward_3s_mean"])
+    assert all(0.0 <= g[n]["survive_3s_mean"] <= 1.0 for n in ("steer left", "straight", "steer right"))
+    r2 = g["start_target_y_r2"]
+    assert r2 is None or r2 <= 1.0
+    assert mod.r_squared(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 3.0])) == pytest.approx(1.0)
+    assert mod.r_squared(torch.zeros(3), torch.tensor([1.0, 2.0, 3.0])) < 0
     # the actions held: left, straight and right at coast
     assert mod.steer_actions(0.5) == {"steer left": (-0.5, 0.0), "straight": (0.0, 0.0), "steer right": (0.5, 0.0)}
     for bad in (["--steer", "0"], ["--steer", "1.5"], ["--dim", "wheel"]):

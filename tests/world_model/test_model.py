@@ -260,3 +260,58 @@ def test_terminal_weight_scales_only_the_terminal_steps():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="terminal_weight"):
             get_preset("debug").override(terminal_weight=bad)
+
+
+def test_motion_error_in_physical_units():
+    from crispdrive.world_model.losses import motion_error
+
+    target = torch.zeros(2, 3, 9)
+    assert motion_error(target.clone(), target) == 0
+    pred = target.clone()
+    pred[..., 0] = 0.1  # 1 m/s too fast
+    pred[..., 2] = 0.1  # the target point 2 m further right
+    pred[..., 3:] = 5.0  # the command's one-hot is not compared
+    assert motion_error(pred, target).item() == pytest.approx(1.0 + 4.0)
+    mask = torch.zeros(2, 3)
+    mask[0, 0] = 1.0
+    pred[1] = 100.0  # a masked-out step counts for nothing
+    assert motion_error(pred, target, mask).item() == pytest.approx(5.0)
+
+
+def test_imagined_motion_term_reads_the_recorded_actions_and_trains_the_action_path():
+    from crispdrive.world_model.losses import batch_measurements, imagined_motion_loss
+
+    m = model(alpha_motion=2.0, motion_horizon=3)
+    bt = batch(m.cfg, t=6)
+    out = world_model_loss(m, bt, StyleSpace(), torch.Generator().manual_seed(0))
+    assert "motion" in out.terms and out.terms["motion"] > 0 and torch.isfinite(out.total)
+    torch.manual_seed(3)
+    traj = m.observe_batch(bt)
+    meas = batch_measurements(bt)
+    torch.manual_seed(4)  # the imagined priors' noise
+    a = imagined_motion_loss(m, traj, bt, meas, None, 3, torch.Generator().manual_seed(5))
+    assert a is not None and torch.isfinite(a)
+    # the term alone trains the recurrence the action enters (the ego branch) and the measurement head
+    params = list(m.rssm.rec_ego.parameters()) + list(m.meas_head.parameters())
+    grads = torch.autograd.grad(a, params, retain_graph=True, allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads[:len(list(m.rssm.rec_ego.parameters()))])
+    # the same draw again: the same term; other recorded actions in the imagined window: another term
+    torch.manual_seed(4)
+    b = imagined_motion_loss(m, traj, bt, meas, None, 3, torch.Generator().manual_seed(5))
+    torch.testing.assert_close(a, b)
+    other = dict(bt, prev_action=-bt["prev_action"])
+    torch.manual_seed(4)
+    c = imagined_motion_loss(m, traj, other, meas, None, 3, torch.Generator().manual_seed(5))
+    assert not torch.allclose(a, c)
+    # a window too short for one rollout gives no term; off by default, no term
+    assert imagined_motion_loss(m, traj, bt, meas, None, 6) is None
+    assert "motion" not in world_model_loss(model(), bt, StyleSpace(), torch.Generator().manual_seed(0)).terms
+
+
+def test_imagined_motion_options_are_checked():
+    with pytest.raises(ValueError, match="loss.alpha_motion"):
+        get_preset("debug").override(alpha_motion=-1.0)
+    with pytest.raises(ValueError, match="needs encoder.measurements=true"):
+        get_preset("debug").override(alpha_motion=1.0, use_measurements=False)
+    with pytest.raises(ValueError, match="needs seq_len >= motion_horizon \\+ 1"):
+        get_preset("debug").override(alpha_motion=1.0, motion_horizon=8)
