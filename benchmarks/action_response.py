@@ -3,7 +3,7 @@ ego's speed, imagined under full brake, coasting and full throttle from the same
 `--dim steer`, the route's target point and the gap under steering held left, straight and right.
 
     python benchmarks/action_response.py --wm RUN/world_model [--wm OTHER/world_model ...] [--starts 1024]
-                                         [--near 15] [--min-speed 2] [--dim pedal|steer] [--steer 0.3] [--json F]
+                                         [--near 15] [--min-speed 2] [--dim pedal|steer] [--steer 0.3] [--sim-reference] [--json F]
 
 Each world model must have the lead readout (`alpha_lead > 0`, `world_model/road_users.py`) and the measurement
 head. Start states are drawn (seeded) from the policy's start-state table of its own training episodes
@@ -125,6 +125,36 @@ def response(wm: Path, starts: int, near: float, min_speed: float, seed: int = 1
     return out
 
 
+def sim_reference(steer: float, scenarios: tuple[str, ...] = ("ParkedObstacle", "Accident"), seed: int = 1_000_000,
+                  warmup: int = 30, hold: int = 30) -> dict:
+    """The simulator's own answer to the held steer (the reference for `--dim steer`): from each scenario's start, the
+    ego drives straight at throttle 0.3 for `warmup` control steps (3 s), then holds (-steer, 0), (0, 0) or (+steer, 0)
+    for `hold` steps (3 s, or until the episode ends); the target point's y after 1 s and at the end, and the speed."""
+    import numpy as np
+
+    from crispdrive.sim.env import CrispDriveEnv
+
+    out = {}
+    for scen in scenarios:
+        env = CrispDriveEnv(scen)
+        row = {}
+        for name, (st, thr) in steer_actions(steer).items():
+            obs, _ = env.reset(seed=seed)
+            for _ in range(warmup):
+                obs, *_ = env.step(np.array([0.0, 0.3], np.float32))
+            v0, ys = float(obs["speed"][0]), []
+            for _ in range(hold):
+                obs, _, term, trunc, _ = env.step(np.array([st, thr], np.float32))
+                ys.append(float(obs["target_point"][1]))
+                if term or trunc:
+                    break
+            row[name] = {"speed_at_start_ms": v0, "target_y_1s_m": ys[min(9, len(ys) - 1)], "target_y_end_m": ys[-1],
+                         "steps_held": len(ys)}
+        out[scen] = row
+        env.close()
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--wm", type=Path, action="append", required=True, help="a world_model directory (repeatable)")
@@ -135,6 +165,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dim", choices=("pedal", "steer"), default="pedal",
                     help="the action dimension held: pedal (brake / coast / throttle) or steer (left / straight / right)")
     ap.add_argument("--steer", type=float, default=0.3, help="with --dim steer: the held |steer|, in (0, 1] (0.3)")
+    ap.add_argument("--sim-reference", action="store_true",
+                    help="with --dim steer: also measure the simulator's own answer to the held steer (sim_reference)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     a = ap.parse_args(argv)
     if a.starts < 1 or a.near <= 0 or a.min_speed < 0 or a.max_steps < CONTEXT:
@@ -147,6 +179,12 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     res = {"runs": [response(wm, a.starts, a.near, a.min_speed, max_steps=a.max_steps, dim=a.dim, steer=a.steer)
                     for wm in a.wm]}
+    if a.sim_reference and a.dim == "steer":
+        res["simulator"] = sim_reference(a.steer)
+        for scen, row in res["simulator"].items():
+            print(f"simulator {scen}: " + "  ".join(
+                f"{n}: target y {r['target_y_1s_m']:+.1f} m after 1 s, {r['target_y_end_m']:+.1f} m after "
+                f"{r['steps_held'] / 10:.1f} s (from {r['speed_at_start_ms']:.1f} m/s)" for n, r in row.items()))
     names = list(ACTIONS) if a.dim == "pedal" else list(steer_actions(a.steer))
     for r in res["runs"]:
         print(r["wm"])

@@ -426,6 +426,9 @@ def test_action_response_steer(wm_run):
     assert mod.r_squared(torch.zeros(3), torch.tensor([1.0, 2.0, 3.0])) < 0
     # the actions held: left, straight and right at coast
     assert mod.steer_actions(0.5) == {"steer left": (-0.5, 0.0), "straight": (0.0, 0.0), "steer right": (0.5, 0.0)}
+    # the simulator's answer (the reference): steering right moves the target point to the ego's left (y < 0)
+    ref = mod.sim_reference(0.1, scenarios=("ParkedObstacle",), warmup=10, hold=12)["ParkedObstacle"]
+    assert ref["steer right"]["target_y_end_m"] < ref["straight"]["target_y_end_m"] < ref["steer left"]["target_y_end_m"]
     for bad in (["--steer", "0"], ["--steer", "1.5"], ["--dim", "wheel"]):
         with pytest.raises(SystemExit):
             mod.main(["--wm", str(wm_run / "world_model"), "--dim", "steer", *bad])
