@@ -485,3 +485,14 @@ def test_compare_rows_on_evaluate_output_and_routes_csv(eval_dirs, tmp_path, cap
         script.main(["--a", str(eval_dirs["grpo"]), "--b", str(p)])
     with pytest.raises(SystemExit, match="same number"):
         script.main(["--a", str(p), "--b", str(p), str(p)])
+
+
+def test_steer_in_data(wm_root, tmp_path):
+    mod = load_script("steer_in_data")
+    out = mod.main(["--data", str(wm_root / "ds"), "--json", str(tmp_path / "s.json")])
+    assert out["model_steps"] > 0 and math.isfinite(out["slope_m_per_steer_ms"]) and out["r2"] <= 1.0
+    assert json.loads((tmp_path / "s.json").read_text())["episodes"] == out["episodes"]
+    x = torch.linspace(-1, 1, 11).numpy()
+    assert mod.fit_through_origin(x, -0.6 * x) == pytest.approx((-0.6, 1.0))
+    with pytest.raises(SystemExit):
+        mod.main(["--data", str(tmp_path / "nowhere")])
