@@ -273,6 +273,13 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
         latents = policy_latents(wm_dir)
     out_dir = run_dir / "policy"
     out_dir.mkdir(parents=True, exist_ok=True)
+    # extra datasets (cfg.extra_data: e.g. DAgger's on-policy episodes) encoded with the world model's VAE by rank 0,
+    # before anything else is written (a bad one is refused by name here)
+    if dist.is_main:
+        extra = extra_latents(run_dir, cfg.extra_data, progress)
+    dist.barrier()
+    if not dist.is_main:
+        extra = extra_latents(run_dir, cfg.extra_data, False)
     torch.manual_seed(cfg.seed)
     ac = build_actor_critic(model, cfg).to(device)
     opt = torch.optim.Adam(ac.parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -292,12 +299,6 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     dist.barrier()  # every rank has read the checkpoint before rank 0 may write the next one
     if dist.is_main:
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    # extra datasets (cfg.extra_data: e.g. DAgger's on-policy episodes) encoded with the world model's VAE by rank 0
-    if dist.is_main:
-        extra = extra_latents(run_dir, cfg.extra_data, progress)
-    dist.barrier()
-    if not dist.is_main:
-        extra = extra_latents(run_dir, cfg.extra_data, False)
     starts = StartStates.build(model, [latents, *extra], cfg.context, progress=progress,
                                recurrence=cfg.ppo.start_states).to(device)
     model.to(device)

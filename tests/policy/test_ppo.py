@@ -516,6 +516,9 @@ def test_bad_extra_data_is_refused_by_name(wm_run, tmp_path):
     shutil.copytree(wm_run / "world_model", run / "world_model")
     with pytest.raises(ValueError, match="extra data .*nowhere: no such directory"):
         extra_latents(run, (str(tmp_path / "nowhere"),))
+    with pytest.raises(ValueError, match="nowhere: no such directory"):  # refused before the stage writes anything
+        train_policy(run, get_preset("debug").override(extra_data=str(tmp_path / "nowhere")), CPU, progress=False)
+    assert not (run / "policy" / "config.json").exists()
     (tmp_path / "plain").mkdir()
     with pytest.raises(ValueError, match="extra data .*plain: not a crispdrive dataset"):
         extra_latents(run, (str(tmp_path / "plain"),))
