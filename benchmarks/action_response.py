@@ -39,6 +39,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from crispdrive.core.style import StyleSpace  # noqa: E402
+from crispdrive.eval.probes import r2  # noqa: E402
 from crispdrive.policy.actor_critic import style_tensor  # noqa: E402
 from crispdrive.policy.imagination import StartStates  # noqa: E402
 from crispdrive.policy.inputs import TARGET_POINT_GAIN  # noqa: E402
@@ -52,9 +53,8 @@ TP_SCALE = 20.0  # m per unit of the measurement vector's target-point entries (
 
 
 def r_squared(pred: torch.Tensor, true: torch.Tensor) -> float | None:
-    """1 - SSE / SST of `pred` against `true` (None where `true` does not vary)."""
-    sst = float(((true - true.mean()) ** 2).sum())
-    return None if sst <= 0 else 1.0 - float(((pred - true) ** 2).sum()) / sst
+    """`crispdrive.eval.probes.r2` of `pred` against `true`; None where `true` does not vary (or has one value)."""
+    return None if true.numel() < 2 or float(true.var()) <= 0 else r2(pred, true)
 
 
 def steer_actions(s: float) -> dict[str, tuple[float, float]]:
