@@ -13,7 +13,17 @@ PPO_VARIANTS = ("ppo", "ppo_longer", "trajectory_return")  # Table 6 rows before
 START_STATES = ("samples", "means")  # how PPO's start states are filtered (StartStates.build)
 BC_STYLES = ("auto", "random")  # the style the expert-action term conditions an expert step on
 BC_DIMS = ("both", "steer")
-LEAD_GAPS = ("readout", "kinematic")  # where the imagined-proximity penalty reads the gap (imagination.imagine_batch)  # the action dimensions the expert-action term imitates (losses.expert_action_nll)
+LEAD_GAPS = ("readout", "kinematic", "ego")  # where the imagined-proximity penalty reads the gap (imagine_batch)
+# the observed measurements the policy reads in imagination: the start step's held, or the kinematic ego's
+# (crispdrive.policy.kinematics)
+MEASUREMENT_CARRIES = ("held", "kinematic")
+
+
+def uses_kinematic_ego(measurements: str, route_penalty: float, lead_penalty: float, lead_gap: str) -> bool:
+    """Whether imagination carries the kinematic ego (crispdrive.policy.kinematics) — and the start states need
+    their routes: the policy reads its measurements, the route penalty charges its deviation, or the proximity
+    penalty reads its gap."""
+    return measurements == "kinematic" or route_penalty > 0 or (lead_penalty > 0 and lead_gap == "ego")
 
 
 @dataclass(frozen=True)
@@ -37,8 +47,20 @@ class PPOSection:
     lead_margin: float = 10.0  # m, centre to centre: the penalty starts below it (a car is ~4.5 m long)
     # the gap the penalty reads (LEAD_GAPS): "readout" = the lead readout of each imagined step; "kinematic" = the
     # readout of the observed steps carried forward, the lead at its observed speed and the ego at its imagined speed
-    # (losses.kinematic_lead_gap: the imagined frames answer the pedal backwards, the imagined speed does not)
+    # (losses.kinematic_lead_gap: the imagined frames answer the pedal backwards, the imagined speed does not); "ego" =
+    # the same with the kinematic ego's motion (its bicycle's progress along the route; no lead once it has moved a
+    # corridor half-width sideways: losses.ego_lead_gap, docs/design.md "Kinematic ego in imagination")
     lead_gap: str = "readout"
+    # Kinematic ego (NOT in the paper; docs/design.md "Kinematic ego in imagination", crispdrive.policy.kinematics): the
+    # imagined world all but ignores the steering, so the ego's own motion is carried by the simulator's bicycle model
+    # under the imagined actions along the recorded route. measurements (MEASUREMENT_CARRIES): what the policy's
+    # observed m_t is at an imagined step (needs obs_measurements) — "held" = the start step's (the demo before), or
+    # "kinematic" = the carried ego's speed and route target point. route_penalty: each imagined step's reward is
+    # lowered by route_penalty * sum over its control steps of (|d| - 0.5)+, d the carried ego's offset from the
+    # nearest lane centre along the route (the paper's r_dev with alpha_dev = route_penalty, charged on the ego's
+    # physics instead of the imagined frames); 0 = off
+    measurements: str = "held"
+    route_penalty: float = 0.0
     gamma: float = 0.99
     lam: float = 0.95
     clip_eps: float = 0.2
@@ -143,6 +165,7 @@ class PolicyConfig(SectionedConfig):
         "horizon": ("ppo", "horizon"), "context": (None, "context"), "batch": ("ppo", "batch"),
         "start_states": ("ppo", "start_states"), "weight_by_continuation": ("ppo", "weight_by_continuation"),
         "lead_penalty": ("ppo", "lead_penalty"), "lead_margin": ("ppo", "lead_margin"), "lead_gap": ("ppo", "lead_gap"),
+        "measurements": ("ppo", "measurements"), "route_penalty": ("ppo", "route_penalty"),
         "gamma": ("ppo", "gamma"),
         "lam": ("ppo", "lam"), "clip_eps": ("ppo", "clip_eps"), "epochs": ("ppo", "epochs"),
         "minibatches": ("ppo", "minibatches"), "lr": ("ppo", "lr"), "entropy_coef": ("ppo", "entropy_coef"),
@@ -173,6 +196,7 @@ class PolicyConfig(SectionedConfig):
                                      ("ppo.adv_norm", p.adv_norm, ("batch", "dreamer")),
                                      ("ppo.start_states", p.start_states, START_STATES), ("bc.dims", b.dims, BC_DIMS),
                                      ("ppo.lead_gap", p.lead_gap, LEAD_GAPS),
+                                     ("ppo.measurements", p.measurements, MEASUREMENT_CARRIES),
                                      ("bc.style", b.style, BC_STYLES)):
             if value not in allowed:
                 raise ValueError(f"PolicyConfig.{name}={value!r}; allowed: {', '.join(allowed)}")
@@ -201,10 +225,20 @@ class PolicyConfig(SectionedConfig):
             raise ValueError(f"PolicyConfig.ppo.lead_penalty={p.lead_penalty!r} must be a finite weight >= 0 (0 = off)")
         if not (math.isfinite(p.lead_margin) and p.lead_margin > 0):
             raise ValueError(f"PolicyConfig.ppo.lead_margin={p.lead_margin!r} must be a finite distance > 0 (m)")
+        if not (math.isfinite(p.route_penalty) and p.route_penalty >= 0):
+            raise ValueError(f"PolicyConfig.ppo.route_penalty={p.route_penalty!r} must be a finite weight >= 0 (0 = off)")
+        if p.measurements == "kinematic" and not self.obs_measurements:
+            raise ValueError("PolicyConfig.ppo.measurements='kinematic' carries the observed measurements the policy "
+                             "reads; it needs obs_measurements=true (or ppo.measurements='held')")
         if not p.value_clip >= 0:
             raise ValueError(f"PolicyConfig.ppo.value_clip={p.value_clip} must be >= 0 (0 = no value clipping)")
         if p.batch % p.minibatches:
             raise ValueError(f"PolicyConfig.ppo.batch={p.batch} must be divisible by ppo.minibatches={p.minibatches}")
+
+    @property
+    def kinematic_ego(self) -> bool:
+        p = self.ppo
+        return uses_kinematic_ego(p.measurements, p.route_penalty, p.lead_penalty, p.lead_gap)
 
     @property
     def ppo_updates(self) -> int:

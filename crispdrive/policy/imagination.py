@@ -16,6 +16,7 @@ that interface (`observe_batch`, `observed_states`, `decision_features`, `imagin
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -33,11 +34,13 @@ from ..world_model.interface import PolicyWorldModel
 from ..utils.distributed import Dist, batch_sample
 from .actor_critic import ActorCritic, style_tensor
 from .distributions import BetaAction
-from .losses import kinematic_lead_gap, lead_proximity_penalty
+from .losses import ego_lead_gap, kinematic_lead_gap, lead_proximity_penalty
 from ..world_model.measurements import SPEED_SCALE
-from ..world_model.road_users import LEAD_MAX
-from .config import BC_STYLES, LEAD_GAPS, START_STATES
+from ..world_model.road_users import HALF_WIDTH, LEAD_MAX
+from .config import BC_STYLES, LEAD_GAPS, MEASUREMENT_CARRIES, START_STATES, uses_kinematic_ego
 from .inputs import observed_measurements, with_observed
+from .kinematics import EgoKinematics, EgoPose, PolylineRoute, route_polylines, route_target_point, step_ego
+from ..sim.config import SimConfig
 from ..core.style import StyleSpace
 
 
@@ -95,6 +98,8 @@ class StartStates:
     meas: Tensor | None = None  # (S, 9) the observed measurements m_t of each step (crispdrive.policy.inputs)
     # (S,) the style s the expert drove each step's episode in (meta "expert_style"); NaN where none is recorded
     expert_style: Tensor | None = None
+    # (S, P, 2) the route around each step in its ego frame (kinematics.route_polylines; built with routes=True)
+    route: Tensor | None = None
 
     def __getattr__(self, name: str):
         if name == "states":  # not set yet (copy / unpickling): no recursion
@@ -107,18 +112,20 @@ class StartStates:
 
         return StartStates(self.states.to(device), self.valid.to(device), context=self.context,
                            actions=move(self.actions), speed=move(self.speed), meas=move(self.meas),
-                           expert_style=move(self.expert_style))
+                           expert_style=move(self.expert_style), route=move(self.route))
 
     @classmethod
     @torch.no_grad()
     def build(cls, model: PolicyWorldModel, latent_dir: str | Path | Sequence[str | Path], context: int,
-              max_steps: int = 100_000, progress: bool = False, recurrence: str = "samples") -> "StartStates":
+              max_steps: int = 100_000, progress: bool = False, recurrence: str = "samples",
+              routes: bool = False) -> "StartStates":
         """The observed states of every cached step of `latent_dir` — one latent cache, or several whose steps are
         joined in order (the world model's own, then `PolicyConfig.extra_data`'s), at most `max_steps` in all.
         `recurrence="samples"`: the training-time filter (`observe_batch`, the recurrence driven by posterior
         samples), keeping the posterior means; "means": the driving agent's filter (`filter_step`, the recurrence
         driven by posterior means), so the policy is trained on exactly the states it meets in closed loop
-        (docs/design.md)."""
+        (docs/design.md). `routes`: also each step's route polyline (`kinematics.route_polylines`, from the recorded
+        target points and ego poses) for the kinematic ego of imagination (PPOSection.measurements / route_penalty)."""
         if recurrence not in START_STATES:
             raise ValueError(f"start_states={recurrence!r}; allowed: {', '.join(START_STATES)}")
         dirs = [latent_dir] if isinstance(latent_dir, (str, Path)) else list(latent_dir)
@@ -131,18 +138,19 @@ class StartStates:
                 raise ValueError(f"{d}: no cached episode of at least context={context} model steps "
                                  f"({stride} control steps each)")
             for rec in recs:
-                missing = [k for k in keys if k not in rec.steps]
+                missing = [k for k in keys + (["ego"] if routes else []) if k not in rec.steps]
                 if missing:
                     raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive "
                                      "collect); the policy's start states need them")
-        states, actions, speed, meas, styles = [], [], [], [], []
+        states, actions, speed, meas, styles, polylines = [], [], [], [], [], []
         valid, offset = [], 0
 
         def sequences():
             for d in dirs:
                 if offset >= max_steps:
                     return
-                yield from model_rate_sequences(d, stride, context, keys, extra=("expert_action", "action"),
+                yield from model_rate_sequences(d, stride, context, keys + (["ego"] if routes else []),
+                                                extra=("expert_action", "action"),
                                                 progress=progress, max_steps=max_steps - offset)
 
         for rec, phase, w in sequences():
@@ -157,6 +165,9 @@ class StartStates:
             meas.append(observed_measurements(speed[-1], torch.as_tensor(np.asarray(w["command"])).reshape(-1),
                                               torch.as_tensor(np.asarray(w["target_point"]),
                                                               dtype=torch.float32).reshape(-1, 2)))
+            if routes:
+                ego = np.asarray(w.pop("ego"), np.float64).reshape(n, -1)
+                polylines.append(torch.as_tensor(route_polylines(np.asarray(w["target_point"]).reshape(n, 2), ego)))
             if not model.cfg.use_measurements:
                 w = {k: v for k, v in w.items() if k not in ("speed", "command", "target_point")}
             batch = {k: torch.as_tensor(np.asarray(v))[None] for k, v in w.items()}
@@ -169,7 +180,8 @@ class StartStates:
             valid.append(torch.arange(offset + context - 1, offset + n))
             offset += n
         return cls(type(states[0]).cat(states), torch.cat(valid), context=context, actions=torch.cat(actions),
-                   speed=torch.cat(speed), meas=torch.cat(meas), expert_style=torch.cat(styles))
+                   speed=torch.cat(speed), meas=torch.cat(meas), expert_style=torch.cat(styles),
+                   route=torch.cat(polylines) if routes else None)
 
     @torch.no_grad()
     def decision_features(self, model: PolicyWorldModel, idx: Tensor, policy_input: str,
@@ -277,7 +289,8 @@ def _beta_sample(alpha: Tensor, beta: Tensor) -> Tensor:
 def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates, space: StyleSpace, batch: int,
                   horizon: int, policy_input: str, generator: torch.Generator,
                   obs_measurements: bool = False, rows: slice | None = None, lead_penalty: float = 0.0,
-                  lead_margin: float = 10.0, lead_gap: str = "readout") -> Rollout:
+                  lead_margin: float = 10.0, lead_gap: str = "readout", measurements: str = "held",
+                  route_penalty: float = 0.0) -> Rollout:
     """`batch` imagined rollouts (start steps and styles drawn from `generator`, the actions' and the priors' noise
     from torch's global generator). `obs_measurements`: the policy also reads the start step's observed m_t, held
     over the horizon (crispdrive.policy.inputs).
@@ -290,7 +303,27 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     `losses.lead_proximity_penalty` of the imagined gap to the road user ahead — `lead_gap="readout"`: the world
     model's lead readout of that step (a model with `alpha_lead > 0`); "kinematic": `losses.kinematic_lead_gap`, the
     readout of the observed steps carried forward with the lead at its observed speed and the ego at its imagined
-    speed (the measurement head's; a model with `use_measurements`)."""
+    speed (the measurement head's; a model with `use_measurements`).
+
+    The kinematic ego (not in the paper; `crispdrive.policy.kinematics`, docs/design.md "Kinematic ego in
+    imagination"; the start states built with `routes=True`): `measurements="kinematic"` gives the policy, at each
+    imagined step, the m_t of the ego carried by its bicycle model under the imagined actions (speed, the route's
+    target point from there; the command held) instead of the start step's m_t held; `route_penalty` > 0 lowers
+    each imagined step's reward by route_penalty * sum over its control steps of (|d| - 0.5)+, d the carried ego's
+    offset from the nearest lane centre along the route (the paper's r_dev at alpha_dev = route_penalty);
+    `lead_gap="ego"`: the proximity penalty reads `losses.ego_lead_gap` — the lead at its observed speed, the carried
+    ego's progress along the route, and no lead once the ego has moved a corridor half-width sideways."""
+    if measurements not in MEASUREMENT_CARRIES:
+        raise ValueError(f"measurements={measurements!r}; allowed: {', '.join(MEASUREMENT_CARRIES)}")
+    if measurements == "kinematic" and not obs_measurements:
+        raise ValueError("measurements='kinematic' carries the observed measurements the policy reads; it needs "
+                         "obs_measurements=True")
+    if not (math.isfinite(route_penalty) and route_penalty >= 0):
+        raise ValueError(f"route_penalty={route_penalty!r} must be a finite weight >= 0 (0 = off)")
+    carry = uses_kinematic_ego(measurements, route_penalty, lead_penalty, lead_gap)
+    if carry and (starts.route is None or starts.speed is None):
+        raise ValueError("the kinematic ego (measurements='kinematic', route_penalty > 0 or lead_gap='ego') needs "
+                         "start states with routes and speeds: StartStates.build(..., routes=True)")
     if lead_gap not in LEAD_GAPS:
         raise ValueError(f"lead_gap={lead_gap!r}; allowed: {', '.join(LEAD_GAPS)}")
     if lead_penalty > 0 and model.road_head is None:
@@ -308,29 +341,58 @@ def imagine_batch(model: PolicyWorldModel, ac: ActorCritic, starts: StartStates,
     s = torch.rand(batch, generator=generator)[rows]
     _, alpha_norm = style_tensor(space, s)
     alpha_norm = alpha_norm.to(dev)
-    inputs, actions, logps = [], [], []
+    inputs, actions, logps, deviation = [], [], [], []
+    if carry:
+        kin, lookahead = EgoKinematics.from_sim(model.cfg.model_dt), SimConfig().target_point_distance
+        route = PolylineRoute(starts.route[idx.to(starts.route.device)].to(dev))
+        ego = [EgoPose.start(starts.speed[idx.to(starts.speed.device)].to(dev))]
+        command = held[..., 3:].argmax(-1) if held is not None else None
+
+    def observed_now() -> Tensor | None:
+        """The m_t the policy reads at the current imagined step: held, or the carried ego's."""
+        if measurements == "held" or not actions:
+            return held  # step 0 is the observed start step in both
+        pose, tp = ego[-1], route_target_point(ego[-1], route, lookahead)
+        return observed_measurements(pose.v, command, tp).to(held.dtype)
+
+    def advance() -> None:  # the carried ego through the model step of the last imagined action
+        pose, dev_m = step_ego(ego[-1], actions[-1], kin, route)
+        ego.append(pose), deviation.append(dev_m)
 
     def policy(features: Tensor) -> Tensor:
-        x = with_observed(select_input(model, features, policy_input), held)
+        if carry and actions:
+            advance()
+        x = with_observed(select_input(model, features, policy_input), observed_now())
         d = ac.dist(ac.policy_feature(x, alpha_norm))
         a = batch_sample(_beta_sample, d.alpha, d.beta)  # d.sample(), the global batch's draw under torchrun
         inputs.append(x), actions.append(a), logps.append(d.log_prob(a))
         return a
 
     dec = model.imagine(traj, starts.context - 1, horizon, policy=policy, context=starts.context)
-    inputs.append(with_observed(select_input(model, dec.features[-1], policy_input), held))
+    if carry:
+        advance()
+    inputs.append(with_observed(select_input(model, dec.features[-1], policy_input), observed_now()))
     c_wm = model.style_embedding(alpha_norm)[None].expand(horizon, -1, -1)
     rewards = model.reward(dec.features, c_wm)
     if lead_penalty > 0 and lead_gap == "readout":  # the readout's [d_lead / LEAD_MAX, d_near / NEAR_MAX]
         d_lead = model.road_head(dec.features)[..., 0].clamp(min=0.0) * LEAD_MAX
         rewards = rewards - lead_proximity_penalty(d_lead, lead_penalty, lead_margin)
-    elif lead_penalty > 0:  # kinematic: the observed steps' readout and speeds, the imagined speeds
+    elif lead_penalty > 0:  # kinematic / ego: the observed steps' readout and speeds, the imagined ego's motion
         k = min(KINEMATIC_STEPS, starts.context)
         gap_obs = model.road_head(model.decision_features(traj)[-k:])[..., 0].clamp(min=0.0) * LEAD_MAX
         steps = idx.to(dev)[None] - torch.arange(k - 1, -1, -1, device=dev)[:, None]  # (k, B) dataset steps
-        speed_img = (model.meas_head(dec.features)[..., 0] * SPEED_SCALE).clamp(min=0.0)
-        d_lead = kinematic_lead_gap(gap_obs, starts.speed[steps].to(gap_obs), speed_img, model.cfg.model_dt)
+        speed_obs = starts.speed[steps.to(starts.speed.device)].to(gap_obs)
+        if lead_gap == "ego":  # the bicycle's progress along the route and its sideways move there
+            s_d = [torch.stack(route.coordinates(p.x, p.y)) for p in ego]  # (2, B) per step 0..tau
+            moved = torch.stack(s_d[1:]) - s_d[0]  # (tau, 2, B)
+            d_lead = ego_lead_gap(gap_obs, speed_obs, moved[:, 0].to(gap_obs), moved[:, 1].to(gap_obs),
+                                  model.cfg.model_dt, HALF_WIDTH, LEAD_MAX)
+        else:
+            speed_img = (model.meas_head(dec.features)[..., 0] * SPEED_SCALE).clamp(min=0.0)
+            d_lead = kinematic_lead_gap(gap_obs, speed_obs, speed_img, model.cfg.model_dt)
         rewards = rewards - lead_proximity_penalty(d_lead, lead_penalty, lead_margin)
+    if route_penalty > 0:
+        rewards = rewards - route_penalty * torch.stack(deviation).to(rewards)
     continues = torch.sigmoid(model.cont(dec.features))
     x = torch.stack(inputs)
     values = ac.value(ac.policy_feature(x, alpha_norm[None]))

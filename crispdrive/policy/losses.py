@@ -289,6 +289,13 @@ def lead_proximity_penalty(d_lead: Tensor, weight: float, margin: float) -> Tens
     return weight * torch.clamp(1.0 - d_lead / margin, min=0.0)
 
 
+def _lead_speed(gap_obs: Tensor, speed_obs: Tensor, dt: float) -> Tensor:
+    """(B,) the lead's speed over the observed steps: the mean of the gap's rate plus the ego's speed (trapezoid),
+    clamped at 0."""
+    mid_obs = 0.5 * (speed_obs[1:] + speed_obs[:-1])
+    return ((gap_obs[1:] - gap_obs[:-1]) / dt + mid_obs).mean(0).clamp(min=0.0)
+
+
 def kinematic_lead_gap(gap_obs: Tensor, speed_obs: Tensor, speed_imagined: Tensor, dt: float) -> Tensor:
     """The imagined gap to the road user ahead if it keeps its speed (not in the paper; docs/design.md "Imagined
     proximity penalty"): the gap's physics instead of the world model's readout of the imagined frames, which answers
@@ -311,11 +318,37 @@ def kinematic_lead_gap(gap_obs: Tensor, speed_obs: Tensor, speed_imagined: Tenso
         raise ValueError(f"{fn}: speed_imagined {tuple(speed_imagined.shape)} must be (H, B) with B = "
                          f"{gap_obs.shape[1]}")
     _check_scalar(fn, "dt", dt, 0.0, math.inf, lo_open=True)
-    mid_obs = 0.5 * (speed_obs[1:] + speed_obs[:-1])
-    v_lead = ((gap_obs[1:] - gap_obs[:-1]) / dt + mid_obs).mean(0).clamp(min=0.0)  # (B,)
+    v_lead = _lead_speed(gap_obs, speed_obs, dt)
     v = torch.cat([speed_obs[-1:], speed_imagined], 0)
     closing = (v_lead - 0.5 * (v[1:] + v[:-1])) * dt  # (H, B) metres gained per step
     return (gap_obs[-1] + closing.cumsum(0)).clamp(min=0.0)
+
+
+def ego_lead_gap(gap_obs: Tensor, speed_obs: Tensor, travelled: Tensor, lateral: Tensor, dt: float,
+                 half_width: float, clear: float) -> Tensor:
+    """The imagined gap to the road user ahead for the kinematic ego (not in the paper; docs/design.md "Kinematic ego
+    in imagination"): the lead keeps its observed speed (as in `kinematic_lead_gap`) along the route, the ego has
+    `travelled` (H, B) metres along the route by steps 1..H (its bicycle model's), and once the ego is `half_width`
+    or more sideways of where it started (`lateral` (H, B), m, its route offset's change) it has left the lead's
+    lane — the lead's corridor of `road_users.lead_and_nearest` — and the gap reads `clear` (no road user ahead):
+
+        gap_h = clamp(gap_obs[-1] + v_lead * h * dt - travelled_h, 0)   where |lateral_h| < half_width, else clear
+    """
+    fn = "ego_lead_gap"
+    for name, x in (("gap_obs", gap_obs), ("speed_obs", speed_obs), ("travelled", travelled), ("lateral", lateral)):
+        _check_tensor(fn, name, x)
+    if gap_obs.dim() != 2 or gap_obs.shape != speed_obs.shape or gap_obs.shape[0] < 2:
+        raise ValueError(f"{fn}: gap_obs {tuple(gap_obs.shape)} and speed_obs {tuple(speed_obs.shape)} must both be "
+                         "(K, B) with K >= 2 observed steps")
+    if travelled.dim() != 2 or travelled.shape != lateral.shape or travelled.shape[1] != gap_obs.shape[1]:
+        raise ValueError(f"{fn}: travelled {tuple(travelled.shape)} and lateral {tuple(lateral.shape)} must both be "
+                         f"(H, B) with B = {gap_obs.shape[1]}")
+    _check_scalar(fn, "dt", dt, 0.0, math.inf, lo_open=True)
+    _check_scalar(fn, "half_width", half_width, 0.0, math.inf, lo_open=True)
+    _check_scalar(fn, "clear", clear, 0.0, math.inf, lo_open=True)
+    h = torch.arange(1, travelled.shape[0] + 1, device=travelled.device, dtype=travelled.dtype)[:, None]
+    gap = (gap_obs[-1] + _lead_speed(gap_obs, speed_obs, dt) * h * dt - travelled).clamp(min=0.0)
+    return torch.where(lateral.abs() < half_width, gap, torch.full_like(gap, clear))
 
 
 def expert_action_nll(logp_dims: Tensor, dims: str = "both") -> Tensor:

@@ -300,7 +300,8 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
     if dist.is_main:
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     starts = StartStates.build(model, [latents, *extra], cfg.context, progress=progress,
-                               recurrence=cfg.ppo.start_states).to(device)
+                               recurrence=cfg.ppo.start_states,
+                               routes=cfg.kinematic_ego).to(device)
     model.to(device)
     ac.to(device)
     net = MinibatchObjective(ac, cfg)
@@ -330,7 +331,9 @@ def train_policy(run_dir: str | Path, cfg: PolicyConfig, device: torch.device, r
             with batch_shard(cfg.ppo.batch, rows):
                 ro = imagine_batch(model, ac, starts, space, cfg.ppo.batch, cfg.ppo.horizon, cfg.policy_input, gen,
                                    cfg.obs_measurements, rows=rows, lead_penalty=cfg.ppo.lead_penalty,
-                                   lead_margin=cfg.ppo.lead_margin, lead_gap=cfg.ppo.lead_gap).gather(dist)
+                                   lead_margin=cfg.ppo.lead_margin, lead_gap=cfg.ppo.lead_gap,
+                                   measurements=cfg.ppo.measurements,
+                                   route_penalty=cfg.ppo.route_penalty).gather(dist)
             bc, w = None, cfg.bc.coef + (cfg.bc.final - cfg.bc.coef) * step / total
             if w > 0:
                 pool = bc_pool if bc_pool is not None else starts.valid

@@ -167,6 +167,9 @@ class TrafficVehicle(IDMVehicle):
             self.speed = 0.0
 
 
+EGO_LENGTH, EGO_WIDTH = 4.6, 1.9  # m: the ego's box, and the bicycle model's length (crispdrive.policy.kinematics)
+
+
 class EgoVehicle(Vehicle):
     """The ego: highway-env's kinematic bicycle driven by (steer, throttle/brake) in [-1, 1]."""
 
@@ -175,7 +178,7 @@ class EgoVehicle(Vehicle):
     actor_class = ActorClass.VEHICLE
 
     def __init__(self, road, position, heading: float, speed: float, *, max_steer: float, max_accel: float,
-                 max_brake: float, length: float = 4.6, width: float = 1.9):
+                 max_brake: float, length: float = EGO_LENGTH, width: float = EGO_WIDTH):
         self.LENGTH, self.WIDTH = length, width
         super().__init__(road, position, heading, speed)
         self.diagonal = float(np.hypot(length, width))

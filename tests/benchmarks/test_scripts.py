@@ -496,3 +496,17 @@ def test_steer_in_data(wm_root, tmp_path):
     assert mod.fit_through_origin(x, -0.6 * x) == pytest.approx((-0.6, 1.0))
     with pytest.raises(SystemExit):
         mod.main(["--data", str(tmp_path / "nowhere")])
+
+
+def test_kinematic_ego(wm_root, tmp_path):
+    mod = load_script("kinematic_ego")
+    out = mod.main(["--data", str(wm_root / "ds"), "--horizon", "2", "--max-starts", "50", "--sim-routes", "1",
+                    "--json", str(tmp_path / "k.json")])
+    rows = out["data"]["per_step"]
+    assert [r["step"] for r in rows] == [1, 2] and all(r["n"] > 0 for r in rows)
+    # the recorded actions carried by the simulator's own bicycle: the recorded speed to well under 1 m/s
+    assert rows[0]["speed_err_median_ms"] < 0.5 and len(out["data"]["held"]) == 2
+    assert out["sim"]["per_step"][0]["speed_err_median_ms"] < 1e-2
+    assert json.loads((tmp_path / "k.json").read_text())["data"]["starts"] == out["data"]["starts"]
+    with pytest.raises(SystemExit):
+        mod.main(["--horizon", "2"])
