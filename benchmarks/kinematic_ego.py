@@ -99,6 +99,7 @@ def measure_sim(routes: int, horizon: int, model_dt: float, seed: int = 0) -> di
     per = int(round(model_dt * SimConfig().control_hz))
     rng = np.random.default_rng(seed)
     tp_err, v_err = [[] for _ in range(horizon)], [[] for _ in range(horizon)]
+    held_tp, held_v = [[] for _ in range(horizon)], [[] for _ in range(horizon)]
     every = crisp_bench_v1().routes
     for spec in every[:: max(1, len(every) // routes)][:routes]:
         env = CrispDriveEnv(spec.scenario)
@@ -111,6 +112,7 @@ def measure_sim(routes: int, horizon: int, model_dt: float, seed: int = 0) -> di
         pts = np.concatenate([[[0.0, 0.0]], to_ego_frame(w.route.points, p0, h0)[k:k + 150:5]])
         route = PolylineRoute(torch.tensor(pts[None], dtype=torch.float32))
         pose = EgoPose.start(torch.tensor([float(obs["speed"][0])]))
+        tp0, v0 = obs["target_point"].copy(), float(obs["speed"][0])
         for h in range(horizon):
             a = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.5, 0.5)], np.float32)
             done = False
@@ -125,10 +127,13 @@ def measure_sim(routes: int, horizon: int, model_dt: float, seed: int = 0) -> di
             tp = route_target_point(pose, route, lookahead)[0].numpy()
             tp_err[h].append(float(np.hypot(*(tp - obs["target_point"]))))
             v_err[h].append(abs(float(pose.v[0]) - float(obs["speed"][0])))
+            held_tp[h].append(float(np.hypot(*(tp0 - obs["target_point"]))))
+            held_v[h].append(abs(v0 - float(obs["speed"][0])))
         env.close()
     kept = [i for i, t in enumerate(tp_err) if t]
     return {"routes": routes, "horizon": horizon,
-            "per_step": _summary([tp_err[i] for i in kept], [v_err[i] for i in kept])}
+            "per_step": _summary([tp_err[i] for i in kept], [v_err[i] for i in kept]),
+            "held": _summary([held_tp[i] for i in kept], [held_v[i] for i in kept])}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -155,10 +160,9 @@ def main(argv: list[str] | None = None) -> dict:
         res["data"] = measure_data(a.data, a.horizon, a.stride, a.max_starts, model_dt)
     if a.sim_routes:
         res["sim"] = measure_sim(a.sim_routes, a.horizon, model_dt)
-    for part, r in [(p, r) for p, r in res.items()] + ([("held", {"per_step": res["data"]["held"]})]
-                                                       if "data" in res else []):
-        for row in r["per_step"]:
-            print(f"{part} step {row['step']} ({row['step'] * model_dt:.1f} s, n {row['n']}): target point error "
+    for part, rows in [(f"{p} {k}", r[k]) for p, r in res.items() for k in ("per_step", "held")]:
+        for row in rows:
+            print(f"{part.replace(' per_step', ' carried')} step {row['step']} ({row['step'] * model_dt:.1f} s, n {row['n']}): target point error "
                   f"median {row['target_point_err_median_m']:.2f} m (p90 {row['target_point_err_p90_m']:.2f}), speed "
                   f"error median {row['speed_err_median_ms']:.2f} m/s (p90 {row['speed_err_p90_ms']:.2f})")
     if a.json:
