@@ -173,8 +173,8 @@ class PolylineRoute:
         object.__setattr__(self, "_hi", torch.where(k == last, inf, length))
 
     def coordinates(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        """A point's route coordinates (B,): distance along the route s and lateral offset d (positive to the left of
-        the direction of travel, the side of positive y)."""
+        """A point's route coordinates (B,): distance along the route s and lateral offset d (positive on the side of
+        positive y from the direction of travel: the right, in the simulator's left-handed frames)."""
         rx, ry = x[:, None] - self._a[..., 0], y[:, None] - self._a[..., 1]
         ux, uy = self._unit[..., 0], self._unit[..., 1]
         t = torch.minimum(torch.maximum(rx * ux + ry * uy, self._lo), self._hi)

@@ -61,7 +61,7 @@ def test_the_carried_ego_moves_as_the_simulators(action):
     env.close()
 
 
-def test_the_carried_speed_stops_at_zero_and_the_steer_turns_left_for_positive_y():
+def test_the_carried_speed_stops_at_zero_and_a_positive_steer_turns_towards_positive_y():
     pose = EgoPose.start(torch.tensor([2.0, 10.0]))
     after, dev = step_ego(pose, torch.tensor([[0.0, -1.0], [0.4, 0.0]]), KIN)
     assert float(after.v[0]) == 0.0 and float(after.x[0]) < 1.0  # 8 m/s² stops 2 m/s within a quarter second
@@ -76,7 +76,7 @@ def test_route_coordinates_on_a_bend_with_rays_and_skipped_repeats():
     r = PolylineRoute(pts.expand(4, -1, -1))
     s, d = r.coordinates(torch.tensor([5.0, 11.0, -3.0, 10.0]), torch.tensor([1.0, 4.0, -0.5, 20.0]))
     torch.testing.assert_close(s, torch.tensor([5.0, 14.0, -3.0, 30.0]))
-    torch.testing.assert_close(d, torch.tensor([1.0, -1.0, -0.5, 0.0]))  # left of the travel direction is positive
+    torch.testing.assert_close(d, torch.tensor([1.0, -1.0, -0.5, 0.0]))  # the side of positive y is positive
     x, y = r.point(torch.tensor([-2.0, 5.0, 15.0, 30.0]))
     torch.testing.assert_close(torch.stack([x, y], -1), torch.tensor([[-2.0, 0.0], [5.0, 0.0], [10.0, 5.0],
                                                                       [10.0, 20.0]]))
