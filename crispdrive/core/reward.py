@@ -22,6 +22,7 @@ import numpy as np
 
 TERM_NAMES = ("r_wpt", "r_dest", "r_time", "r_smooth", "r_col", "r_dev")
 RAW_NAMES = ("n_pass", "dest_reached", "v_parallel", "v_perp", "d_perp", "collision", "collision_speed")
+DEV_FREE = 0.5  # m: r_dev's free band around the lane centre (also the kinematic ego's, crispdrive.policy.kinematics)
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,7 @@ def reward_formula(raw: dict, alpha_col, alpha_dev, alpha_dest, alpha_wpt, alpha
         "r_time": -alpha_time,
         "r_smooth": alpha_smooth * (v_tgt - abs(v_par - v_tgt) - 2.0 * _relu(abs(v_perp) - 0.5)),
         "r_col": 0.0 - alpha_col * hit_v * (hit > 0),
-        "r_dev": 0.0 - alpha_dev * _relu(d_perp - 0.5),
+        "r_dev": 0.0 - alpha_dev * _relu(d_perp - DEV_FREE),
     }
 
 
@@ -126,5 +127,5 @@ def reward_from_raw(raw: dict, alpha, shared: RewardWeights):
     return _sum_terms(reward_formula(raw, col, dev, dest, wpt, shared.alpha_time, shared.alpha_smooth, shared.v_tgt))
 
 
-__all__ = ["TERM_NAMES", "RAW_NAMES", "RewardWeights", "RawRewardQuantities", "reward_formula", "reward_terms",
-           "total_reward", "reward_from_raw"]
+__all__ = ["TERM_NAMES", "RAW_NAMES", "DEV_FREE", "RewardWeights", "RawRewardQuantities", "reward_formula",
+           "reward_terms", "total_reward", "reward_from_raw"]

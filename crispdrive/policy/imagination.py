@@ -131,14 +131,14 @@ class StartStates:
         dirs = [latent_dir] if isinstance(latent_dir, (str, Path)) else list(latent_dir)
         stride = frame_stride(model)
         # a latent cache on either path (the pixel path's: world_model.checkpoint.policy_latents)
-        keys = ["lat_mean", "prev_action", "is_first", "speed", "command", "target_point"]
+        keys = ["lat_mean", "prev_action", "is_first", "speed", "command", "target_point"] + (["ego"] if routes else [])
         for d in dirs:
             recs = [r for r in scan_episodes(d) if len(model_grid(r.length, stride)) >= context]
             if not recs:
                 raise ValueError(f"{d}: no cached episode of at least context={context} model steps "
                                  f"({stride} control steps each)")
             for rec in recs:
-                missing = [k for k in keys + (["ego"] if routes else []) if k not in rec.steps]
+                missing = [k for k in keys if k not in rec.steps]
                 if missing:
                     raise ValueError(f"{rec.path}: the latent cache has no {missing} (recorded by crispdrive "
                                      "collect); the policy's start states need them")
@@ -149,8 +149,7 @@ class StartStates:
             for d in dirs:
                 if offset >= max_steps:
                     return
-                yield from model_rate_sequences(d, stride, context, keys + (["ego"] if routes else []),
-                                                extra=("expert_action", "action"),
+                yield from model_rate_sequences(d, stride, context, keys, extra=("expert_action", "action"),
                                                 progress=progress, max_steps=max_steps - offset)
 
         for rec, phase, w in sequences():

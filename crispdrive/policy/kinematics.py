@@ -10,8 +10,9 @@ kinematic bicycle (`crispdrive.sim.actors.EgoVehicle`). This module integrates t
 observed speed under the policy's imagined actions (each held for a model step, as imagination holds them), with the
 same sub-step, steering range, acceleration limits and length as the simulator:
 
-    beta = atan(tan(steer * max_steer) / 2),   p += v (cos(psi + beta), sin(psi + beta)) dt,
-    psi += v sin(beta) / (L / 2) dt,           v = clip(v + accel dt, 0, v_max),   accel = pedal * (max_accel | max_brake)
+    beta = atan(tan(steer * max_steer) / 2),     p += v (cos(psi + beta), sin(psi + beta)) dt,
+    psi += v sin(beta) / (L / 2) dt,             v = clip(v + accel dt, 0, v_max),
+    accel = pedal * (max_accel if pedal >= 0 else max_brake)
 
 and carries the route with it. The route is the one the agent is given (Bench2Drive hands every agent its route):
 the recorded target points of the start step's sequence — each the route point `target_point_distance` = 15 m
@@ -36,11 +37,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..core.reward import DEV_FREE
 from ..sim.actors import EGO_LENGTH, EgoVehicle
 from ..sim.config import SimConfig
 from ..sim.roads import LANE_WIDTH
 
-DEV_FREE = 0.5  # m: r_dev's free band around the lane centre (crispdrive.core.reward, reward_formula)
 _MIN_SEGMENT = 1e-3  # m: a route segment shorter than this (a waiting ego's repeated point) is skipped
 
 
@@ -192,7 +193,8 @@ class PolylineRoute:
                                            t.shape[1]).amin(1, keepdim=True), k)
         pick = lambda v: v.gather(1, k).squeeze(1)  # noqa: E731
         tk = torch.minimum(torch.maximum(pick(t), pick(self._lo)), pick(self._hi))
-        return pick(self._a[..., 0]) + tk * pick(self._unit[..., 0]), pick(self._a[..., 1]) + tk * pick(self._unit[..., 1])
+        return (pick(self._a[..., 0]) + tk * pick(self._unit[..., 0]),
+                pick(self._a[..., 1]) + tk * pick(self._unit[..., 1]))
 
 
 def lane_offset(d: Tensor, lane_width: float = LANE_WIDTH, lanes: int = SIDE_LANES) -> Tensor:
@@ -244,4 +246,5 @@ def route_target_point(pose: EgoPose, route: PolylineRoute, lookahead: float) ->
     return torch.stack([c * dx + sn * dy, -sn * dx + c * dy], -1)
 
 
-__all__ = ["DEV_FREE", "SIDE_LANES", "EgoKinematics", "EgoPose", "PolylineRoute", "route_polylines", "ROUTE_BACK", "ROUTE_AHEAD", "lane_offset", "step_ego", "route_target_point"]
+__all__ = ["SIDE_LANES", "EgoKinematics", "EgoPose", "PolylineRoute", "route_polylines", "ROUTE_BACK", "ROUTE_AHEAD",
+           "lane_offset", "step_ego", "route_target_point"]
