@@ -160,11 +160,13 @@ def main(argv: list[str] | None = None) -> dict:
         res["data"] = measure_data(a.data, a.horizon, a.stride, a.max_starts, model_dt)
     if a.sim_routes:
         res["sim"] = measure_sim(a.sim_routes, a.horizon, model_dt)
-    for part, rows in [(f"{p} {k}", r[k]) for p, r in res.items() for k in ("per_step", "held")]:
-        for row in rows:
-            print(f"{part.replace(' per_step', ' carried')} step {row['step']} ({row['step'] * model_dt:.1f} s, n {row['n']}): target point error "
-                  f"median {row['target_point_err_median_m']:.2f} m (p90 {row['target_point_err_p90_m']:.2f}), speed "
-                  f"error median {row['speed_err_median_ms']:.2f} m/s (p90 {row['speed_err_p90_ms']:.2f})")
+    for part, r in res.items():
+        for key, label in (("per_step", "carried"), ("held", "held")):
+            for row in r[key]:
+                print(f"{part} {label} step {row['step']} ({row['step'] * model_dt:.1f} s, n {row['n']}): target "
+                      f"point error median {row['target_point_err_median_m']:.2f} m (p90 "
+                      f"{row['target_point_err_p90_m']:.2f}), speed error median {row['speed_err_median_ms']:.2f} m/s "
+                      f"(p90 {row['speed_err_p90_ms']:.2f})")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
     return res
